@@ -1,0 +1,39 @@
+# Two commands for a new user:  make demo  (set up + run the main job)  and  make test.
+PYTHON ?= python3.11
+VENV ?= .venv
+# PyTorch pin: a CPU wheel of this exact version is available here; a looser spec downloads a
+# multi-GB CUDA build. Override e.g. `make test TORCH_SPEC='torch==2.5.1'`.
+TORCH_SPEC ?= torch==2.13.0
+EXTRAS ?= dev,ray,carla
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: venv install demo test lint bench-quick clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+
+$(STAMP): $(PY) pyproject.toml
+	$(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e ".[$(EXTRAS)]" "$(TORCH_SPEC)"
+	touch $(STAMP)
+
+venv install: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/adaptdrive demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check adaptdrive tests benchmarks
+
+bench-quick: $(STAMP)
+	$(PY) benchmarks/throughput.py --quick
+	$(PY) benchmarks/meta_gradient.py --quick
+	$(PY) benchmarks/iteration.py --quick
+
+clean:
+	rm -rf $(VENV) build *.egg-info

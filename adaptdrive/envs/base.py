@@ -1,0 +1,165 @@
+"""The contract every driving backend keeps.
+
+A backend is a real :class:`gymnasium.Env`:
+
+* ``observation_space``: ``Box(0, 255, (C, H, W), uint8)``, the top-down semantic view
+  (C = 2 + frame_stack: road with the route drawn in, past ego positions, traffic frames),
+  H = W = ``EnvConfig.obs_size`` (64 or 84).
+* ``action_space``: ``Box(-1, 1, (2,), float32)``: steering and throttle/brake.
+* ``reset(*, seed=None, options=None) -> (obs, info)``; ``step(a) -> (obs, r, terminated,
+  truncated, info)``. ``terminated``: target reached, collision or off road.
+  ``truncated``: the task's horizon (never both).
+* ``set_task(task)``: re-configure for a :class:`~adaptdrive.tasks.DrivingTask`; takes effect at
+  the next ``reset``. ``get_task()`` returns it.
+* The reward is :func:`adaptdrive.envs.reward.reward` of the backend's :class:`StepEvents`.
+* ``info`` carries :data:`INFO_KEYS` at every step, each reward term as ``reward/<term>``, and
+  at reset ``task_fields``: which task fields were honoured ``exact``, ``approx`` or ``refused``.
+
+Backends are built by :func:`make_env` from a backend name and an :class:`EnvConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable, Literal
+
+import gymnasium as gym
+import numpy as np
+
+from adaptdrive.envs.reward import TERMS, RewardWeights, reward
+from adaptdrive.errors import ConfigError
+from adaptdrive.schema import field
+from adaptdrive.tasks import DrivingTask
+
+#: Keys every backend puts in ``info`` at every step (episode metrics for the reports).
+INFO_KEYS = ("success", "collision", "off_road", "route_completion", "speed_kmh", "distance_to_target",
+             "episode_reward", "episode_length", "mean_speed_kmh")
+
+BACKENDS = ("metadrive", "carla", "point")
+
+
+@dataclass
+class StepEvents:
+    """Backend-neutral facts about the ego vehicle after a step, from which the reward is made."""
+
+    distance_to_target: float = 0.0
+    speed_kmh: float = 0.0
+    collision_damage: float = 0.0  # cumulative over the episode
+    sidewalk_overlap: float = 0.0  # fraction of the car's footprint on the sidewalk, 0..1
+    opposite_overlap: float = 0.0  # fraction in the opposite lane, 0..1
+    arrived: bool = False
+    collided: bool = False
+    off_road: bool = False
+    route_completion: float = 0.0
+
+
+@dataclass
+class CarlaServer:
+    """One CARLA server (host and port)."""
+
+    host: str = field("127.0.0.1", doc="CARLA server host")
+    port: int = field(2000, doc="CARLA server RPC port", ge=1, le=65535)
+
+
+@dataclass
+class EnvConfig:
+    """How environments are built (shared by all tasks of a run)."""
+
+    backend: Literal["metadrive", "carla", "point"] = field("metadrive", doc="simulator backend")
+    obs_size: Literal[64, 84] = field(64, doc="top-down observation side in pixels")
+    frame_stack: int = field(3, doc="number of traffic frames stacked in the observation", ge=1, le=8)
+    top_down_distance: float = field(30.0, doc="metres covered by the top-down view", gt=5, le=200)
+    reward: RewardWeights = field(doc="reward weights", factory=RewardWeights)
+    perception_effects: bool = field(True, doc="approximate weather/lighting on the top-down view (fog, night, rain)")
+    success_on_route_completion: float = field(0.95, doc="route completion at which an episode counts as arrived", gt=0, le=1)
+    carla_servers: list[CarlaServer] = field(doc="CARLA servers, one per worker (CARLA backend)",
+                                             factory=lambda: [CarlaServer()])
+    carla_timeout: float = field(10.0, doc="seconds to wait for a CARLA server before failing", gt=0, le=600)
+    carla_tm_port: int = field(8000, doc="CARLA Traffic Manager port", ge=1, le=65535)
+    carla_camera: bool = field(False, doc="CARLA: add an RGB camera observation under info['rgb']")
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of the observation."""
+        return (2 + self.frame_stack, self.obs_size, self.obs_size)
+
+
+def observation_space(cfg: EnvConfig) -> gym.spaces.Box:
+    """The observation space every backend uses for ``cfg``."""
+    return gym.spaces.Box(0, 255, cfg.obs_shape, np.uint8)
+
+
+def action_space() -> gym.spaces.Box:
+    """Steering and throttle/brake in [-1, 1]."""
+    return gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+class EpisodeTracker:
+    """Turns a stream of :class:`StepEvents` into the reward, terms and the ``info`` metrics.
+
+    Backends call :meth:`reset` at reset and :meth:`step` after each simulator step; it keeps the
+    bookkeeping (episode reward, length, mean speed) identical across backends.
+    """
+
+    def __init__(self, weights: RewardWeights) -> None:
+        self.weights = weights
+        self.prev = StepEvents()
+        self.ep_reward = 0.0
+        self.ep_len = 0
+        self.speed_sum = 0.0
+        self.term_sums = {k: 0.0 for k in TERMS}
+
+    def reset(self, events: StepEvents) -> dict[str, Any]:
+        self.prev = events
+        self.ep_reward, self.ep_len, self.speed_sum = 0.0, 0, 0.0
+        self.term_sums = {k: 0.0 for k in TERMS}
+        return self._info(events)
+
+    def step(self, events: StepEvents) -> tuple[float, dict[str, Any]]:
+        r, terms = reward(self.prev, events, self.weights)
+        self.prev = events
+        self.ep_reward += r
+        self.ep_len += 1
+        self.speed_sum += events.speed_kmh
+        info = self._info(events)
+        for k, v in terms.items():
+            info[f"reward/{k}"] = v
+            self.term_sums[k] += v
+        info["episode_terms"] = dict(self.term_sums)
+        return r, info
+
+    def _info(self, ev: StepEvents) -> dict[str, Any]:
+        return {
+            "success": bool(ev.arrived and not ev.collided),
+            "collision": bool(ev.collided),
+            "off_road": bool(ev.off_road),
+            "route_completion": float(ev.route_completion),
+            "speed_kmh": float(ev.speed_kmh),
+            "distance_to_target": float(ev.distance_to_target),
+            "episode_reward": self.ep_reward,
+            "episode_length": self.ep_len,
+            "mean_speed_kmh": self.speed_sum / max(1, self.ep_len),
+        }
+
+
+EnvFactory = Callable[[EnvConfig, int], gym.Env]
+_REGISTRY: dict[str, str] = {
+    "metadrive": "adaptdrive.envs.metadrive:MetaDriveEnv",
+    "carla": "adaptdrive.envs.carla:CarlaEnv",
+    "point": "adaptdrive.envs.point:PointDriveEnv",
+}
+
+
+def make_env(cfg: EnvConfig, worker_index: int = 0) -> gym.Env:
+    """Build the backend named by ``cfg.backend`` in this process.
+
+    MetaDrive allows one engine per process: call this inside a worker process
+    (``adaptdrive.sampling``) except in tests and debugging.
+    """
+    if cfg.backend not in _REGISTRY:
+        raise ConfigError("env.backend", cfg.backend, "must be one of " + ", ".join(_REGISTRY))
+    module, cls = _REGISTRY[cfg.backend].split(":")
+    import importlib
+
+    env_cls = getattr(importlib.import_module(module), cls)
+    return env_cls(cfg, worker_index=worker_index)

@@ -1,0 +1,147 @@
+"""``point``: a tiny, fast, dependency-free driving backend with the full env contract.
+
+A car (position, heading, speed) on a 60 m x 60 m plane drives toward a target that the
+observation does *not* show: the task's route kind and map seed place it (straight ahead, or
+after a left or right turn), so a policy must adapt to each task from reward alone, as in the 2D
+navigation tasks of MAML. Vehicle characteristics change the dynamics (engine force -> acceleration,
+max steering -> turn rate, tyre friction -> how much steering takes effect), weather wetness lowers
+friction. Leaving the arena is "off road" (terminates, counts as a collision).
+
+It exists for tests, smoke runs and learning checks that must run in seconds; it is not a
+driving simulator. Observation: (2 + frame_stack, H, W) uint8 top-down raster: channel 0 the
+drivable arena, channel 1 the past positions, then the last ``frame_stack`` ego positions.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, observation_space
+from adaptdrive.tasks import DrivingTask
+
+ARENA = 30.0  # half side in metres
+DT = 0.1
+
+
+def _target(task: DrivingTask) -> np.ndarray:
+    """Target position of a task: a hidden function of route kind and map seed."""
+    rng = np.random.default_rng(task.map.seed)
+    dist = task.route.length or 20.0
+    base = {"straight": 0.0, "left": math.pi / 2, "right": -math.pi / 2}.get(task.route.kind)
+    if base is None:
+        base = rng.uniform(-math.pi * 0.75, math.pi * 0.75)
+    angle = base * 0.5 + rng.normal(0, 0.15)
+    return np.array([math.cos(angle), math.sin(angle)]) * min(dist, ARENA * 0.9)
+
+
+class PointDriveEnv(gym.Env):
+    """Point-car driving toward a hidden, task-dependent target (see module docstring)."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, cfg: EnvConfig | None = None, worker_index: int = 0) -> None:
+        self.cfg = cfg or EnvConfig(backend="point")
+        self.observation_space = observation_space(self.cfg)
+        self.action_space = action_space()
+        self.tracker = EpisodeTracker(self.cfg.reward)
+        self.task = DrivingTask(name="point-default")
+        self._np_random = np.random.default_rng(worker_index)
+        self._frames: list[tuple[int, int]] = []
+        self._trail = np.zeros(self.cfg.obs_shape[1:], np.uint8)
+        self.pos = np.zeros(2)
+        self.heading = 0.0
+        self.speed = 0.0
+        self.t = 0
+
+    # ------------------------------------------------------------------ task
+    def set_task(self, task: DrivingTask) -> None:
+        """Use ``task`` from the next reset on."""
+        self.task = task
+
+    def get_task(self) -> DrivingTask:
+        return self.task
+
+    def task_fields(self) -> dict[str, str]:
+        """How each task field is realised here."""
+        return {"map": "approx", "route": "approx", "traffic": "refused", "weather": "approx",
+                "vehicle": "approx", "horizon": "exact"}
+
+    # ------------------------------------------------------------------ dynamics
+    def _params(self) -> tuple[float, float, float]:
+        v = self.task.vehicle
+        wet = self.task.weather.resolved()["wetness"] / 100.0
+        accel = 4.0 * (v.engine_force or 800.0) / 800.0 * (1100.0 / (v.mass or 1100.0))
+        steer = math.radians(v.max_steering or 40.0)
+        grip = min(1.0, (v.tyre_friction or 0.9) / 0.9) * (1.0 - 0.5 * wet)
+        return accel, steer, grip
+
+    def _events(self) -> StepEvents:
+        d = float(np.linalg.norm(self.target - self.pos))
+        off = bool(np.any(np.abs(self.pos) > ARENA))
+        arrived = d < 2.0
+        return StepEvents(distance_to_target=d, speed_kmh=self.speed * 3.6, collision_damage=1000.0 * off,
+                          arrived=arrived, collided=off, off_road=off,
+                          route_completion=float(np.clip(1 - d / self.start_dist, 0, 1)))
+
+    def _px(self) -> tuple[int, int]:
+        n = self.cfg.obs_size
+        x = int(np.clip((self.pos[0] + ARENA) / (2 * ARENA) * (n - 1), 0, n - 1))
+        y = int(np.clip((ARENA - self.pos[1]) / (2 * ARENA) * (n - 1), 0, n - 1))
+        return y, x
+
+    def _obs(self) -> np.ndarray:
+        n = self.cfg.obs_size
+        obs = np.zeros(self.cfg.obs_shape, np.uint8)
+        obs[0, 1:-1, 1:-1] = 255
+        obs[1] = self._trail
+        for k, (y, x) in enumerate(self._frames[-self.cfg.frame_stack:][::-1]):
+            obs[2 + k, max(0, y - 1): y + 2, max(0, x - 1): x + 2] = 255
+        if n and self.cfg.perception_effects:
+            fog = self.task.weather.resolved()["fog_density"] / 100.0
+            if fog > 0:
+                obs[0] = (obs[0] * (1 - 0.6 * fog)).astype(np.uint8)
+        return obs
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+        self.target = _target(self.task)
+        self.pos = self._np_random.normal(0, 0.5, 2)
+        self.heading = float(self._np_random.normal(0, 0.1))
+        self.speed = 0.0
+        self.t = 0
+        self.start_dist = float(np.linalg.norm(self.target - self.pos))
+        self._trail = np.zeros(self.cfg.obs_shape[1:], np.uint8)
+        self._frames = [self._px()]
+        info = self.tracker.reset(self._events())
+        info["task"] = self.task.name
+        info["task_fields"] = self.task_fields()
+        return self._obs(), info
+
+    def step(self, action):
+        a = np.clip(np.asarray(action, np.float64).reshape(2), -1, 1)
+        accel, steer, grip = self._params()
+        self.speed = float(np.clip(self.speed + DT * accel * a[1] - DT * 0.3 * self.speed, 0.0, 12.0))
+        self.heading += DT * self.speed * math.tan(steer * a[0]) / 2.5 * grip
+        self.pos = self.pos + DT * self.speed * np.array([math.cos(self.heading), math.sin(self.heading)])
+        self.t += 1
+        y, x = self._px()
+        self._trail[y, x] = 255
+        self._frames.append((y, x))
+        self._frames = self._frames[-self.cfg.frame_stack:]
+        ev = self._events()
+        r, info = self.tracker.step(ev)
+        terminated = bool(ev.arrived or ev.collided)
+        truncated = bool(not terminated and self.t >= self.task.horizon)
+        info["task"] = self.task.name
+        return self._obs(), r, terminated, truncated, info
+
+    def render(self) -> np.ndarray:
+        obs = self._obs()
+        return np.stack([obs[0], obs[1], obs[2]], -1)

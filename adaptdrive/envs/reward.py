@@ -1,0 +1,66 @@
+"""The paper's reward: a weighted sum of progress, speed, damage and overlap terms.
+
+Computed by adaptdrive from backend-neutral :class:`~adaptdrive.envs.base.StepEvents` (never a
+simulator's built-in reward), after the CARLA 0.8 "CoRL2017" reward the paper used::
+
+    r_t = w_progress * clip(d_{t-1} - d_t, -10, 10)          # metres travelled toward the target
+        + w_speed    * (v_t - v_{t-1})                        # km/h
+        - w_damage   * (damage_t - damage_{t-1})              # collision damage (or a proxy)
+        - w_sidewalk * (sidewalk_t - sidewalk_{t-1})          # fraction of the car on the sidewalk
+        - w_opposite * (opposite_t - opposite_{t-1})          # fraction in the opposite lane
+
+Terminal bonuses (``success``/``collision``) are optional and 0 by default, as in the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from adaptdrive.schema import field
+
+
+@dataclass
+class RewardWeights:
+    """Weights of the reward terms (defaults: CoRL2017 / REFERENCE.md)."""
+
+    progress: float = field(1.0, doc="weight of metres travelled toward the target per step", ge=0)
+    progress_clip: float = field(10.0, doc="clip of the per-step progress term in metres", gt=0)
+    speed: float = field(0.05, doc="weight of the change of speed in km/h", ge=0)
+    damage: float = field(0.00002, doc="weight of the increase of collision damage", ge=0)
+    sidewalk: float = field(2.0, doc="weight of the increase of the sidewalk-overlap fraction", ge=0)
+    opposite: float = field(2.0, doc="weight of the increase of the opposite-lane-overlap fraction", ge=0)
+    success: float = field(0.0, doc="bonus on reaching the target (0 in the paper)", ge=0)
+    collision: float = field(0.0, doc="penalty on a collision, on top of damage (0 in the paper)", ge=0)
+
+
+TERMS = ("progress", "speed", "damage", "sidewalk", "opposite", "success", "collision")
+
+
+def reward_terms(prev: "StepEventsLike", cur: "StepEventsLike", w: RewardWeights) -> dict[str, float]:
+    """Each weighted reward term of one step; their sum is the reward (see module docstring)."""
+    progress = max(-w.progress_clip, min(w.progress_clip, prev.distance_to_target - cur.distance_to_target))
+    return {
+        "progress": w.progress * progress,
+        "speed": w.speed * (cur.speed_kmh - prev.speed_kmh),
+        "damage": -w.damage * max(0.0, cur.collision_damage - prev.collision_damage),
+        "sidewalk": -w.sidewalk * (cur.sidewalk_overlap - prev.sidewalk_overlap),
+        "opposite": -w.opposite * (cur.opposite_overlap - prev.opposite_overlap),
+        "success": w.success * float(cur.arrived and not prev.arrived),
+        "collision": -w.collision * float(cur.collided and not prev.collided),
+    }
+
+
+def reward(prev: "StepEventsLike", cur: "StepEventsLike", w: RewardWeights) -> tuple[float, dict[str, float]]:
+    """The reward of one step and its terms (the terms add up to the reward exactly)."""
+    terms = reward_terms(prev, cur, w)
+    return float(sum(terms[k] for k in TERMS)), terms
+
+
+class StepEventsLike:  # pragma: no cover - typing aid only
+    distance_to_target: float
+    speed_kmh: float
+    collision_damage: float
+    sidewalk_overlap: float
+    opposite_overlap: float
+    arrived: bool
+    collided: bool

@@ -1,0 +1,83 @@
+"""The sampler contract: collect trajectory segments of H steps on a batch of tasks.
+
+Vocabulary: a *segment* is H consecutive steps of E parallel envs under one task (episodes may end
+and restart inside it); an *actor function* maps a batch of observations to actions in the learner
+process, so the policy runs as one batched forward pass for all workers.
+
+Every sampler (in-process for tests, local worker processes, Ray actors) implements
+:class:`Sampler`. Learners only see :class:`Segment`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from adaptdrive.tasks import DrivingTask
+
+#: ``act(obs, task_ids) -> (actions, extras)``: ``obs`` is (B, C, H, W) uint8, ``task_ids`` (B,) int
+#: index into the collected task list; returns env actions (B, A) float32 in [-1, 1] and a dict of
+#: per-row arrays to store with the step (e.g. ``raw_action`` before clipping, ``logp``).
+ActFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, dict[str, np.ndarray]]]
+
+
+@dataclass
+class Segment:
+    """H steps of E envs under one task. Arrays are time-major: (T, E, ...).
+
+    ``next_values`` of a step are computed by the learner from ``obs`` (t+1), ``final_obs`` (the
+    true last observation of an episode that was *truncated* at t: bootstrap there) and
+    ``last_obs`` (the observation after the segment's last step). Nothing is bootstrapped past a
+    ``terminated`` step.
+    """
+
+    task: DrivingTask
+    obs: np.ndarray  # (T, E, C, H, W) uint8
+    actions: np.ndarray  # (T, E, A) float32: what the policy sampled (pre-clip); envs got clip(a, -1, 1)
+    rewards: np.ndarray  # (T, E) float32
+    terminated: np.ndarray  # (T, E) bool
+    truncated: np.ndarray  # (T, E) bool
+    last_obs: np.ndarray  # (E, C, H, W) uint8
+    final_obs: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)  # (t, e) -> obs
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # (T, E, ...) from ActFn
+    episodes: list[dict[str, Any]] = field(default_factory=list)  # finished episodes' metrics
+
+    @property
+    def steps(self) -> int:
+        """Number of env steps in this segment (T x E)."""
+        return int(self.rewards.size)
+
+    @property
+    def dones(self) -> np.ndarray:
+        """Episode boundaries: terminated or truncated."""
+        return self.terminated | self.truncated
+
+
+class Sampler(Protocol):
+    """Collects segments; keeps its envs (and their engines) alive between calls."""
+
+    num_envs: int
+
+    def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
+                envs_per_task: int = 1, reset: bool = True) -> list[Segment]:
+        """``steps`` steps of ``envs_per_task`` envs on each task; one :class:`Segment` per task.
+
+        With ``reset=False`` an env already on the same task continues its episode (test-time
+        adaptation collects consecutive segments of one long stream).
+        """
+        ...
+
+    def close(self) -> None:
+        """Stop all workers; idempotent."""
+        ...
+
+
+def episode_record(info: dict[str, Any], task: DrivingTask) -> dict[str, Any]:
+    """The metrics of a finished episode, from the final step's ``info`` (see ``envs/base.py``)."""
+    rec = {k: info.get(k) for k in ("success", "collision", "off_road", "route_completion", "episode_reward",
+                                     "episode_length", "mean_speed_kmh")}
+    rec["task"] = task.name
+    rec["terms"] = info.get("episode_terms", {})
+    return rec

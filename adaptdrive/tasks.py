@@ -1,0 +1,408 @@
+"""Driving tasks: the distribution p(T) of driving conditions, split into seen and unseen.
+
+A :class:`DrivingTask` is backend-neutral: it describes a map/town, a route, traffic, weather and
+lighting, vehicle characteristics and a horizon. A backend realises each field exactly,
+approximately or refuses it (and records which in ``info``; see ``envs/base.py``).
+
+A :class:`TaskSet` holds named tasks in two groups, ``seen`` (meta-training; Meta-World's
+``train_tasks``) and ``unseen`` (test-time adaptation; ``test_tasks``). Task sets load from and
+write back to YAML, and :func:`sample_tasks` draws random tasks from ranges under a seed.
+
+Vocabulary: a *task* is one driving condition; an *episode* is one drive from start to target,
+collision or horizon under one task; conditions may change between episodes (``env.set_task``).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import random
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from adaptdrive.errors import ConfigError
+from adaptdrive.schema import field, from_dict, set_path, to_dict
+
+RouteKind = Literal["straight", "left", "right", "any", "navigation"]
+
+#: MetaDrive block letters (``metadrive.component.pgblock``): S straight, C curve, r/R ramps,
+#: X intersection, T T-junction, O roundabout, y/Y merge/split, P parking, $ split-merge...
+METADRIVE_BLOCKS = set("SCrRXTOyYP$")
+
+#: Named weather/lighting presets, backend-neutral parameters (CARLA's scale: 0-100, degrees).
+#: The CARLA backend maps CamelCase names to ``carla.WeatherParameters`` presets of the same name.
+WEATHER_PRESETS: dict[str, dict[str, float]] = {
+    "clear": dict(precipitation=0, wetness=0, fog_density=0, sun_altitude=60, cloudiness=10),
+    "cloudy": dict(precipitation=0, wetness=0, fog_density=0, sun_altitude=60, cloudiness=80),
+    "wet": dict(precipitation=0, wetness=60, fog_density=0, sun_altitude=60, cloudiness=30),
+    "rain": dict(precipitation=60, wetness=80, fog_density=10, sun_altitude=45, cloudiness=90),
+    "heavy_rain": dict(precipitation=100, wetness=100, fog_density=20, sun_altitude=45, cloudiness=100),
+    "fog": dict(precipitation=0, wetness=20, fog_density=70, sun_altitude=30, cloudiness=60),
+    "dusk": dict(precipitation=0, wetness=0, fog_density=5, sun_altitude=5, cloudiness=30),
+    "night": dict(precipitation=0, wetness=0, fog_density=0, sun_altitude=-60, cloudiness=20),
+    "night_rain": dict(precipitation=60, wetness=80, fog_density=10, sun_altitude=-60, cloudiness=90),
+    # CARLA 0.9 presets (the CoRL2017 weather indices: 1 ClearNoon, 3 WetNoon, 4 WetCloudyNoon,
+    # 6 HardRainNoon, 8 ClearSunset, 14 SoftRainSunset). Parameters approximate CARLA's.
+    "ClearNoon": dict(precipitation=0, wetness=0, fog_density=2, sun_altitude=75, cloudiness=5),
+    "CloudyNoon": dict(precipitation=0, wetness=0, fog_density=3, sun_altitude=75, cloudiness=60),
+    "WetNoon": dict(precipitation=0, wetness=50, fog_density=3, sun_altitude=75, cloudiness=5),
+    "WetCloudyNoon": dict(precipitation=0, wetness=50, fog_density=3, sun_altitude=75, cloudiness=60),
+    "MidRainyNoon": dict(precipitation=60, wetness=60, fog_density=3, sun_altitude=75, cloudiness=60),
+    "HardRainNoon": dict(precipitation=100, wetness=90, fog_density=7, sun_altitude=75, cloudiness=100),
+    "SoftRainNoon": dict(precipitation=30, wetness=50, fog_density=3, sun_altitude=75, cloudiness=20),
+    "ClearSunset": dict(precipitation=0, wetness=0, fog_density=2, sun_altitude=15, cloudiness=5),
+    "CloudySunset": dict(precipitation=0, wetness=0, fog_density=3, sun_altitude=15, cloudiness=60),
+    "WetSunset": dict(precipitation=0, wetness=50, fog_density=2, sun_altitude=15, cloudiness=5),
+    "WetCloudySunset": dict(precipitation=0, wetness=50, fog_density=2, sun_altitude=15, cloudiness=60),
+    "MidRainSunset": dict(precipitation=60, wetness=60, fog_density=2, sun_altitude=15, cloudiness=80),
+    "HardRainSunset": dict(precipitation=100, wetness=90, fog_density=7, sun_altitude=15, cloudiness=100),
+    "SoftRainSunset": dict(precipitation=30, wetness=50, fog_density=2, sun_altitude=15, cloudiness=20),
+    "ClearNight": dict(precipitation=0, wetness=0, fog_density=60, sun_altitude=-90, cloudiness=5),
+    "CloudyNight": dict(precipitation=0, wetness=0, fog_density=60, sun_altitude=-90, cloudiness=60),
+    "WetNight": dict(precipitation=0, wetness=50, fog_density=60, sun_altitude=-90, cloudiness=5),
+    "HardRainNight": dict(precipitation=100, wetness=90, fog_density=100, sun_altitude=-90, cloudiness=100),
+    "DustStorm": dict(precipitation=0, wetness=0, fog_density=2, sun_altitude=45, cloudiness=100),
+}
+
+#: CoRL2017 weather index -> CARLA preset name.
+CORL_WEATHERS = {1: "ClearNoon", 3: "WetNoon", 4: "WetCloudyNoon", 6: "HardRainNoon",
+                 8: "ClearSunset", 14: "SoftRainSunset"}
+
+CARLA_TOWNS = ("Town01", "Town02", "Town03", "Town04", "Town05", "Town06", "Town07",
+               "Town10HD", "Town11", "Town12", "Town13", "Town15")
+
+
+@dataclass
+class MapSpec:
+    """Where the task drives: a MetaDrive block string or block count with a seed, or a CARLA town."""
+
+    blocks: str | None = field(None, doc="MetaDrive block sequence, e.g. 'SCX' (S straight, C curve, X intersection, T, O, r, R)")
+    num_blocks: int | None = field(None, doc="MetaDrive: number of random blocks (used when blocks is unset)", ge=1, le=20)
+    seed: int = field(0, doc="map seed (MetaDrive scenario seed; picks block layout and spawn)", ge=0, le=10**7)
+    lane_num: int = field(2, doc="lanes per direction (MetaDrive)", ge=1, le=4)
+    lane_width: float = field(3.5, doc="lane width in metres (MetaDrive)", ge=2.5, le=5.0)
+    town: str | None = field(None, doc="CARLA town name, e.g. Town01")
+
+    def validate(self, path: str) -> None:
+        if self.blocks is not None:
+            bad = sorted(set(self.blocks) - METADRIVE_BLOCKS)
+            if not self.blocks or bad:
+                raise ConfigError(f"{path}.blocks", self.blocks,
+                                  f"must be a non-empty string of MetaDrive block letters {''.join(sorted(METADRIVE_BLOCKS))}")
+            if self.num_blocks is not None:
+                raise ConfigError(f"{path}.num_blocks", self.num_blocks, "give either blocks or num_blocks, not both")
+        if self.town is not None and self.town not in CARLA_TOWNS:
+            raise ConfigError(f"{path}.town", self.town, "must be one of " + ", ".join(CARLA_TOWNS))
+
+
+@dataclass
+class RouteSpec:
+    """Which way the route goes, and optionally its start and end."""
+
+    kind: RouteKind = field("any", doc="route shape: straight, left, right (one turn), navigation or any")
+    start: int | None = field(None, doc="start spawn-point index (CARLA); MetaDrive picks from the map seed", ge=0)
+    end: int | None = field(None, doc="end spawn-point index (CARLA)", ge=0)
+    length: float | None = field(None, doc="target distance along the route in metres (None: the map's end)", gt=0)
+
+
+@dataclass
+class TrafficSpec:
+    """Other road users."""
+
+    vehicle_density: float = field(0.0, doc="vehicles per lane-metre scale (MetaDrive traffic_density)", ge=0.0, le=1.0)
+    vehicles: int | None = field(None, doc="number of NPC vehicles (CARLA; MetaDrive uses vehicle_density)", ge=0, le=500)
+    pedestrians: int = field(0, doc="number of pedestrians", ge=0, le=500)
+    obstacles: float = field(0.0, doc="probability of a static obstacle/accident per block", ge=0.0, le=1.0)
+    behaviour: Literal["normal", "aggressive", "cautious"] = field(
+        "normal", doc="NPC driving style (speed and gap of traffic)")
+
+
+@dataclass
+class WeatherSpec:
+    """Weather and lighting: a preset, optionally with parameters overridden."""
+
+    preset: str | None = field("clear", doc="weather preset name (see adaptdrive.tasks.WEATHER_PRESETS)")
+    precipitation: float | None = field(None, doc="rain intensity 0-100", ge=0, le=100)
+    wetness: float | None = field(None, doc="road wetness 0-100 (lowers tyre friction)", ge=0, le=100)
+    fog_density: float | None = field(None, doc="fog density 0-100 (limits visibility)", ge=0, le=100)
+    sun_altitude: float | None = field(None, doc="sun altitude in degrees; below 0 is night", ge=-90, le=90)
+    cloudiness: float | None = field(None, doc="cloud cover 0-100", ge=0, le=100)
+
+    def validate(self, path: str) -> None:
+        if self.preset is not None and self.preset not in WEATHER_PRESETS:
+            raise ConfigError(f"{path}.preset", self.preset, "must be one of " + ", ".join(WEATHER_PRESETS))
+
+    def resolved(self) -> dict[str, float]:
+        """Effective parameters: the preset's, overridden by every field set explicitly."""
+        params = dict(WEATHER_PRESETS.get(self.preset or "clear", WEATHER_PRESETS["clear"]))
+        for key in ("precipitation", "wetness", "fog_density", "sun_altitude", "cloudiness"):
+            val = getattr(self, key)
+            if val is not None:
+                params[key] = float(val)
+        return params
+
+
+@dataclass
+class VehicleSpec:
+    """Ego-vehicle characteristics (None: the backend's default)."""
+
+    engine_force: float | None = field(None, doc="max engine force (MetaDrive default ~800)", gt=0, le=5000)
+    brake_force: float | None = field(None, doc="max brake force (MetaDrive default ~130)", gt=0, le=2000)
+    max_steering: float | None = field(None, doc="max steering angle in degrees (MetaDrive default 40)", gt=0, le=90)
+    tyre_friction: float | None = field(None, doc="tyre friction coefficient (MetaDrive default 0.9); multiplied by the weather's wetness factor", gt=0, le=3)
+    mass: float | None = field(None, doc="vehicle mass in kg (MetaDrive default 1100)", gt=100, le=10000)
+
+
+@dataclass
+class DrivingTask:
+    """One driving condition T_i of the task distribution p(T)."""
+
+    name: str = field(doc="unique task name")
+    map: MapSpec = field(doc="map or town", factory=MapSpec)
+    route: RouteSpec = field(doc="route shape", factory=RouteSpec)
+    traffic: TrafficSpec = field(doc="traffic", factory=TrafficSpec)
+    weather: WeatherSpec = field(doc="weather and lighting", factory=WeatherSpec)
+    vehicle: VehicleSpec = field(doc="vehicle characteristics", factory=VehicleSpec)
+    horizon: int = field(500, doc="episode step limit (truncation, not termination)", ge=10, le=100000)
+
+    def validate(self, path: str) -> None:
+        if not self.name or not self.name.replace("-", "").replace("_", "").replace(".", "").isalnum():
+            raise ConfigError(f"{path}.name", self.name, "must be a non-empty name of letters, digits, '-', '_' or '.'")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (YAML)."""
+        return to_dict(self)
+
+    def condition_key(self) -> tuple:
+        """Everything but the name: two tasks with the same key are the same condition."""
+        d = self.to_dict()
+        d.pop("name")
+        return tuple(sorted((k, repr(v)) for k, v in d.items()))
+
+    @classmethod
+    def from_dict(cls, data: Any, path: str = "task") -> "DrivingTask":
+        """Strictly validated construction (unknown keys refused)."""
+        return from_dict(cls, data, path)
+
+
+Group = Literal["seen", "unseen"]
+
+
+@dataclass
+class TaskSet:
+    """Named tasks in two groups: ``seen`` (meta-training) and ``unseen`` (test-time adaptation)."""
+
+    name: str
+    seen: list[DrivingTask]
+    unseen: list[DrivingTask]
+    description: str = ""
+    backend: str = "metadrive"
+
+    @property
+    def train_tasks(self) -> list[DrivingTask]:
+        """Meta-World's name for the seen tasks."""
+        return self.seen
+
+    @property
+    def test_tasks(self) -> list[DrivingTask]:
+        """Meta-World's name for the unseen tasks."""
+        return self.unseen
+
+    def group(self, group: str) -> list[DrivingTask]:
+        """The tasks of ``group`` ('seen' or 'unseen')."""
+        if group not in ("seen", "unseen"):
+            raise ConfigError("group", group, "must be one of 'seen', 'unseen'")
+        return self.seen if group == "seen" else self.unseen
+
+    def get(self, name: str) -> tuple[DrivingTask, str]:
+        """Task and group by name."""
+        for grp in ("seen", "unseen"):
+            for t in self.group(grp):
+                if t.name == name:
+                    return t, grp
+        raise ConfigError("task", name, "must be one of " + ", ".join(t.name for t in self.seen + self.unseen))
+
+    def validate(self, file: str | None = None) -> None:
+        """Non-empty groups, unique names, no unseen task equal to a seen one."""
+        for grp in ("seen", "unseen"):
+            if not self.group(grp):
+                raise ConfigError(grp, [], "must list at least one task", file=file)
+        names: dict[str, str] = {}
+        for grp in ("seen", "unseen"):
+            for i, t in enumerate(self.group(grp)):
+                if t.name in names:
+                    raise ConfigError(f"{grp}[{i}].name", t.name,
+                                      f"duplicate task name (already in {names[t.name]})", file=file)
+                names[t.name] = grp
+        seen_keys = {t.condition_key(): t.name for t in self.seen}
+        for i, t in enumerate(self.unseen):
+            if t.condition_key() in seen_keys:
+                raise ConfigError(f"unseen[{i}]", t.name,
+                                  f"is the same condition as seen task {seen_keys[t.condition_key()]!r}; "
+                                  "unseen tasks must differ from seen ones", file=file)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "description": self.description, "backend": self.backend,
+                "seen": [t.to_dict() for t in self.seen], "unseen": [t.to_dict() for t in self.unseen]}
+
+    def to_yaml(self, path: str | Path | None = None) -> str:
+        """YAML text of this task set; written to ``path`` when given."""
+        text = yaml.safe_dump(self.to_dict(), sort_keys=False)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    @classmethod
+    def from_dict(cls, data: Any, file: str | None = None) -> "TaskSet":
+        """Build and validate a task set; ``defaults`` are merged into every task."""
+        try:
+            if not isinstance(data, dict):
+                raise ConfigError("<root>", data, "a task file must be a mapping with keys name, seen, unseen")
+            allowed = {"name", "description", "backend", "defaults", "seen", "unseen"}
+            for key in data:
+                if key not in allowed:
+                    raise ConfigError(str(key), data[key], "unknown key; allowed keys: " + ", ".join(sorted(allowed)))
+            defaults = data.get("defaults") or {}
+            if not isinstance(defaults, dict):
+                raise ConfigError("defaults", defaults, "must be a mapping of task fields")
+            groups = {}
+            for grp in ("seen", "unseen"):
+                items = data.get(grp)
+                if not isinstance(items, list) or not items:
+                    raise ConfigError(grp, items, "must be a non-empty list of tasks")
+                groups[grp] = [DrivingTask.from_dict(_merge(defaults, item, f"{grp}[{i}]"), f"{grp}[{i}]")
+                               for i, item in enumerate(items)]
+            name = data.get("name", Path(file).stem if file else "tasks")
+            backend = data.get("backend", "metadrive")
+            if not isinstance(name, str):
+                raise ConfigError("name", name, "must be a string")
+            if backend not in ("metadrive", "carla", "point"):
+                raise ConfigError("backend", backend, "must be one of 'metadrive', 'carla', 'point'")
+            ts = cls(name=name, seen=groups["seen"], unseen=groups["unseen"],
+                     description=str(data.get("description", "")), backend=backend)
+            ts.validate()
+        except ConfigError as err:
+            raise err.with_file(file) if file and not err.file else err
+        return ts
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "TaskSet":
+        """Load a task file (a path, or the name of a built-in suite)."""
+        p = Path(path)
+        if not p.exists() and str(path) in builtin_suites():
+            p = _suite_path(str(path))
+        if not p.exists():
+            raise ConfigError("tasks", str(path), "no such file and no built-in suite of that name; built-in: "
+                              + ", ".join(builtin_suites()))
+        try:
+            data = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as err:
+            raise ConfigError("<yaml>", None, "", file=str(p), message=f"not valid YAML: {err}") from None
+        return cls.from_dict(data, file=str(p))
+
+
+def _merge(base: dict, over: Any, path: str) -> Any:
+    if not isinstance(over, dict):
+        return over  # the strict loader reports the type error with the path
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v, f"{path}.{k}")
+        else:
+            out[k] = v
+    return out
+
+
+def _suite_path(name: str) -> Path:
+    return Path(str(resources.files("adaptdrive.suites").joinpath(f"{name}.yaml")))
+
+
+def builtin_suites() -> list[str]:
+    """Names of the task suites shipped with adaptdrive."""
+    folder = Path(str(resources.files("adaptdrive.suites")))
+    return sorted(p.stem for p in folder.glob("*.yaml"))
+
+
+def load_taskset(name_or_path: str | Path) -> TaskSet:
+    """A built-in suite by name, or a task file by path."""
+    return TaskSet.from_yaml(name_or_path)
+
+
+# ---------------------------------------------------------------------------------------- sampling
+def _draw(spec: Any, rng: random.Random, path: str) -> Any:
+    """One value from a range spec: ``[lo, hi]`` (uniform; integers if both are), ``{choice: [...]}``."""
+    if isinstance(spec, dict):
+        if set(spec) != {"choice"} or not isinstance(spec["choice"], list) or not spec["choice"]:
+            raise ConfigError(path, spec, "a range is [lo, hi] or {choice: [a, b, ...]}")
+        return copy.deepcopy(rng.choice(spec["choice"]))
+    if isinstance(spec, list) and len(spec) == 2 and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) for v in spec
+    ):
+        lo, hi = spec
+        if lo > hi:
+            raise ConfigError(path, spec, "a range [lo, hi] needs lo <= hi")
+        if isinstance(lo, int) and isinstance(hi, int):
+            return rng.randint(lo, hi)
+        return round(rng.uniform(float(lo), float(hi)), 4)
+    raise ConfigError(path, spec, "a range is [lo, hi] or {choice: [a, b, ...]}")
+
+
+def sample_tasks(base: dict[str, Any], ranges: dict[str, Any], n: int, seed: int, prefix: str) -> list[DrivingTask]:
+    """Draw ``n`` tasks: ``base`` task fields with each dotted key of ``ranges`` drawn under ``seed``.
+
+    Example ranges: ``{"map.seed": [0, 999], "traffic.vehicle_density": [0.0, 0.2],
+    "weather.preset": {"choice": ["clear", "rain"]}}``. The same arguments give the same tasks.
+    """
+    if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+        raise ConfigError("count", n, "must be an integer >= 1")
+    if not isinstance(ranges, dict):
+        raise ConfigError("ranges", ranges, "must be a mapping of dotted task fields to ranges")
+    rng = random.Random(seed)
+    tasks = []
+    for i in range(n):
+        data = copy.deepcopy(base or {})
+        data["name"] = f"{prefix}-{i:03d}"
+        for key in sorted(ranges):
+            set_path(data, key, _draw(ranges[key], rng, f"ranges.{key}"))
+        tasks.append(DrivingTask.from_dict(data, f"{prefix}[{i}]"))
+    return tasks
+
+
+def sample_taskset(spec: dict[str, Any], file: str | None = None) -> TaskSet:
+    """A task set from a sampling spec.
+
+    ``spec`` keys: ``name``, ``seed``, ``base`` (task fields shared by all), ``seen`` and ``unseen``,
+    each ``{count: N, ranges: {dotted.field: range}}``.
+    """
+    try:
+        if not isinstance(spec, dict):
+            raise ConfigError("<root>", spec, "a sampling spec is a mapping with keys name, seed, base, seen, unseen")
+        allowed = {"name", "seed", "base", "seen", "unseen", "description", "backend"}
+        for key in spec:
+            if key not in allowed:
+                raise ConfigError(str(key), spec[key], "unknown key; allowed keys: " + ", ".join(sorted(allowed)))
+        seed = spec.get("seed", 0)
+        if not isinstance(seed, int) or isinstance(seed, bool):
+            raise ConfigError("seed", seed, "must be an integer")
+        groups = {}
+        for offset, grp in enumerate(("seen", "unseen")):
+            g = spec.get(grp)
+            if not isinstance(g, dict) or set(g) - {"count", "ranges", "base"}:
+                raise ConfigError(grp, g, "must be a mapping with keys count, ranges (and optionally base)")
+            base = _merge(spec.get("base") or {}, g.get("base") or {}, grp)
+            groups[grp] = sample_tasks(base, g.get("ranges") or {}, g.get("count", 1), seed * 1000 + offset, grp)
+        ts = TaskSet(name=str(spec.get("name", "sampled")), seen=groups["seen"], unseen=groups["unseen"],
+                     description=str(spec.get("description", "")), backend=str(spec.get("backend", "metadrive")))
+        ts.validate()
+    except ConfigError as err:
+        raise err.with_file(file) if file and not err.file else err
+    return ts
+
+
+def replace(task: DrivingTask, **changes: Any) -> DrivingTask:
+    """A copy of ``task`` with top-level fields replaced."""
+    return dataclasses.replace(task, **changes)
