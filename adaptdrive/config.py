@@ -1,0 +1,185 @@
+"""Experiment configuration: one dataclass tree, validated strictly, one doc line per field.
+
+Load with :func:`load_config` (a YAML file and ``--set key.sub=value`` overrides); the CLI's
+``--help`` and ``adaptdrive config`` list every key with its doc and default (from
+:func:`adaptdrive.schema.describe`). Unknown keys, wrong types and out-of-range numbers raise
+:class:`~adaptdrive.errors.ConfigError` naming the file and key path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from adaptdrive.envs.base import EnvConfig
+from adaptdrive.errors import ConfigError
+from adaptdrive.schema import field, from_dict, set_path, to_dict
+
+MetaVariant = Literal["second_order", "first_order", "head_only", "meta_sgd"]
+
+
+@dataclass
+class SamplerConfig:
+    """How rollouts are collected."""
+
+    kind: Literal["inline", "process", "ray"] = field("process", doc="inline (this process; tests), process (one worker process per env) or ray")
+    num_workers: int = field(0, doc="worker processes / Ray actors (0: the number of CPU cores)", ge=0, le=1024)
+    envs_per_task: int = field(1, doc="parallel envs per task when collecting a segment", ge=1, le=64)
+    step_timeout: float = field(60.0, doc="seconds a worker may take for one step or reset before it counts as hung", gt=0, le=3600)
+    max_restarts: int = field(5, doc="worker crashes/hangs tolerated per run before the run stops", ge=0, le=1000)
+    ray_address: str | None = field(None, doc="Ray cluster address ('auto' or HOST:PORT); None starts a local Ray instance")
+    torch_threads: int = field(0, doc="torch threads in the learner process (0: cores minus busy workers, at least 1)", ge=0, le=256)
+
+
+@dataclass
+class ModelConfig:
+    """CNN policy pi_theta and CNN value V_phi (the paper's 'NN controller')."""
+
+    channels: list[int] = field(doc="conv channels per layer (kernel 5/3, stride 2)", factory=lambda: [16, 32, 32])
+    hidden: int = field(128, doc="width of the fully connected layer", ge=8, le=4096)
+    shared_encoder: bool = field(False, doc="share the conv encoder between policy and value (paper: separate)")
+    init_log_std: float = field(-0.5, doc="initial log standard deviation of the Gaussian policy", ge=-5, le=2)
+    min_log_std: float = field(-3.0, doc="lower clamp of the log standard deviation", ge=-10, le=0)
+
+
+@dataclass
+class InnerConfig:
+    """Inner loop, per task (eq. 5-8): n-step TD policy evaluation and improvement."""
+
+    alpha: float = field(0.1, doc="policy step size alpha of the inner update (eq. 8)", ge=0, le=100)
+    omega: float = field(0.05, doc="critic step size omega (eq. 5)", ge=0, le=100)
+    gamma: float = field(0.99, doc="discount factor", ge=0, le=1)
+    n_step: int = field(10, doc="steps n of the multi-step TD error (eq. 6)", ge=1, le=10000)
+    segment_steps: int = field(100, doc="env steps H per env collected for one inner update", ge=1, le=100000)
+    steps: int = field(1, doc="inner gradient steps k", ge=1, le=50)
+    fresh_data: bool = field(True, doc="each inner step on freshly collected data (True) or all on the same segment")
+    entropy_coef: float = field(0.0, doc="entropy bonus weight in the inner loss", ge=0, le=10)
+    normalize_delta: bool = field(True, doc="standardise the TD errors of a segment before the policy step")
+    max_grad_norm: float = field(10.0, doc="clip of the inner gradient norm (0: none)", ge=0)
+
+
+@dataclass
+class MetaConfig:
+    """Outer loop (eq. 9): MAML over a meta-batch of seen tasks."""
+
+    beta: float = field(3e-4, doc="outer (meta) step size beta, Adam", gt=0, le=1)
+    critic_lr: float = field(1e-3, doc="outer step size of the critic initialisation phi, Adam", gt=0, le=1)
+    meta_batch: int = field(4, doc="tasks per meta-iteration", ge=1, le=1024)
+    variant: MetaVariant = field("second_order", doc="meta-gradient: second_order, first_order, head_only (ANIL), meta_sgd")
+    dice: bool = field(False, doc="add the DiCE term for the pre-update sampling distribution")
+    iterations: int = field(20, doc="meta-iterations (stops earlier at env_step_budget)", ge=0, le=10**7)
+    env_step_budget: int = field(0, doc="stop after this many env steps (0: no budget, iterations only)", ge=0)
+    max_grad_norm: float = field(1.0, doc="clip of the meta-gradient norm (0: none)", ge=0)
+
+
+@dataclass
+class PretrainConfig:
+    """Pre-RL baseline: the same actor-critic trained across the seen tasks."""
+
+    lr: float = field(3e-4, doc="policy step size (Adam)", gt=0, le=1)
+    critic_lr: float = field(1e-3, doc="critic step size (Adam)", gt=0, le=1)
+    tasks_per_iteration: int = field(4, doc="seen tasks drawn per update (tasks change between episodes)", ge=1)
+    env_step_budget: int = field(0, doc="env steps to train for (0: the same as meta-training used)", ge=0)
+
+
+@dataclass
+class AdaptConfig:
+    """Test-time adaptation: the same procedure for Meta-RL, Pre-RL and Rand-RL initialisations."""
+
+    steps: int = field(10000, doc="env steps of adaptation per task (paper: 10,000)", ge=1)
+    steps_per_update: int = field(20, doc="env steps between two updates (paper: 20, so 10,000 steps = 500 updates)", ge=1)
+    lr: float = field(0.0, doc="policy step size at test time (0: inner.alpha)", ge=0)
+    optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
+    groups: list[Literal["unseen", "seen"]] = field(doc="task groups to adapt on", factory=lambda: ["unseen", "seen"])
+    tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)
+    few_shot_updates: list[int] = field(doc="updates at which the few-shot table reads reward/success",
+                                        factory=lambda: [0, 1, 2, 5, 10, 50, 500])
+
+
+@dataclass
+class RunConfig:
+    """Where and how runs are written."""
+
+    root: str = field("runs", doc="folder holding run directories")
+    name: str | None = field(None, doc="run directory name (default {tasks}__{command}__{seed}__{time})")
+    checkpoint_every: int = field(1, doc="iterations between checkpoints", ge=1)
+    tensorboard: bool = field(True, doc="write TensorBoard event files")
+
+
+@dataclass
+class ExperimentConfig:
+    """Everything a run needs. See ``adaptdrive config`` for every key with its default."""
+
+    tasks: str = field("urban", doc="task suite name (adaptdrive tasks list) or path to a task YAML")
+    seed: int = field(0, doc="seed of a single run", ge=0)
+    seeds: list[int] = field(doc="seeds of a compare run", factory=lambda: [0])
+    device: Literal["cpu", "cuda", "auto"] = field("cpu", doc="torch device (auto: cuda when present)")
+    env: EnvConfig = field(doc="environments", factory=EnvConfig)
+    sampler: SamplerConfig = field(doc="rollout collection", factory=SamplerConfig)
+    model: ModelConfig = field(doc="networks", factory=ModelConfig)
+    inner: InnerConfig = field(doc="inner loop", factory=InnerConfig)
+    meta: MetaConfig = field(doc="outer loop", factory=MetaConfig)
+    pretrain: PretrainConfig = field(doc="Pre-RL baseline", factory=PretrainConfig)
+    adapt: AdaptConfig = field(doc="test-time adaptation", factory=AdaptConfig)
+    run: RunConfig = field(doc="run directory", factory=RunConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``key.sub=value`` with ``value`` parsed as YAML (numbers, booleans, lists)."""
+    if "=" not in text:
+        raise ConfigError("--set", text, "must look like key.sub=value")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ConfigError("--set", text, "must look like key.sub=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key, value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+                base: dict[str, Any] | None = None) -> ExperimentConfig:
+    """Config from defaults, then ``base``, then the YAML file, then ``--set`` overrides."""
+    data: dict[str, Any] = dict(base or {})
+    file = None
+    if path is not None:
+        file = str(path)
+        p = Path(path)
+        if not p.exists():
+            raise ConfigError("--config", file, "no such file")
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as err:
+            raise ConfigError("<yaml>", None, "", file=file, message=f"not valid YAML: {err}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError("<root>", loaded, "a config file must be a mapping", file=file)
+        data = _deep_merge(data, loaded)
+    for item in overrides:
+        key, value = parse_override(item)
+        set_path(data, key, value)
+    try:
+        return from_dict(ExperimentConfig, data)
+    except ConfigError as err:
+        raise err.with_file(file) if file and not err.file else err
+
+
+def _deep_merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def dump_config(cfg: ExperimentConfig) -> str:
+    """YAML of a resolved config (written into every run directory)."""
+    return yaml.safe_dump(cfg.to_dict(), sort_keys=False)

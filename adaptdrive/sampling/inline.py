@@ -1,0 +1,140 @@
+"""An in-process sampler: envs live in this process. For tests, debugging and the ``point`` backend.
+
+MetaDrive allows one engine per process, so for MetaDrive use the worker-process sampler
+(``adaptdrive.sampling.workers``); this one refuses more than one MetaDrive env.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+from adaptdrive.envs.base import EnvConfig, make_env
+from adaptdrive.errors import ConfigError
+from adaptdrive.sampling.base import ActFn, Segment, episode_record
+from adaptdrive.tasks import DrivingTask
+
+
+class EnvSlot:
+    """One env with its current task, observation and seed counter."""
+
+    def __init__(self, env: Any, seed: int) -> None:
+        self.env = env
+        self.task: DrivingTask | None = None
+        self.obs: np.ndarray | None = None
+        self.seed = seed
+        self.episodes = 0
+
+    def ensure(self, task: DrivingTask, reset: bool) -> np.ndarray:
+        """Put the env on ``task``; reset when the task changed or ``reset`` is asked."""
+        if reset or self.obs is None or self.task is None or self.task.name != task.name:
+            if self.task is None or self.task.name != task.name or self.task != task:
+                self.env.set_task(task)
+                self.task = task
+            self.obs, _ = self.env.reset(seed=self.seed * 100003 + self.episodes)
+            self.episodes += 1
+        return self.obs
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict, np.ndarray | None]:
+        """Step; on episode end reset and return the true final obs separately."""
+        obs, r, term, trunc, info = self.env.step(np.clip(action, -1.0, 1.0))
+        final = None
+        if term or trunc:
+            final = obs
+            obs, _ = self.env.reset(seed=self.seed * 100003 + self.episodes)
+            self.episodes += 1
+        self.obs = obs
+        return obs, float(r), bool(term), bool(trunc), info, final
+
+
+def assemble(task: DrivingTask, obs: list, acts: list, rews: list, terms: list, truncs: list,
+             extras: list[dict[str, np.ndarray]], last_obs: np.ndarray,
+             finals: dict[tuple[int, int], np.ndarray], episodes: list[dict]) -> Segment:
+    """Stack per-step lists (each row: (E, ...)) into a time-major :class:`Segment`."""
+    keys = extras[0].keys() if extras else []
+    return Segment(task=task, obs=np.stack(obs), actions=np.stack(acts).astype(np.float32),
+                   rewards=np.asarray(rews, np.float32), terminated=np.asarray(terms, bool),
+                   truncated=np.asarray(truncs, bool), last_obs=last_obs, final_obs=finals,
+                   extras={k: np.stack([e[k] for e in extras]) for k in keys}, episodes=episodes)
+
+
+class InlineSampler:
+    """All envs in this process, stepped in lockstep with one batched ``act`` call per step."""
+
+    def __init__(self, env_cfg: EnvConfig, num_envs: int = 2, seed: int = 0) -> None:
+        if env_cfg.backend == "metadrive" and num_envs > 1:
+            raise ConfigError("sampler.num_workers", num_envs,
+                              "the in-process sampler allows one MetaDrive env (one engine per process); "
+                              "use sampler.kind: process")
+        self.env_cfg = env_cfg
+        self.num_envs = num_envs
+        self.slots = [EnvSlot(make_env(env_cfg, i), seed * 1000 + i) for i in range(num_envs)]
+
+    def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
+                envs_per_task: int = 1, reset: bool = True) -> list[Segment]:
+        """See :meth:`adaptdrive.sampling.base.Sampler.collect`; tasks are run in waves of ``num_envs``."""
+        pairs = [(ti, k) for ti in range(len(tasks)) for k in range(envs_per_task)]
+        per_task: dict[int, list[Segment]] = {ti: [] for ti in range(len(tasks))}
+        for start in range(0, len(pairs), self.num_envs):
+            wave = pairs[start:start + self.num_envs]
+            for seg_ti, seg in self._run_wave(act, tasks, wave, steps, reset):
+                per_task[seg_ti].append(seg)
+        return [merge_envs(per_task[ti]) for ti in range(len(tasks))]
+
+    def _run_wave(self, act: ActFn, tasks: Sequence[DrivingTask], wave: list[tuple[int, int]], steps: int,
+                  reset: bool) -> list[tuple[int, Segment]]:
+        slots = self.slots[: len(wave)]
+        cur = np.stack([s.ensure(tasks[ti], reset) for s, (ti, _) in zip(slots, wave)])
+        task_ids = np.array([ti for ti, _ in wave])
+        rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "extra")}
+        finals: dict[tuple[int, int], np.ndarray] = {}
+        episodes: list[list[dict]] = [[] for _ in wave]
+        for t in range(steps):
+            actions, extra = act(cur, task_ids)
+            rows["obs"].append(cur)
+            out = [s.step(a) for s, a in zip(slots, actions)]
+            cur = np.stack([o[0] for o in out])
+            rows["act"].append(actions)
+            rows["rew"].append([o[1] for o in out])
+            rows["term"].append([o[2] for o in out])
+            rows["trunc"].append([o[3] for o in out])
+            rows["extra"].append(extra)
+            for e, o in enumerate(out):
+                if o[5] is not None:
+                    finals[(t, e)] = o[5]
+                    episodes[e].append(episode_record(o[4], tasks[wave[e][0]]))
+        result = []
+        for e, (ti, _) in enumerate(wave):
+            seg = assemble(tasks[ti], [x[e: e + 1] for x in rows["obs"]], [x[e: e + 1] for x in rows["act"]],
+                           [x[e: e + 1] for x in rows["rew"]], [x[e: e + 1] for x in rows["term"]],
+                           [x[e: e + 1] for x in rows["trunc"]],
+                           [{k: v[e: e + 1] for k, v in x.items()} for x in rows["extra"]],
+                           cur[e: e + 1], {(t, 0): v for (t, ee), v in finals.items() if ee == e}, episodes[e])
+            result.append((ti, seg))
+        return result
+
+    def close(self) -> None:
+        for s in self.slots:
+            s.env.close()
+        self.slots = []
+
+
+def merge_envs(segs: list[Segment]) -> Segment:
+    """Concatenate segments of one task along the env axis."""
+    if len(segs) == 1:
+        return segs[0]
+    finals: dict[tuple[int, int], np.ndarray] = {}
+    offset = 0
+    for s in segs:
+        for (t, e), v in s.final_obs.items():
+            finals[(t, e + offset)] = v
+        offset += s.obs.shape[1]
+    return Segment(task=segs[0].task, obs=np.concatenate([s.obs for s in segs], 1),
+                   actions=np.concatenate([s.actions for s in segs], 1),
+                   rewards=np.concatenate([s.rewards for s in segs], 1),
+                   terminated=np.concatenate([s.terminated for s in segs], 1),
+                   truncated=np.concatenate([s.truncated for s in segs], 1),
+                   last_obs=np.concatenate([s.last_obs for s in segs], 0), final_obs=finals,
+                   extras={k: np.concatenate([s.extras[k] for s in segs], 1) for k in segs[0].extras},
+                   episodes=[ep for s in segs for ep in s.episodes])
