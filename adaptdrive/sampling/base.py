@@ -61,17 +61,26 @@ class Sampler(Protocol):
     num_envs: int
 
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
-                envs_per_task: int = 1, reset: bool = True) -> list[Segment]:
+                envs_per_task: int = 1, reset: bool = True, seed: int | None = None) -> list[Segment]:
         """``steps`` steps of ``envs_per_task`` envs on each task; one :class:`Segment` per task.
 
         With ``reset=False`` an env already on the same task continues its episode (test-time
-        adaptation collects consecutive segments of one long stream).
+        adaptation collects consecutive segments of one long stream). With ``seed`` given, the
+        j-th reset of the k-th env of task i inside this call uses :func:`reset_seed`
+        ``(seed, i, k, j)``, so a collection is reproducible from its arguments alone (exact
+        resume); without it the sampler's own counters are used.
         """
         ...
 
     def close(self) -> None:
         """Stop all workers; idempotent."""
         ...
+
+
+def reset_seed(seed: int, task_index: int, env_index: int, episode: int) -> int:
+    """Deterministic reset seed of one episode of a seeded collection (fits in 31 bits)."""
+    h = (seed * 1_000_003 + task_index * 10_007 + env_index * 101 + episode) * 2654435761
+    return int(h % (2**31 - 1))
 
 
 def episode_record(info: dict[str, Any], task: DrivingTask) -> dict[str, Any]:

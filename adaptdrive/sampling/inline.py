@@ -12,7 +12,7 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import ConfigError
-from adaptdrive.sampling.base import ActFn, Segment, episode_record
+from adaptdrive.sampling.base import ActFn, Segment, episode_record, reset_seed
 from adaptdrive.tasks import DrivingTask
 
 
@@ -25,15 +25,31 @@ class EnvSlot:
         self.obs: np.ndarray | None = None
         self.seed = seed
         self.episodes = 0
+        self.seeding: tuple[int, int, int] | None = None  # (collect seed, task index, env index)
+        self.local_episodes = 0
+
+    def next_seed(self) -> int:
+        """Reset seed of the next episode (seeded collection, or the slot's own counter)."""
+        if self.seeding is not None:
+            s = reset_seed(*self.seeding, self.local_episodes)
+        else:
+            s = reset_seed(self.seed, 0, 0, self.episodes)
+        self.local_episodes += 1
+        self.episodes += 1
+        return s
+
+    def begin(self, seeding: tuple[int, int, int] | None) -> None:
+        """Start a collection: seeded (collect seed, task index, env index) or not."""
+        self.seeding = seeding
+        self.local_episodes = 0
 
     def ensure(self, task: DrivingTask, reset: bool) -> np.ndarray:
         """Put the env on ``task``; reset when the task changed or ``reset`` is asked."""
-        if reset or self.obs is None or self.task is None or self.task.name != task.name:
-            if self.task is None or self.task.name != task.name or self.task != task:
+        if reset or self.obs is None or self.task is None or self.task != task:
+            if self.task is None or self.task != task:
                 self.env.set_task(task)
                 self.task = task
-            self.obs, _ = self.env.reset(seed=self.seed * 100003 + self.episodes)
-            self.episodes += 1
+            self.obs, _ = self.env.reset(seed=self.next_seed())
         return self.obs
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict, np.ndarray | None]:
@@ -42,8 +58,7 @@ class EnvSlot:
         final = None
         if term or trunc:
             final = obs
-            obs, _ = self.env.reset(seed=self.seed * 100003 + self.episodes)
-            self.episodes += 1
+            obs, _ = self.env.reset(seed=self.next_seed())
         self.obs = obs
         return obs, float(r), bool(term), bool(trunc), info, final
 
@@ -72,12 +87,14 @@ class InlineSampler:
         self.slots = [EnvSlot(make_env(env_cfg, i), seed * 1000 + i) for i in range(num_envs)]
 
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
-                envs_per_task: int = 1, reset: bool = True) -> list[Segment]:
+                envs_per_task: int = 1, reset: bool = True, seed: int | None = None) -> list[Segment]:
         """See :meth:`adaptdrive.sampling.base.Sampler.collect`; tasks are run in waves of ``num_envs``."""
         pairs = [(ti, k) for ti in range(len(tasks)) for k in range(envs_per_task)]
         per_task: dict[int, list[Segment]] = {ti: [] for ti in range(len(tasks))}
         for start in range(0, len(pairs), self.num_envs):
             wave = pairs[start:start + self.num_envs]
+            for slot, (ti, k) in zip(self.slots, wave):
+                slot.begin(None if seed is None else (seed, ti, k))
             for seg_ti, seg in self._run_wave(act, tasks, wave, steps, reset):
                 per_task[seg_ti].append(seg)
         return [merge_envs(per_task[ti]) for ti in range(len(tasks))]
