@@ -1,0 +1,290 @@
+"""The ``adaptdrive`` command.
+
+Every command takes ``--config FILE.yaml`` and ``--set key.sub=value`` (repeatable); ``adaptdrive
+config`` lists every key with its doc and default. User errors print one clear message and exit
+with code 2; an interrupted run is continued with ``--resume RUN_DIR``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+from adaptdrive.errors import UserError
+
+#: Config key prefixes shown in each command's --help.
+HELP_KEYS = {
+    "meta-train": ("tasks", "seed", "device", "env.", "sampler.", "model.", "inner.", "meta.", "run."),
+    "pretrain": ("tasks", "seed", "device", "env.", "sampler.", "model.", "inner.", "pretrain.", "run."),
+    "adapt": ("tasks", "seed", "device", "env.", "sampler.", "inner.", "adapt.", "run."),
+    "compare": ("tasks", "seeds", "device", "env.", "sampler.", "model.", "inner.", "meta.", "pretrain.", "adapt.", "run."),
+    "evaluate": ("tasks", "seed", "env.", "sampler."),
+    "record": ("tasks", "seed", "env."),
+    "demo": ("tasks", "seeds", "meta.", "adapt."),
+}
+
+
+def _config_epilog(command: str) -> str:
+    from adaptdrive.config import ExperimentConfig
+    from adaptdrive.schema import describe
+
+    prefixes = HELP_KEYS.get(command, ())
+    rows = [r for r in describe(ExperimentConfig) if r[0].startswith(prefixes)]
+    lines = ["config keys (set with --set KEY=VALUE or in --config FILE):"]
+    for key, doc, default in rows:
+        lines.append(f"  {key} = {default!r}\n      {doc}")
+    return "\n".join(lines)
+
+
+def _add_common(p: argparse.ArgumentParser, resume: bool = False) -> None:
+    p.add_argument("--config", metavar="FILE.yaml", default=None, help="experiment config file (default: none, built-in defaults)")
+    p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+                   help="override one config key, e.g. --set meta.beta=1e-3 (repeatable; default: none)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or messages (default: off; bars are off when not on a terminal)")
+    if resume:
+        p.add_argument("--resume", metavar="RUN_DIR", default=None,
+                       help="continue an interrupted run from its last checkpoint (default: start a new run)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(prog="adaptdrive", description="Meta-RL for adaptive autonomous driving.",
+                                     formatter_class=fmt)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    def cmd(name: str, help_text: str, resume: bool = False) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text, description=help_text, formatter_class=fmt,
+                           epilog=_config_epilog(name) if name in HELP_KEYS else None)
+        _add_common(p, resume)
+        return p
+
+    cmd("meta-train", "MAML meta-training (eq. 5-9) on the seen tasks; writes a checkpoint.", resume=True)
+    cmd("pretrain", "Pre-RL: the same actor-critic trained across the seen tasks (needs pretrain.env_step_budget).", resume=True)
+    p = cmd("adapt", "Test-time adaptation of a checkpoint (or of a random init) on a task group; adaptation curves.")
+    p.add_argument("--checkpoint", default=None, help="meta-train or pretrain checkpoint (default: random init = Rand-RL)")
+    cmd("compare", "Meta-train + pretrain + random on the same budget, adapt all three on unseen and seen tasks, report.", resume=True)
+    p = cmd("evaluate", "No learning: success rate, reward and infractions of a checkpoint per task.")
+    p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate (default: random init)")
+    p.add_argument("--episodes", type=int, default=3, help="episodes per task (default: 3)")
+    p.add_argument("--group", choices=["seen", "unseen", "all"], default="all", help="task group (default: all)")
+    p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean (default: mean)")
+    p = cmd("record", "Record an episode as an animated GIF (or MP4) of the top-down view with reward terms overlaid.")
+    p.add_argument("--checkpoint", default=None, help="checkpoint to drive with (default: random init)")
+    p.add_argument("--task", default=None, help="task name (default: the first unseen task)")
+    p.add_argument("--out", default="episode.gif", help="output file, .gif or .mp4 (default: episode.gif)")
+    p.add_argument("--max-steps", type=int, default=300, help="stop after this many steps (default: 300)")
+    p = sub.add_parser("report", help="Rebuild figures, tables and report.md from a run directory.",
+                       description="Rebuild figures, tables and report.md from a run directory.")
+    p.add_argument("run_dir", help="run directory")
+    p.add_argument("--out", default=None, help="output folder (default: RUN_DIR/report)")
+    cmd("demo", "Small end-to-end compare on the embedded default (MetaDrive): meta-train, pretrain, adapt, report.", resume=True)
+
+    t = sub.add_parser("tasks", help="Task suites: list, show, validate, sample.")
+    tsub = t.add_subparsers(dest="tasks_command", metavar="ACTION", required=True)
+    tsub.add_parser("list", help="built-in suites with their task counts")
+    s = tsub.add_parser("show", help="print a suite or task file as YAML")
+    s.add_argument("suite", help="suite name or task file")
+    s = tsub.add_parser("validate", help="check a task file; exit 2 with the error if it is invalid")
+    s.add_argument("file", help="task file")
+    s = tsub.add_parser("sample", help="draw a task set from ranges under a seed (a sampling spec YAML)")
+    s.add_argument("spec", help="sampling spec: {name, seed, base, seen: {count, ranges}, unseen: {count, ranges}}")
+    s.add_argument("--seen", type=int, default=None, help="override seen.count (default: the spec's)")
+    s.add_argument("--unseen", type=int, default=None, help="override unseen.count (default: the spec's)")
+    s.add_argument("--seed", type=int, default=None, help="override the spec's seed (default: the spec's)")
+    s.add_argument("-o", "--out", default=None, help="write the task set here (default: print it)")
+    sub.add_parser("config", help="list every config key with its doc and default")
+    return parser
+
+
+# ---------------------------------------------------------------------------- commands
+def _load_cfg(args: argparse.Namespace, base: dict | None = None) -> Any:
+    from adaptdrive.config import load_config
+
+    return load_config(args.config, args.overrides, base=base)
+
+
+def _open(args: argparse.Namespace, command: str, base: dict | None = None) -> Any:
+    from adaptdrive.experiment import open_experiment
+
+    cfg = _load_cfg(args, base)
+    return open_experiment(cfg, command, resume=getattr(args, "resume", None), quiet=args.quiet)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    exp = _open(args, args.command)
+    try:
+        phase = args.command
+        budget = exp.cfg.pretrain.env_step_budget if phase == "pretrain" else 0
+        exp.train(phase, exp.cfg.seed, budget_steps=budget)
+        exp.run.update_info(finished=True)
+        print(f"checkpoint: {exp.run.checkpoint_path(phase, exp.cfg.seed)}")
+    finally:
+        exp.close()
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace, base: dict | None = None, command: str = "compare") -> int:
+    import time
+
+    t0 = time.perf_counter()
+    exp = _open(args, command, base)
+    try:
+        report = exp.compare()
+    finally:
+        exp.close()
+    folder = report.parent
+    print(f"run directory: {exp.run.path}")
+    print(f"report:        {report}")
+    for png in sorted(folder.glob("*.png")):
+        print(f"figure:        {png}")
+    print(f"wall time:     {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    import yaml
+
+    from adaptdrive.tasks import _suite_path  # noqa: F401 - the suite ships in the package
+
+    demo = Path(__file__).parent / "configs" / "demo.yaml"
+    base = yaml.safe_load(demo.read_text())
+    return cmd_compare(args, base=base, command="demo")
+
+
+def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, dict, str]:
+    from adaptdrive.experiment import checkpoint_config, load_init, open_experiment
+
+    cfg = _load_cfg(args)
+    state = None
+    if args.checkpoint:
+        cfg, state = checkpoint_config(args.checkpoint, cfg)
+    exp = open_experiment(cfg, command, quiet=args.quiet)
+    theta, phi, method = load_init(state, exp.networks(cfg.seed), cfg.seed)
+    return exp, theta, phi, method
+
+
+def cmd_adapt(args: argparse.Namespace) -> int:
+    exp, theta, phi, method = _init_from_args(args, "adapt")
+    try:
+        exp.adapt(method, theta, phi, exp.cfg.seed)
+        report = exp.finish()
+    finally:
+        exp.close()
+    print(f"run directory: {exp.run.path}\nreport:        {report}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from adaptdrive.experiment import evaluate
+
+    if args.episodes < 1:
+        raise UserError(f"--episodes = {args.episodes}: must be >= 1")
+    exp, theta, phi, _ = _init_from_args(args, "evaluate")
+    try:
+        groups = ["seen", "unseen"] if args.group == "all" else [args.group]
+        tasks = [(g, t) for g in groups for t in exp.taskset.group(g)]
+        rows = evaluate(exp, theta, phi, tasks, args.episodes, exp.cfg.seed, deterministic=not args.stochastic)
+        exp.run.update_info(finished=True)
+    finally:
+        exp.close()
+    print(f"{'task':28s} {'group':7s} {'success':>8s} {'reward':>8s} {'collide':>8s} {'offroad':>8s} {'route':>6s}")
+    for r in rows:
+        print(f"{r['task']:28s} {r['group']:7s} {r['success_rate']:8.2f} {r['reward']:8.1f} "
+              f"{r['collision_rate']:8.2f} {r['off_road_rate']:8.2f} {r['route_completion']:6.2f}")
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from adaptdrive.record import record_episode
+
+    exp, theta, phi, _ = _init_from_args(args, "record")
+    try:
+        if args.task:
+            task, _ = exp.taskset.get(args.task)
+        else:
+            task = exp.taskset.unseen[0]
+        out = record_episode(exp.cfg, exp.cfg.model, theta, task, Path(args.out), max_steps=args.max_steps,
+                             seed=exp.cfg.seed)
+        exp.run.update_info(finished=True)
+    finally:
+        exp.close()
+    print(f"recorded {out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from adaptdrive.report import build_report
+
+    if not Path(args.run_dir).is_dir():
+        raise UserError(f"run directory {args.run_dir} does not exist")
+    path = build_report(Path(args.run_dir), Path(args.out) if args.out else None)
+    print(f"report: {path}")
+    return 0
+
+
+def cmd_tasks(args: argparse.Namespace) -> int:
+    import yaml
+
+    from adaptdrive.tasks import TaskSet, builtin_suites, load_taskset, sample_taskset
+
+    if args.tasks_command == "list":
+        print(f"{'suite':12s} {'backend':10s} {'seen':>5s} {'unseen':>6s}  description")
+        for name in builtin_suites():
+            ts = load_taskset(name)
+            print(f"{name:12s} {ts.backend:10s} {len(ts.seen):5d} {len(ts.unseen):6d}  {ts.description[:70]}")
+    elif args.tasks_command == "show":
+        print(load_taskset(args.suite).to_yaml(), end="")
+    elif args.tasks_command == "validate":
+        ts = TaskSet.from_yaml(args.file)
+        print(f"{args.file}: valid ({len(ts.seen)} seen, {len(ts.unseen)} unseen tasks)")
+    elif args.tasks_command == "sample":
+        p = Path(args.spec)
+        if not p.exists():
+            raise UserError(f"sampling spec {p} does not exist")
+        spec = yaml.safe_load(p.read_text())
+        if isinstance(spec, dict):
+            for grp in ("seen", "unseen"):
+                count = getattr(args, grp)
+                if count is not None and isinstance(spec.get(grp), dict):
+                    spec[grp]["count"] = count
+            if args.seed is not None:
+                spec["seed"] = args.seed
+        ts = sample_taskset(spec, file=str(p))
+        text = ts.to_yaml(args.out)
+        if args.out:
+            print(f"wrote {args.out}: {len(ts.seen)} seen, {len(ts.unseen)} unseen tasks")
+        else:
+            print(text, end="")
+    return 0
+
+
+def cmd_config(args: argparse.Namespace) -> int:
+    print(_config_epilog("compare").replace("config keys", "all config keys", 1))
+    return 0
+
+
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "meta-train": cmd_train, "pretrain": cmd_train, "adapt": cmd_adapt, "compare": cmd_compare,
+    "evaluate": cmd_evaluate, "record": cmd_record, "report": cmd_report, "demo": cmd_demo,
+    "tasks": cmd_tasks, "config": cmd_config,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``adaptdrive`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except UserError as err:
+        print(f"adaptdrive: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("adaptdrive: interrupted; continue the run with --resume RUN_DIR", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,384 @@
+"""Experiments: meta-train, pretrain (Pre-RL), test-time adaptation, compare, evaluate.
+
+One trainer drives every loop and does all the logging; learners only return stats
+(``learn/``), samplers only return segments (``sampling/``). Vocabulary:
+
+* *iteration*: one meta-update (meta-train) or one multi-task update (pretrain);
+* *update*: one test-time adaptation step, every ``adapt.steps_per_update`` env steps;
+* *stage*: a unit of work of a multi-stage command (``meta-train/seed0``,
+  ``adapt/meta/seed0/unseen/<task>``), recorded in ``progress.json`` so ``--resume`` skips it.
+
+Reproducibility: every random choice derives from ``(seed, iteration)`` or ``(seed, task)``, and
+the learners keep their own generators in their checkpoints, so a killed and resumed run gives the
+same parameters as an uninterrupted one on CPU.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from adaptdrive.config import ExperimentConfig, dump_config
+from adaptdrive.errors import UserError, WorkerError
+from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
+from adaptdrive.tasks import DrivingTask, TaskSet, load_taskset
+
+METHODS = ("meta", "pre", "rand")
+PHASE_OF = {"meta": "meta-train", "pre": "pretrain"}
+
+
+def derive_seed(*parts: int) -> int:
+    """A 31-bit seed from integers (stable across processes and runs)."""
+    h = 1469598103934665603
+    for p in parts:
+        h = ((h ^ (int(p) & 0xFFFFFFFFFFFF)) * 1099511628211) % (1 << 64)
+    return int(h % (2**31 - 1))
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("device: cuda was asked for but torch sees no CUDA device; use device: cpu or auto")
+    return name
+
+
+@dataclass
+class Experiment:
+    """A config, its task set, its run directory and (lazily) networks and a sampler."""
+
+    cfg: ExperimentConfig
+    run: RunDir
+    quiet: bool = False
+    taskset: TaskSet = field(init=False)
+    _sampler: Any = field(default=None, init=False)
+
+    def __post_init__(self) -> None:
+        self.taskset = load_taskset(self.cfg.tasks)
+        if self.taskset.backend != self.cfg.env.backend and not (self.taskset.backend == "metadrive"
+                                                                 and self.cfg.env.backend == "point"):
+            raise UserError(f"tasks: suite {self.taskset.name!r} is for backend {self.taskset.backend!r} but "
+                            f"env.backend is {self.cfg.env.backend!r}; set --set env.backend={self.taskset.backend}")
+        self.device = resolve_device(self.cfg.device)
+
+    # ------------------------------------------------------------------ resources
+    @property
+    def sampler(self) -> Any:
+        if self._sampler is None:
+            from adaptdrive.sampling.factory import make_sampler
+
+            self._sampler = make_sampler(self.cfg.env, self.cfg.sampler, self.cfg.seed)
+            self._set_threads()
+        return self._sampler
+
+    def _set_threads(self) -> None:
+        import torch
+
+        from adaptdrive.sampling.workers import learner_threads
+
+        busy = 0 if self.cfg.sampler.kind == "inline" else getattr(self._sampler, "num_envs", 1)
+        torch.set_num_threads(learner_threads(busy, self.cfg.sampler.torch_threads))
+
+    def networks(self, seed: int) -> Any:
+        from adaptdrive.learn.policy import build_networks
+
+        return build_networks(self.cfg.env.obs_shape, self.cfg.model, device=self.device, seed=seed)
+
+    def close(self) -> None:
+        if self._sampler is not None:
+            self._sampler.close()
+            self._sampler = None
+        self.run.close()
+
+    # ------------------------------------------------------------------ helpers
+    def progress(self, total: int, desc: str) -> Any:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, unit="step", dynamic_ncols=True, leave=False,
+                    disable=self.quiet or not sys.stderr.isatty())
+
+    def say(self, text: str) -> None:
+        if not self.quiet:
+            print(text, flush=True)
+
+    def meta_batch(self, seed: int, iteration: int, k: int) -> list[DrivingTask]:
+        """The seen tasks of one iteration: a deterministic draw from (seed, iteration)."""
+        rng = random.Random(derive_seed(seed, iteration, 17))
+        seen = self.taskset.seen
+        if k <= len(seen):
+            return rng.sample(seen, k)
+        return [rng.choice(seen) for _ in range(k)]
+
+    # ------------------------------------------------------------------ training phases
+    def train(self, phase: str, seed: int, budget_steps: int = 0) -> tuple[dict, dict, int]:
+        """Meta-train or pretrain with ``seed``; returns the final (theta, phi) and env steps used.
+
+        Resumes from this phase's checkpoint when there is one; a finished phase is loaded as is.
+        """
+        stage = f"{phase}/seed{seed}"
+        learner = self._learner(phase, seed)
+        ckpt = self.run.load_checkpoint(phase, seed)
+        it, env_steps, wall = 0, 0, 0.0
+        if ckpt is not None:
+            learner.load_state_dict(ckpt["learner"])
+            it, env_steps, wall = ckpt["iteration"], ckpt["env_steps"], ckpt["wall_s"]
+        if stage in self.run.done_stages():
+            theta, phi = learner.params()
+            return theta, phi, env_steps
+        self.run.truncate_metrics(lambda r: not (r.get("phase") == phase and r.get("seed") == seed
+                                                 and r.get("iteration", -1) >= it))
+        max_iters, batch = self._phase_limits(phase, budget_steps)
+        total = budget_steps or max_iters
+        bar = self.progress(total, f"{phase} seed {seed}")
+        bar.update(env_steps if budget_steps else it)
+        try:
+            while it < max_iters and not (budget_steps and env_steps >= budget_steps):
+                t0 = time.perf_counter()
+                tasks = self.meta_batch(seed, it, batch)
+                stats = learner.iteration(self.sampler, tasks, seed=derive_seed(seed, it, 1 if phase == "pretrain" else 0))
+                dt = time.perf_counter() - t0
+                env_steps += stats.env_steps
+                wall += dt
+                self._log_iteration(phase, seed, it, env_steps, wall, stats)
+                it += 1
+                bar.update(stats.env_steps if budget_steps else 1)
+                bar.set_postfix_str(_postfix(stats))
+                if it % self.cfg.run.checkpoint_every == 0 or it >= max_iters:
+                    self._checkpoint(phase, seed, learner, it, env_steps, wall)
+                self.run.add_compute(phase, dt, stats.env_steps)
+        except WorkerError as err:
+            raise UserError(f"{phase} stopped at iteration {it}: {err}. The last checkpoint is "
+                            f"{self.run.checkpoint_path(phase, seed)}; continue with --resume") from None
+        finally:
+            bar.close()
+        self._checkpoint(phase, seed, learner, it, env_steps, wall)
+        self.run.mark_done(stage)
+        self.say(f"{phase} seed {seed}: {it} iterations, {env_steps} env steps, {wall:.0f} s")
+        theta, phi = learner.params()
+        return theta, phi, env_steps
+
+    def _learner(self, phase: str, seed: int) -> Any:
+        nets = self.networks(seed)
+        if phase == "meta-train":
+            from adaptdrive.learn.meta import MetaLearner
+
+            return MetaLearner(nets, self.cfg.inner, self.cfg.meta, device=self.device, seed=seed)
+        from adaptdrive.learn.baselines import PretrainLearner
+
+        return PretrainLearner(nets, self.cfg.inner, self.cfg.pretrain, device=self.device, seed=seed)
+
+    def _phase_limits(self, phase: str, budget_steps: int) -> tuple[int, int]:
+        if phase == "meta-train":
+            return self.cfg.meta.iterations, self.cfg.meta.meta_batch
+        if not budget_steps:
+            raise UserError("pretrain needs an env-step budget: set pretrain.env_step_budget or run compare")
+        return 10**9, self.cfg.pretrain.tasks_per_iteration
+
+    def _log_iteration(self, phase: str, seed: int, it: int, env_steps: int, wall: float, stats: Any) -> None:
+        row = {"kind": "iteration", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
+               "wall_s": round(wall, 3), **stats.as_dict()}
+        self.run.log(row)
+        for ep in stats.episodes:
+            self.run.log({"kind": "episode", "phase": phase, "seed": seed, "iteration": it, "group": "seen",
+                          **_episode_fields(ep)})
+
+    def _checkpoint(self, phase: str, seed: int, learner: Any, it: int, env_steps: int, wall: float) -> None:
+        self.run.save_checkpoint(phase, seed, {"phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
+                                               "wall_s": wall, "learner": learner.state_dict(),
+                                               "obs_shape": list(self.cfg.env.obs_shape),
+                                               "config": self.cfg.to_dict()})
+
+    # ------------------------------------------------------------------ adaptation
+    def adapt_tasks(self) -> Iterator[tuple[str, DrivingTask]]:
+        n = self.cfg.adapt.tasks_per_group
+        for group in self.cfg.adapt.groups:
+            tasks = self.taskset.group(group)
+            for task in tasks[: n or len(tasks)]:
+                yield group, task
+
+    def adapt(self, method: str, theta: dict, phi: dict, seed: int) -> None:
+        """Test-time adaptation of one initialisation on every (group, task); logs episode rows."""
+        from adaptdrive.learn.adapt import adapt_on_task
+
+        nets = self.networks(seed)
+        done = self.run.done_stages()
+        for ti, (group, task) in enumerate(self.adapt_tasks()):
+            stage = f"adapt/{method}/seed{seed}/{group}/{task.name}"
+            if stage in done:
+                continue
+            self.run.truncate_metrics(lambda r, s=stage: _adapt_stage(r) != s)
+            bar = self.progress(self.cfg.adapt.steps, f"adapt {method} {task.name}")
+            t0 = time.perf_counter()
+
+            def on_episode(rec: dict, group: str = group, bar: Any = bar) -> None:
+                self.run.log({"kind": "episode", "phase": "adapt", "method": method, "seed": seed,
+                              "group": group, **_episode_fields(rec)})
+                bar.set_postfix_str(f"R {rec.get('reward', 0):.1f} ok {int(bool(rec.get('success')))}")
+
+            def on_update(stats: dict, bar: Any = bar) -> None:
+                bar.update(self.cfg.adapt.steps_per_update)
+
+            try:
+                result = adapt_on_task(nets, theta, phi, self.sampler, task, self.cfg.inner, self.cfg.adapt,
+                                       seed=derive_seed(seed, ti, 99), on_episode=on_episode, on_update=on_update,
+                                       device=self.device)
+            except WorkerError as err:
+                raise UserError(f"adaptation stopped on {task.name}: {err}; continue with --resume") from None
+            finally:
+                bar.close()
+            self.run.add_compute("adapt", time.perf_counter() - t0, int(getattr(result, "env_steps", 0)))
+            self.run.mark_done(stage)
+
+    # ------------------------------------------------------------------ commands
+    def compare(self) -> Path:
+        """Meta-train, pretrain on the same env-step budget, random init; adapt all three; report."""
+        from adaptdrive.learn.baselines import random_init
+
+        for seed in self.cfg.seeds:
+            theta_m, phi_m, steps = self.train("meta-train", seed)
+            budget = self.cfg.pretrain.env_step_budget or steps
+            theta_p, phi_p, _ = self.train("pretrain", seed, budget_steps=budget)
+            theta_r, phi_r = random_init(self.networks(seed), seed)
+            for method, (th, ph) in (("meta", (theta_m, phi_m)), ("pre", (theta_p, phi_p)), ("rand", (theta_r, phi_r))):
+                self.adapt(method, th, ph, seed)
+        return self.finish()
+
+    def finish(self) -> Path:
+        """Write the report and mark the run finished."""
+        from adaptdrive.report import build_report
+
+        self.run.update_info(finished=True, adapt_steps=self.cfg.adapt.steps,
+                             steps_per_update=self.cfg.adapt.steps_per_update,
+                             few_shot_updates=self.cfg.adapt.few_shot_updates)
+        return build_report(self.run.path)
+
+
+def _postfix(stats: Any) -> str:
+    d = stats.as_dict()
+    keys = [k for k in ("meta/post_adapt_return", "train/return", "meta/pre_adapt_return") if k in d]
+    parts = [f"{k.split('/')[-1]} {d[k]:.1f}" for k in keys[:2]]
+    succ = [bool(e.get("success")) for e in stats.episodes]
+    if succ:
+        parts.append(f"success {np.mean(succ):.2f}")
+    return " ".join(parts)
+
+
+def _episode_fields(rec: dict) -> dict:
+    out = dict(rec)
+    if "episode_reward" in out and "reward" not in out:
+        out["reward"] = out.pop("episode_reward")
+    if "episode_length" in out and "length" not in out:
+        out["length"] = out.pop("episode_length")
+    return out
+
+
+def _adapt_stage(row: dict) -> str | None:
+    if row.get("phase") != "adapt":
+        return None
+    return f"adapt/{row.get('method')}/seed{row.get('seed')}/{row.get('group')}/{row.get('task')}"
+
+
+# ---------------------------------------------------------------------------- run creation
+def run_name(cfg: ExperimentConfig, command: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    tasks = Path(cfg.tasks).stem
+    return cfg.run.name or f"{tasks}__{command}__{cfg.seed}__{stamp}"
+
+
+def open_experiment(cfg: ExperimentConfig, command: str, *, resume: str | None = None,
+                    quiet: bool = False) -> Experiment:
+    """A new run directory for ``command``, or the one given to ``--resume``."""
+    if resume:
+        run = RunDir.open(resume, tensorboard=cfg.run.tensorboard)
+        info = run.info()
+        if info.get("finished"):
+            raise UserError(f"run {resume} has already finished; nothing to resume (its report is in "
+                            f"{Path(resume) / 'report'})")
+        if info.get("command", "").split(" ")[0] != command:
+            raise UserError(f"run {resume} was started by {info.get('command')!r}, not {command!r}; "
+                            f"resume it with the same command")
+        from adaptdrive.config import load_config
+
+        cfg = load_config(Path(resume) / "config.yaml")
+    else:
+        path = Path(cfg.run.root) / run_name(cfg, command)
+        run = RunDir.create(path, config_yaml=dump_config(cfg), command=f"{command} ({command_line()})",
+                            seeds=list(cfg.seeds), tensorboard=cfg.run.tensorboard)
+    return Experiment(cfg, run, quiet=quiet)
+
+
+def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """``cfg`` with the network and observation settings of ``checkpoint`` (they must match it)."""
+    import dataclasses
+
+    from adaptdrive.schema import from_dict
+
+    state = load_checkpoint_file(checkpoint)
+    if state.get("phase") not in PHASE_OF.values():
+        raise UserError(f"checkpoint {checkpoint} has unknown phase {state.get('phase')!r}")
+    saved = from_dict(ExperimentConfig, state["config"])
+    env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack)
+    return dataclasses.replace(cfg, model=saved.model, env=env), state
+
+
+def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict, dict, str]:
+    """Initial (theta, phi) from a loaded checkpoint, or a random init (``state`` None); and the method."""
+    from adaptdrive.schema import from_dict
+
+    if state is None:
+        from adaptdrive.learn.baselines import random_init
+
+        theta, phi = random_init(nets, seed)
+        return theta, phi, "rand"
+    saved = from_dict(ExperimentConfig, state["config"])
+    if state["phase"] == "meta-train":
+        from adaptdrive.learn.meta import MetaLearner
+
+        learner: Any = MetaLearner(nets, saved.inner, saved.meta, device="cpu", seed=seed)
+    else:
+        from adaptdrive.learn.baselines import PretrainLearner
+
+        learner = PretrainLearner(nets, saved.inner, saved.pretrain, device="cpu", seed=seed)
+    learner.load_state_dict(state["learner"])
+    theta, phi = learner.params()
+    return theta, phi, "meta" if state["phase"] == "meta-train" else "pre"
+
+
+def cpu_count() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str, DrivingTask]], episodes: int,
+             seed: int, deterministic: bool = True) -> list[dict[str, Any]]:
+    """No learning: success rate, reward and infractions of (theta) per task."""
+    from adaptdrive.learn.policy import make_act_fn
+
+    nets = exp.networks(seed)
+    rows = []
+    for ti, (group, task) in enumerate(tasks):
+        act = make_act_fn(nets, [theta], exp.device, deterministic=deterministic)
+        eps: list[dict] = []
+        k = 0
+        while len(eps) < episodes:
+            segs = exp.sampler.collect(lambda o, t: act(o, np.zeros_like(t)), [task], task.horizon + 1,
+                                       seed=derive_seed(seed, ti, k))
+            eps.extend(segs[0].episodes)
+            k += 1
+        eps = eps[:episodes]
+        rows.append({"task": task.name, "group": group, "episodes": len(eps),
+                     "success_rate": float(np.mean([bool(e["success"]) for e in eps])),
+                     "reward": float(np.mean([e["episode_reward"] for e in eps])),
+                     "collision_rate": float(np.mean([bool(e["collision"]) for e in eps])),
+                     "off_road_rate": float(np.mean([bool(e["off_road"]) for e in eps])),
+                     "route_completion": float(np.mean([e["route_completion"] for e in eps]))})
+        exp.run.log({"kind": "eval", "seed": seed, **rows[-1]})
+    return rows

@@ -1,0 +1,104 @@
+"""``adaptdrive record``: one episode as an animated GIF/MP4 of the top-down view.
+
+The episode runs in a fresh child process (MetaDrive allows one engine per process); frames are
+the observation channels composited to colour (road grey, past positions blue, traffic and ego
+frames red/yellow), upscaled, with the step's reward terms written on them.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from adaptdrive.errors import UserError
+from adaptdrive.tasks import DrivingTask
+
+
+def _run_episode(env_cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, max_steps: int,
+                 seed: int) -> list[tuple[np.ndarray, dict[str, float], float]]:
+    """In the child: drive one episode with the mean action of pi_theta; frames and reward terms."""
+    import torch
+
+    from adaptdrive.envs.base import make_env
+    from adaptdrive.learn.policy import build_networks, make_act_fn
+
+    torch.set_num_threads(1)
+    env = make_env(env_cfg, 0)
+    try:
+        env.set_task(task)
+        obs, _ = env.reset(seed=seed)
+        nets = build_networks(env_cfg.obs_shape, model_cfg, device="cpu", seed=seed)
+        act = make_act_fn(nets, [theta], "cpu", deterministic=True)
+        frames = []
+        for _ in range(max_steps):
+            a, _ = act(obs[None], np.zeros(1, dtype=np.int64))
+            obs_next, r, term, trunc, info = env.step(np.clip(a[0], -1, 1))
+            terms = {k.split("/", 1)[1]: float(v) for k, v in info.items() if k.startswith("reward/")}
+            frames.append((obs, terms, float(r)))
+            obs = obs_next
+            if term or trunc:
+                frames.append((obs, {"success": float(info["success"]), "collision": float(info["collision"])},
+                               float(info["episode_reward"])))
+                break
+        return frames
+    finally:
+        env.close()
+
+
+def colourise(obs: np.ndarray, scale: int = 4) -> np.ndarray:
+    """(C, H, W) uint8 observation -> (H*scale, W*scale, 3) uint8 picture."""
+    c = obs.astype(np.float32) / 255.0
+    img = np.zeros(obs.shape[1:] + (3,), np.float32)
+    img += 0.45 * c[0][..., None]
+    img[..., 2] += 0.5 * c[1]
+    for k in range(2, obs.shape[0]):
+        w = 1.0 if k == 2 else 0.5
+        img[..., 0] += w * c[k]
+        img[..., 1] += 0.6 * w * c[k]
+    img = np.clip(img, 0, 1)
+    img = np.kron(img, np.ones((scale, scale, 1)))
+    return (img * 255).astype(np.uint8)
+
+
+def _overlay(img: np.ndarray, lines: list[str]) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    pil = Image.fromarray(img)
+    draw = ImageDraw.Draw(pil)
+    for i, line in enumerate(lines):
+        draw.text((4, 4 + 11 * i), line, fill=(255, 255, 255))
+    return np.asarray(pil)
+
+
+def record_episode(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out: Path, *, max_steps: int = 300,
+                   seed: int = 0) -> Path:
+    """Drive one episode of ``task`` in a child process and write it to ``out`` (.gif or .mp4)."""
+    import imageio.v2 as imageio
+
+    if out.suffix.lower() not in (".gif", ".mp4"):
+        raise UserError(f"--out {out}: must end in .gif or .mp4")
+    if max_steps < 1:
+        raise UserError(f"--max-steps = {max_steps}: must be >= 1")
+    theta_cpu = {k: v.detach().cpu() for k, v in theta.items()}
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        frames = pool.apply(_run_episode, (cfg.env, model_cfg, theta_cpu, task, max_steps, seed))
+    pictures = []
+    total = 0.0
+    for t, (obs, terms, r) in enumerate(frames):
+        total += r if t < len(frames) - 1 else 0.0
+        lines = [f"{task.name}  t={t}", f"reward {r:+.2f}  total {total:+.1f}"]
+        lines += [f"{k:9s}{v:+.3f}" for k, v in terms.items()]
+        pictures.append(_overlay(colourise(obs), lines))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".gif":
+        imageio.mimsave(out, pictures, duration=0.1, loop=0)
+    else:
+        try:
+            imageio.mimsave(out, pictures, fps=10)
+        except Exception as err:  # noqa: BLE001 - imageio raises various errors without an mp4 writer
+            raise UserError(f"cannot write MP4 here ({err}); use --out episode.gif") from None
+    return out
