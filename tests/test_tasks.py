@@ -1,0 +1,129 @@
+"""Task files: round trip, sampling reproducibility, and every kind of bad input."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from adaptdrive.errors import ConfigError
+from adaptdrive.tasks import (DrivingTask, TaskSet, builtin_suites, load_taskset, sample_taskset, sample_tasks)
+
+
+def test_builtin_suites_load_and_split():
+    assert {"urban", "carla-corl", "point"} <= set(builtin_suites())
+    urban = load_taskset("urban")
+    assert urban.backend == "metadrive"
+    assert urban.train_tasks is urban.seen and urban.test_tasks is urban.unseen
+    assert len(urban.seen) >= 4 and len(urban.unseen) >= 2
+    corl = load_taskset("carla-corl")
+    assert {t.map.town for t in corl.seen} == {"Town01"} and {t.map.town for t in corl.unseen} == {"Town02"}
+    assert {t.weather.preset for t in corl.seen} == {"ClearNoon", "WetNoon", "HardRainNoon", "ClearSunset"}
+    assert {t.weather.preset for t in corl.unseen} == {"WetCloudyNoon", "SoftRainSunset"}
+
+
+def test_urban_unseen_differs_in_hidden_dynamics():
+    urban = load_taskset("urban")
+    seen_friction = {t.vehicle.tyre_friction for t in urban.seen}
+    unseen_friction = {t.vehicle.tyre_friction for t in urban.unseen}
+    assert min(f for f in unseen_friction if f) < min(f for f in seen_friction if f)
+    assert max(t.traffic.vehicle_density for t in urban.unseen) > max(t.traffic.vehicle_density for t in urban.seen)
+
+
+@pytest.mark.parametrize("suite", ["urban", "carla-corl", "point"])
+def test_round_trip(tmp_path, suite):
+    ts = load_taskset(suite)
+    path = tmp_path / "t.yaml"
+    ts.to_yaml(path)
+    again = TaskSet.from_yaml(path)
+    assert again.to_dict() == ts.to_dict()
+
+
+def test_get_and_group():
+    ts = load_taskset("urban")
+    task, grp = ts.get(ts.unseen[0].name)
+    assert grp == "unseen" and task is ts.unseen[0]
+    with pytest.raises(ConfigError, match="must be one of"):
+        ts.get("nope")
+    with pytest.raises(ConfigError, match="group"):
+        ts.group("train")
+
+
+SPEC = {"name": "gen", "seed": 3,
+        "base": {"horizon": 200, "map": {"num_blocks": 2}},
+        "seen": {"count": 100, "ranges": {"map.seed": [0, 999], "traffic.vehicle_density": [0.0, 0.2],
+                                          "weather.preset": {"choice": ["clear", "cloudy", "wet"]}}},
+        "unseen": {"count": 20, "ranges": {"map.seed": [1000, 1999], "vehicle.tyre_friction": [0.4, 0.7],
+                                           "weather.preset": {"choice": ["fog", "night"]}}}}
+
+
+def test_sampling_is_reproducible_and_in_range():
+    a, b = sample_taskset(SPEC), sample_taskset(SPEC)
+    assert a.to_dict() == b.to_dict()
+    assert len(a.seen) == 100 and len(a.unseen) == 20
+    assert all(0 <= t.map.seed <= 999 and 0 <= t.traffic.vehicle_density <= 0.2 for t in a.seen)
+    assert all(0.4 <= t.vehicle.tyre_friction <= 0.7 for t in a.unseen)
+    other = sample_taskset({**SPEC, "seed": 4})
+    assert other.to_dict() != a.to_dict()
+
+
+def test_sample_tasks_types():
+    tasks = sample_tasks({}, {"map.seed": [0, 5], "traffic.vehicle_density": [0.0, 1.0]}, 10, 0, "x")
+    assert all(isinstance(t.map.seed, int) and isinstance(t.traffic.vehicle_density, float) for t in tasks)
+    with pytest.raises(ConfigError, match="lo <= hi"):
+        sample_tasks({}, {"map.seed": [5, 0]}, 1, 0, "x")
+    with pytest.raises(ConfigError, match="range"):
+        sample_tasks({}, {"map.seed": "zero"}, 1, 0, "x")
+
+
+def _write(tmp_path, data):
+    p = tmp_path / "bad.yaml"
+    p.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return p
+
+
+GOOD = {"name": "x", "seen": [{"name": "a"}], "unseen": [{"name": "b", "traffic": {"vehicle_density": 0.3}}]}
+
+
+@pytest.mark.parametrize("mutate, fragment", [
+    (lambda d: d["seen"][0].update(wether={}), "seen[0].wether"),
+    (lambda d: d["seen"][0].update(weather={"preset": "snowy"}), "seen[0].weather.preset = 'snowy'"),
+    (lambda d: d["seen"][0].update(horizon=-1), "seen[0].horizon = -1: must be >= 10"),
+    (lambda d: d["seen"][0].update(horizon="long"), "seen[0].horizon = 'long': must be an integer"),
+    (lambda d: d["seen"][0].update(traffic={"vehicle_density": 2}), "vehicle_density = 2.0: must be >= 0.0 and <= 1.0"),
+    (lambda d: d["seen"][0].update(route={"kind": "zigzag"}), "route.kind = 'zigzag': must be one of"),
+    (lambda d: d["seen"][0].update(map={"town": "Gotham"}), "map.town = 'Gotham'"),
+    (lambda d: d["seen"][0].update(map={"blocks": "SQ"}), "map.blocks = 'SQ'"),
+    (lambda d: d.update(seen=[]), "seen = []: must be a non-empty list"),
+    (lambda d: d.update(unseen=[{"name": "a"}]), "duplicate task name"),
+    (lambda d: d.update(unseen=[{"name": "c"}]), "same condition as seen task 'a'"),
+    (lambda d: d.update(backend="gazebo"), "backend = 'gazebo'"),
+    (lambda d: d.update(tasks=[]), "tasks = []: unknown key"),
+    (lambda d: d["seen"][0].update(vehicle={"tyre_friction": 0}), "vehicle.tyre_friction = 0.0: must be > 0"),
+    (lambda d: d["seen"][0].update(name=""), "seen[0].name"),
+    (lambda d: d["seen"][0].pop("name"), "seen[0].name: required key is missing"),
+])
+def test_bad_task_files_name_file_field_value(tmp_path, mutate, fragment):
+    import copy
+
+    data = copy.deepcopy(GOOD)
+    mutate(data)
+    path = _write(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        TaskSet.from_yaml(path)
+    msg = str(info.value)
+    assert str(path) in msg
+    assert fragment in msg
+
+
+def test_not_yaml_and_missing_file(tmp_path):
+    p = _write(tmp_path, "seen: [\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        TaskSet.from_yaml(p)
+    with pytest.raises(ConfigError, match="no such file"):
+        TaskSet.from_yaml(tmp_path / "missing.yaml")
+
+
+def test_weather_resolution():
+    t = DrivingTask.from_dict({"name": "a", "weather": {"preset": "rain", "fog_density": 5}})
+    w = t.weather.resolved()
+    assert w["fog_density"] == 5.0 and w["precipitation"] == 60
