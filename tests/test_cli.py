@@ -1,0 +1,214 @@
+"""End-to-end smoke runs of every CLI command on the seconds-fast ``point`` backend, plus user errors,
+resume after a real ``kill -9``, and checkpoint atomicity."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from adaptdrive.cli import main
+from adaptdrive.rundir import RunDir, atomic_write_bytes, load_checkpoint_file
+
+
+def tiny(root: Path, *extra: str) -> list[str]:
+    sets = ["tasks=point", "env.backend=point", "sampler.kind=inline", "sampler.num_workers=2",
+            "inner.segment_steps=30", "meta.meta_batch=2", "meta.iterations=2", "adapt.steps=120",
+            "adapt.steps_per_update=20", "adapt.tasks_per_group=1", f"run.root={root}", "model.channels=[4,8]",
+            "model.hidden=16", "pretrain.tasks_per_iteration=2", "run.tensorboard=false", *extra]
+    out = ["--quiet"]
+    for s in sets:
+        out += ["--set", s]
+    return out
+
+
+def only_dir(root: Path) -> Path:
+    dirs = [d for d in root.iterdir() if d.is_dir()]
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+def test_tasks_commands(tmp_path, capsys):
+    assert main(["tasks", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "urban" in out and "carla-corl" in out
+    assert main(["tasks", "show", "point"]) == 0
+    assert "p-left-0" in capsys.readouterr().out
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("name: gen\nseed: 1\nseen: {count: 5, ranges: {map.seed: [0, 99]}}\n"
+                    "unseen: {count: 2, ranges: {map.seed: [100, 199]}}\n")
+    out_file = tmp_path / "gen.yaml"
+    assert main(["tasks", "sample", str(spec), "--seen", "100", "--unseen", "20", "-o", str(out_file)]) == 0
+    assert main(["tasks", "validate", str(out_file)]) == 0
+    assert "100 seen, 20 unseen" in capsys.readouterr().out
+
+
+def test_config_errors_exit_2_without_traceback(tmp_path, capsys):
+    assert main(["meta-train", *tiny(tmp_path, "meta.betta=1")]) == 2
+    err = capsys.readouterr().err
+    assert "meta.betta" in err and "allowed keys" in err and "Traceback" not in err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("inner: {gamma: 3}\n")
+    assert main(["compare", "--config", str(bad)]) == 2
+    assert str(bad) in capsys.readouterr().err
+    assert main(["adapt", *tiny(tmp_path), "--checkpoint", str(tmp_path / "none.pt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "nothing")]) == 2
+    assert main(["meta-train", "--resume", str(tmp_path)]) == 2
+    assert "not an adaptdrive run directory" in capsys.readouterr().err
+
+
+def test_help_lists_options_with_defaults(capsys):
+    for cmd in ("meta-train", "pretrain", "adapt", "compare", "evaluate", "record", "demo"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        out = capsys.readouterr().out
+        assert "--set" in out and "default" in out and "config keys" in out
+
+
+def test_meta_train_adapt_evaluate_record_report(tmp_path, capsys):
+    root = tmp_path / "runs"
+    assert main(["meta-train", *tiny(root, "run.name=mt")]) == 0
+    ckpt = root / "mt" / "checkpoints" / "meta-train-seed0.pt"
+    assert ckpt.exists()
+    rows = RunDir(root / "mt").rows()
+    assert [r["iteration"] for r in rows if r["kind"] == "iteration"] == [0, 1]
+    assert (root / "mt" / "config.yaml").exists()
+    info = json.loads((root / "mt" / "run.json").read_text())
+    assert info["versions"]["torch"] and info["machine"]["cpu_count"]
+
+    assert main(["adapt", *tiny(root, "run.name=ad", "adapt.groups=[unseen]"), "--checkpoint", str(ckpt)]) == 0
+    eps = [r for r in RunDir(root / "ad").rows() if r.get("phase") == "adapt"]
+    assert eps and {r["method"] for r in eps} == {"meta"} and {r["group"] for r in eps} == {"unseen"}
+    assert max(r["env_steps"] for r in eps) <= 120
+    assert (root / "ad" / "report" / "report.md").exists()
+
+    capsys.readouterr()
+    assert main(["evaluate", *tiny(root, "run.name=ev"), "--checkpoint", str(ckpt), "--episodes", "1",
+                 "--group", "unseen"]) == 0
+    assert "p-left-u" in capsys.readouterr().out
+
+    gif = tmp_path / "ep.gif"
+    assert main(["record", *tiny(root, "run.name=rec"), "--checkpoint", str(ckpt), "--out", str(gif),
+                 "--max-steps", "20"]) == 0
+    assert gif.exists() and gif.stat().st_size > 1000
+
+    assert main(["report", str(root / "ad"), "--out", str(tmp_path / "rep")]) == 0
+    assert (tmp_path / "rep" / "report.md").exists()
+
+
+def test_pretrain_needs_budget_and_runs(tmp_path, capsys):
+    root = tmp_path / "runs"
+    assert main(["pretrain", *tiny(root, "run.name=p0")]) == 2
+    assert "env_step_budget" in capsys.readouterr().err
+    assert main(["pretrain", *tiny(root, "run.name=p1", "pretrain.env_step_budget=120")]) == 0
+    rows = [r for r in RunDir(root / "p1").rows() if r["kind"] == "iteration"]
+    assert rows[-1]["env_steps"] >= 120
+
+
+def test_compare_writes_both_figures(tmp_path, capsys):
+    root = tmp_path / "runs"
+    assert main(["compare", *tiny(root, "run.name=cmp")]) == 0
+    out = capsys.readouterr().out
+    rep = root / "cmp" / "report"
+    for name in ("report.md", "fig1_reward.png", "fig1_success.png", "fig2_seen_unseen.png", "results.json"):
+        assert (rep / name).exists(), name
+    assert "report" in out and "wall time" in out
+    eps = [r for r in RunDir(root / "cmp").rows() if r.get("phase") == "adapt"]
+    assert {r["method"] for r in eps} == {"meta", "pre", "rand"}
+    assert {r["group"] for r in eps} == {"seen", "unseen"}
+    # pretrain used the same env-step budget as meta-training
+    info = json.loads((root / "cmp" / "run.json").read_text())
+    assert info["compute"]["pretrain"]["env_steps"] >= info["compute"]["meta-train"]["env_steps"]
+    assert main(["compare", "--resume", str(root / "cmp")]) == 2
+    assert "already finished" in capsys.readouterr().err
+
+
+def _state_vector(path: Path) -> torch.Tensor:
+    state = load_checkpoint_file(path)["learner"]
+    flat = []
+
+    def walk(x):
+        if isinstance(x, torch.Tensor):
+            flat.append(x.detach().double().flatten())
+        elif isinstance(x, dict):
+            for k in sorted(x, key=str):
+                walk(x[k])
+        elif isinstance(x, (list, tuple)):
+            for v in x:
+                walk(v)
+
+    walk(state)
+    return torch.cat(flat)
+
+
+def test_kill_9_then_resume_equals_uninterrupted(tmp_path):
+    """A real SIGKILL mid-run, then --resume: same parameters as an uninterrupted run, no duplicated rows."""
+    root = tmp_path / "runs"
+    args = tiny(root, "meta.iterations=6", "inner.segment_steps=40")
+    assert main(["meta-train", *args, "--set", "run.name=full"]) == 0
+    cmd = [sys.executable, "-m", "adaptdrive.cli", "meta-train", *args, "--set", "run.name=killed"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = root / "killed" / "metrics.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        if metrics.exists() and '"iteration": 2' in metrics.read_text():
+            break
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    info = json.loads((root / "killed" / "run.json").read_text())
+    assert not info["finished"], "the run finished before the kill; make it longer"
+    assert main(["meta-train", "--quiet", "--resume", str(root / "killed")]) == 0
+    a = _state_vector(root / "full" / "checkpoints" / "meta-train-seed0.pt")
+    b = _state_vector(root / "killed" / "checkpoints" / "meta-train-seed0.pt")
+    assert torch.equal(a, b)
+    its = [r["iteration"] for r in RunDir(root / "killed").rows() if r["kind"] == "iteration"]
+    assert its == list(range(6))
+
+
+def test_atomic_checkpoint_survives_a_full_disk(tmp_path, monkeypatch):
+    path = tmp_path / "ck.pt"
+    atomic_write_bytes(path, b"old")
+
+    def full(fd):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError):
+        atomic_write_bytes(path, b"new" * 1000)
+    assert path.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["ck.pt"]
+
+
+def test_checkpoint_error_is_clear_and_previous_intact(tmp_path, monkeypatch):
+    from adaptdrive.errors import UserError
+
+    run = RunDir.create(tmp_path / "r", config_yaml="{}", command="meta-train", seeds=[0])
+    run.save_checkpoint("meta-train", 0, {"x": 1})
+    monkeypatch.setattr(os, "fsync", lambda fd: (_ for _ in ()).throw(OSError(28, "No space left on device")))
+    with pytest.raises(UserError, match="previous checkpoint is intact"):
+        run.save_checkpoint("meta-train", 0, {"x": 2})
+    monkeypatch.undo()
+    assert load_checkpoint_file(run.checkpoint_path("meta-train", 0))["x"] == 1
+
+
+def test_unwritable_run_dir_fails_at_start(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(["meta-train", *tiny(blocker / "runs")]) == 2
+    assert "not writable" in capsys.readouterr().err
+
+
+def test_run_dir_from_another_version(tmp_path, capsys):
+    run = RunDir.create(tmp_path / "old", config_yaml="{}", command="meta-train", seeds=[0])
+    run.update_info(format_version=0)
+    assert main(["meta-train", "--resume", str(tmp_path / "old")]) == 2
+    assert "format" in capsys.readouterr().err
