@@ -43,6 +43,11 @@ def _add_common(p: argparse.ArgumentParser, resume: bool = False) -> None:
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
                    help="override one config key, e.g. --set meta.beta=1e-3 (repeatable; default: none)")
     p.add_argument("--quiet", action="store_true", help="no progress bars or messages (default: off; bars are off when not on a terminal)")
+    p.add_argument("--sampler", choices=["inline", "process", "ray"], default=None,
+                   help="rollout sampler, same as --set sampler.kind=... (default: the config's, process)")
+    p.add_argument("--ray-address", default=None, metavar="auto|HOST:PORT",
+                   help="join this Ray cluster (implies --sampler ray; default: none, a local Ray instance "
+                        "when --sampler ray)")
     if resume:
         p.add_argument("--resume", metavar="RUN_DIR", default=None,
                        help="continue an interrupted run from its last checkpoint (default: start a new run)")
@@ -102,7 +107,12 @@ def build_parser() -> argparse.ArgumentParser:
 def _load_cfg(args: argparse.Namespace, base: dict | None = None) -> Any:
     from adaptdrive.config import load_config
 
-    return load_config(args.config, args.overrides, base=base)
+    overrides = list(args.overrides)
+    if getattr(args, "ray_address", None):
+        overrides += ["sampler.kind=ray", f"sampler.ray_address={args.ray_address}"]
+    if getattr(args, "sampler", None):
+        overrides.append(f"sampler.kind={args.sampler}")
+    return load_config(args.config, overrides, base=base)
 
 
 def _open(args: argparse.Namespace, command: str, base: dict | None = None) -> Any:

@@ -48,9 +48,17 @@ class ConfigError(UserError):
             return f"{where}{self.path}: {self.message}"
         return f"{where}{self.path} = {self.value!r}: {self.allowed}"
 
+    def __reduce__(self) -> tuple:
+        # Rebuild from the fields so the error survives pickling (worker processes, Ray actors).
+        return (_rebuild_config_error, (self.path, self.value, self.allowed, self.file, self.message))
+
     def with_file(self, file: str) -> "ConfigError":
         """Return the same error with the file it came from filled in."""
         return ConfigError(self.path, self.value, self.allowed, file=file, message=self.message)
+
+
+def _rebuild_config_error(path: str, value: Any, allowed: str, file: str | None, message: str | None) -> ConfigError:
+    return ConfigError(path, value, allowed, file=file, message=message)
 
 
 class BackendUnavailable(UserError):

@@ -69,6 +69,10 @@ def _import_ray() -> Any:
     return ray
 
 
+class RemoteActError(AdaptdriveError):
+    """The policy function shipped to an actor (segment mode) raised; it is not retried."""
+
+
 class PairBuffer:
     """The steps of one (task, env) pair as they arrive; becomes a one-env :class:`Segment`."""
 
@@ -112,11 +116,17 @@ class RolloutWorker:
 
     def __init__(self, env_cfg: EnvConfig, worker_index: int, slot_seed: int) -> None:
         self.worker_index = worker_index
-        self.slot = EnvSlot(make_env(env_cfg, worker_index), slot_seed)
         self._fault: tuple[str, int] | None = None
+        self._error: AdaptdriveError | None = None
+        try:
+            self.slot = EnvSlot(make_env(env_cfg, worker_index), slot_seed)
+        except AdaptdriveError as err:  # a user error: kept for ready(), which raises it as it is
+            self._error = err
 
     def ready(self) -> int:
-        """Process id, once the env is built."""
+        """Process id, once the env is built; raises the user error that kept it from being built."""
+        if self._error is not None:
+            raise self._error
         return os.getpid()
 
     def begin(self, task: DrivingTask, seeding: tuple[int, int, int] | None, reset: bool,
@@ -141,7 +151,10 @@ class RolloutWorker:
         buf.cur, _ = self.begin(task, seeding, reset, episodes)
         ids = np.array([task_index])
         for _ in range(steps):
-            actions, extra = act(buf.cur[None], ids)
+            try:
+                actions, extra = act(buf.cur[None], ids)
+            except Exception as err:  # the policy's own bug: the learner raises it, never retries it
+                raise RemoteActError(f"act raised in Ray actor {self.worker_index}: {type(err).__name__}: {err}") from err
             buf.record(actions[0:1], {k: v[0:1] for k, v in extra.items()})
             buf.push(self.step(actions[0]))
         return buf.segment(), self.slot.episodes
@@ -165,7 +178,8 @@ class RolloutWorker:
 
     def close(self) -> None:
         """Close the env (its engine)."""
-        self.slot.env.close()
+        if self._error is None:
+            self.slot.env.close()
 
 
 class RaySampler:
@@ -204,11 +218,14 @@ class RaySampler:
         self._owns_ray = False
         if not ray.is_initialized():
             self._init_ray(address, num_workers, runtime_env)
+        elif address is not None:
+            log.info("Ray is already initialised in this process: using it, not address=%r", address)
         self.num_envs = num_workers or max(1, int(ray.cluster_resources().get("CPU", 1) // worker_cpus))
         self._cls = ray.remote(num_cpus=worker_cpus, max_restarts=0, max_task_retries=0)(RolloutWorker)
         self._episodes = [0] * self.num_envs  # each slot's episode counter at the start of its current pair
         self.actors: list[Any] = []
         try:
+            _check_servers(env_cfg, self.num_envs)
             self.actors = [self._spawn(i) for i in range(self.num_envs)]
             self._wait_ready(list(range(self.num_envs)))
         except BaseException:
@@ -237,15 +254,15 @@ class RaySampler:
         refs = [self.actors[i].ready.remote() for i in idx]
         ready, pending = ray.wait(refs, num_returns=len(refs), timeout=self.start_timeout)
         if pending:
-            bad = [i for i, r in zip(idx, refs) if r in pending]
+            bad = [i for i, r in zip(idx, refs, strict=True) if r in pending]
             raise WorkerError(f"Ray actors {bad} did not start within {self.start_timeout:.0f} s: the cluster may "
                               f"lack free CPUs for {self.num_envs} workers (see `ray status`); lower "
                               "sampler.num_workers or add nodes")
-        for i, r in zip(idx, refs):
+        for i, r in zip(idx, refs, strict=True):
             try:
                 ray.get(r)
-            except AdaptdriveError:
-                raise
+            except AdaptdriveError as err:
+                raise _user_error(err) from None
             except Exception as err:
                 raise WorkerError(f"Ray actor {i} failed to start its env ({self.env_cfg.backend}): {err}") from err
 
@@ -275,8 +292,8 @@ class RaySampler:
             try:
                 ray.get(ref)
                 return
-            except AdaptdriveError:
-                raise
+            except AdaptdriveError as err:
+                raise _user_error(err) from None
             except Exception as err:  # noqa: BLE001
                 reason = f"failed to start: {err}"
 
@@ -286,26 +303,32 @@ class RaySampler:
         keys, refs = list(calls), list(calls.values())
         deadline = time.monotonic() + timeout
         try:
-            return dict(zip(keys, ray.get(refs, timeout=timeout))), {}
-        except AdaptdriveError:
-            raise
+            return dict(zip(keys, ray.get(refs, timeout=timeout), strict=True)), {}
+        except AdaptdriveError as err:
+            raise _user_error(err) from None
         except Exception:  # noqa: BLE001 - sorted out per actor below
             pass
         _, pending = ray.wait(refs, num_returns=len(refs), timeout=max(0.0, deadline - time.monotonic()))
         results: dict[int, Any] = {}
         failed: dict[int, str] = {}
-        for i, ref in zip(keys, refs):
+        for i, ref in zip(keys, refs, strict=True):
             if ref in pending:
                 failed[i] = f"hung (no answer within step_timeout={timeout:g} s)"
                 continue
             try:
                 results[i] = ray.get(ref)
-            except AdaptdriveError:
-                raise
+            except AdaptdriveError as err:
+                raise _user_error(err) from None
             except ray.exceptions.RayActorError as err:
                 failed[i] = f"died ({type(err).__name__})"
-            except Exception as err:  # noqa: BLE001 - an env crash inside the actor
-                failed[i] = f"raised {type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            except ray.exceptions.RayTaskError as err:
+                if isinstance(err.cause, ray.exceptions.RaySystemError):  # e.g. arguments it cannot unpickle
+                    raise WorkerError(f"Ray actor {i} could not run its call: {err.cause}. In segment mode `act` "
+                                      "must unpickle on the workers: define it in a module installed there "
+                                      "(or ray.cloudpickle.register_pickle_by_value(module))") from None
+                failed[i] = f"raised {_first_line(err.cause)}"
+            except Exception as err:  # noqa: BLE001 - anything else Ray reports about this call
+                failed[i] = f"failed: {_first_line(err)}"
         return results, failed
 
     # ------------------------------------------------------------------ collection
@@ -315,16 +338,28 @@ class RaySampler:
 
         A replaced actor has lost its env state, so with ``reset=False`` its pair restarts with a
         reset instead of continuing the episode.
+
+        Raises:
+            ConfigError: on ``steps`` or ``envs_per_task`` below 1, or an empty task list.
+            WorkerError: after more than ``max_restarts`` actor faults in the sampler's lifetime
+                (the sampler is closed then), or when it was closed before.
         """
         if not self.actors:
-            raise WorkerError("RaySampler.collect after close(): create a new sampler")
+            raise WorkerError("RaySampler.collect: the sampler is closed; build a new one")
+        if steps < 1 or envs_per_task < 1 or not tasks:
+            raise ConfigError("collect", {"steps": steps, "envs_per_task": envs_per_task, "tasks": len(tasks)},
+                              "steps and envs_per_task must be >= 1 and tasks not empty")
         pairs = [(ti, k) for ti in range(len(tasks)) for k in range(envs_per_task)]
         per_task: dict[int, list[Segment]] = {ti: [] for ti in range(len(tasks))}
         waves = [pairs[s:s + self.num_envs] for s in range(0, len(pairs), self.num_envs)]
-        if self.mode == "segment":
-            done = self._collect_segments(act, tasks, waves, steps, reset, seed)
-        else:
-            done = [seg for wave in waves for seg in self._run_wave(act, tasks, wave, steps, reset, seed)]
+        try:
+            if self.mode == "segment":
+                done = self._collect_segments(act, tasks, waves, steps, reset, seed)
+            else:
+                done = [seg for wave in waves for seg in self._run_wave(act, tasks, wave, steps, reset, seed)]
+        except WorkerError:
+            self.close()  # out of restarts, or a setup problem: like ProcessSampler, stop the workers
+            raise
         for ti, seg in done:
             per_task[ti].append(seg)
         return [merge_envs(per_task[ti]) for ti in range(len(tasks))]
@@ -434,6 +469,26 @@ class RaySampler:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return f"{type(err).__name__}: {text.splitlines()[0] if text else ''}"
+
+
+def _user_error(err: AdaptdriveError) -> AdaptdriveError:
+    """The user's own error raised in an actor, without Ray's wrapper (which repeats the traceback)."""
+    cause = getattr(err, "cause", None)
+    return cause if isinstance(cause, AdaptdriveError) else err
+
+
+def _check_servers(env_cfg: EnvConfig, num_workers: int) -> None:
+    """CARLA: actor ``i`` drives ``env.carla_servers[i]``, so there must be a server per actor."""
+    n = len(env_cfg.carla_servers)
+    if env_cfg.backend == "carla" and num_workers > n:
+        raise ConfigError("env.carla_servers", f"{n} server(s)",
+                          f"the Ray sampler runs {num_workers} actors and actor i drives env.carla_servers[i]: "
+                          f"list one server per actor or set sampler.num_workers: {n}")
 
 
 def _check_args(num_workers: int, step_timeout: float, max_restarts: int, mode: str, worker_cpus: float) -> None:
