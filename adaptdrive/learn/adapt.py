@@ -1,0 +1,214 @@
+"""Test-time adaptation: ONE procedure for the Meta-RL, Pre-RL and Rand-RL initialisations.
+
+:func:`adapt_on_task` keeps adapting with the NN controller on one task, as the paper's Figure 1:
+a single continuing stream of experience (one env; consecutive ``sampler.collect(..., reset=False)``
+calls of ``AdaptConfig.steps_per_update`` steps each) and one update per segment -- by default
+20 env steps per update, so 10,000 steps = 500 updates. The update is the inner-loop rule itself
+(:func:`adaptdrive.learn.inner.inner_step`: critic SGD with omega on delta^2, policy SGD with alpha
+on log pi * delta, eq. 5-8; ``AdaptConfig.lr > 0`` replaces alpha), or Adam with
+``AdaptConfig.optimizer = 'adam'`` (policy lr ``AdaptConfig.lr`` or alpha, critic lr omega, both
+taken as given). Every finished episode is recorded against the adaptation env steps and the
+number of updates done.
+
+:func:`few_shot_returns` is the MAML test protocol (return after 0, 1, ..., k inner steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from adaptdrive.config import AdaptConfig, InnerConfig
+from adaptdrive.errors import ConfigError
+from adaptdrive.learn.inner import advantages, clip_by_norm, inner_step, policy_objective, segment_tensors, td_errors
+from adaptdrive.learn.meta import OuterState, derive_seeds
+from adaptdrive.learn.policy import Networks, Params, make_act_fn
+from adaptdrive.sampling.base import Sampler, Segment
+from adaptdrive.tasks import DrivingTask
+
+
+@dataclass
+class AdaptResult:
+    """What an adaptation run on one task produced."""
+
+    task: str
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    updates_log: list[dict[str, Any]] = field(default_factory=list)
+    env_steps: int = 0
+    updates: int = 0
+    rejected: int = 0
+    theta: Params = field(default_factory=dict)
+    phi: Params = field(default_factory=dict)
+
+
+def _leaves(params: Params) -> Params:
+    return {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
+
+
+def _finite(params: Params) -> bool:
+    return all(bool(torch.isfinite(v).all()) for v in params.values())
+
+
+class _Updater:
+    """One test-time update per segment: the inner SGD rule, or Adam."""
+
+    def __init__(self, nets: Networks, theta: Params, phi: Params, inner: InnerConfig, adapt: AdaptConfig) -> None:
+        self.nets, self.inner, self.adapt = nets, inner, adapt
+        self.theta, self.phi = _leaves(theta), _leaves(phi)
+        lr = adapt.lr if adapt.lr > 0 else inner.alpha
+        self.rule = dataclasses.replace(inner, alpha=lr)
+        self.opts: tuple[torch.optim.Optimizer, torch.optim.Optimizer] | None = None
+        if adapt.optimizer == "adam":
+            self.opts = (torch.optim.Adam(list(self.theta.values()), lr=lr),
+                         torch.optim.Adam(list(self.phi.values()), lr=inner.omega))
+        elif adapt.optimizer != "sgd":
+            raise ConfigError("adapt.optimizer", adapt.optimizer, "must be 'sgd' or 'adam'")
+
+    def update(self, seg: Segment) -> dict[str, float] | None:
+        """Update from one segment; None when the result was non-finite (parameters untouched)."""
+        b = segment_tensors(seg, self.nets)
+        if self.opts is None:
+            res = inner_step(self.nets, self.theta, self.phi, b, self.rule)
+            new_t, new_p = {k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}
+            if not (_finite(new_t) and _finite(new_p)):
+                return None
+            self.theta, self.phi = _leaves(new_t), _leaves(new_p)
+            return {"critic_loss": res.critic_loss, "objective": res.objective, "grad_norm": res.grad_norm}
+        opt_t, opt_p = self.opts
+        opt_t.zero_grad(set_to_none=True)
+        opt_p.zero_grad(set_to_none=True)
+        _, deltas = td_errors(self.nets, self.phi, b, self.inner, self.theta)
+        cl = 0.5 * (deltas * deltas).mean()
+        obj, _ = policy_objective(self.nets, self.theta, b, advantages(deltas, self.inner), self.inner.entropy_coef)
+        (cl - obj).backward()
+        pol, val = list(self.theta.values()), list(self.phi.values())
+        grads = [p.grad for p in pol + val if p.grad is not None]
+        if not (np.isfinite(float(cl.detach())) and np.isfinite(float(obj.detach()))
+                and all(bool(torch.isfinite(g).all()) for g in grads)):
+            return None
+        _, gn = clip_by_norm([p.grad for p in pol if p.grad is not None], 0.0)
+        if self.inner.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(pol, self.inner.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(val, self.inner.max_grad_norm)
+        opt_t.step()
+        opt_p.step()
+        return {"critic_loss": float(cl.detach()), "objective": float(obj.detach()), "grad_norm": float(gn)}
+
+
+def _episode_rows(seg: Segment) -> list[int]:
+    """Step index (within the segment, env 0) at which each finished episode ended."""
+    return [int(t) for t in np.nonzero(seg.dones[:, 0])[0]]
+
+
+def adapt_on_task(nets: Networks, theta: Params, phi: Params, sampler: Sampler, task: DrivingTask,
+                  inner: InnerConfig, adapt: AdaptConfig, *, seed: int,
+                  on_episode: Callable[[dict], None] | None = None,
+                  on_update: Callable[[dict], None] | None = None,
+                  device: str | torch.device = "cpu", max_rejections: int = 5) -> AdaptResult:
+    """Adapt (theta, phi) on ``task`` for ``adapt.steps`` env steps of one continuing stream.
+
+    Args:
+        nets: the networks.
+        theta: initial policy parameters (Meta-RL, Pre-RL or Rand-RL; not modified).
+        phi: initial value parameters (not modified).
+        sampler: any sampler; one env is used.
+        task: the task to adapt on.
+        inner: the update rule's settings (alpha, omega, gamma, n, clipping, ...).
+        adapt: steps, steps_per_update, lr, optimizer.
+        seed: seeds every collection (derived per segment) and the action noise.
+        on_episode: called with each finished episode's record: task, env_steps, updates,
+            updates_at_start, reward, success, collision, off_road, route_completion, length,
+            mean_speed_kmh (and the sampler's raw record fields).
+        on_update: called after each update with task, env_steps, updates, critic_loss, objective,
+            grad_norm, segment_reward, rejected.
+        device: the networks' device.
+        max_rejections: consecutive non-finite updates tolerated before ``NonFiniteError``.
+
+    Returns:
+        :class:`AdaptResult` (records, env steps, updates, final theta and phi).
+    """
+    if torch.device(device) != nets.device:
+        raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
+    upd = _Updater(nets, theta, phi, inner, adapt)
+    guard = OuterState(max_rejections)
+    n_seg = -(-adapt.steps // adapt.steps_per_update)
+    seeds = derive_seeds(seed, n_seg + 1)
+    gen = torch.Generator(device=nets.device)
+    gen.manual_seed(seeds[-1])
+    result = AdaptResult(task=task.name)
+    ep_start_updates = 0
+    for u in range(n_seg):
+        steps = min(adapt.steps_per_update, adapt.steps - result.env_steps)
+        act = make_act_fn(nets, [upd.theta], nets.device, generator=gen)
+        seg = sampler.collect(act, [task], steps, envs_per_task=1, reset=(u == 0), seed=seeds[u])[0]
+        for t, ep in zip(_episode_rows(seg), seg.episodes, strict=False):
+            rec = dict(ep)
+            rec.update(task=task.name, env_steps=result.env_steps + t + 1, updates=result.updates,
+                       updates_at_start=ep_start_updates, reward=ep.get("episode_reward"),
+                       length=ep.get("episode_length"))
+            ep_start_updates = result.updates
+            result.episodes.append(rec)
+            if on_episode is not None:
+                on_episode(rec)
+        result.env_steps += seg.steps
+        info = upd.update(seg)
+        rejected = info is None
+        if rejected:
+            result.rejected += 1
+            guard.reject("the test-time update")
+            info = {}
+        else:
+            guard.accept()
+            result.updates += 1
+        row = {"task": task.name, "env_steps": result.env_steps, "updates": result.updates,
+               "segment_reward": float(seg.rewards.sum()), "rejected": float(rejected), **info}
+        result.updates_log.append(row)
+        if on_update is not None:
+            on_update(row)
+    result.theta = {k: v.detach().clone() for k, v in upd.theta.items()}
+    result.phi = {k: v.detach().clone() for k, v in upd.phi.items()}
+    return result
+
+
+def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sampler, tasks: Sequence[DrivingTask],
+                     inner: InnerConfig, steps: int, *, seed: int, envs_per_task: int = 1,
+                     eval_segments: int = 1) -> list[float]:
+    """MAML's test protocol: mean segment return per env after 0, 1, ..., ``steps`` inner steps.
+
+    Each inner step (the inner-loop rule, eq. 5-8) uses one fresh segment of
+    ``inner.segment_steps`` steps per task collected with the current adapted policy; the return
+    after j steps is that of ``eval_segments`` further segments. All collections are seeded from
+    ``seed``.
+
+    Returns:
+        ``steps + 1`` returns averaged over tasks.
+    """
+    seeds = derive_seeds(seed, (steps + 1) * (eval_segments + 1) + 1)
+    gen = torch.Generator(device=nets.device)
+    gen.manual_seed(seeds[-1])
+    cur = [(_leaves(theta), _leaves(phi)) for _ in tasks]
+    out: list[float] = []
+    c = 0
+    for j in range(steps + 1):
+        rets = []
+        for _ in range(eval_segments):
+            act = make_act_fn(nets, [th for th, _ in cur], nets.device, generator=gen)
+            segs = sampler.collect(act, tasks, inner.segment_steps, envs_per_task=envs_per_task, seed=seeds[c])
+            c += 1
+            rets.append(np.mean([s.rewards.sum() / s.rewards.shape[1] for s in segs]))
+        out.append(float(np.mean(rets)))
+        if j == steps:
+            break
+        act = make_act_fn(nets, [th for th, _ in cur], nets.device, generator=gen)
+        segs = sampler.collect(act, tasks, inner.segment_steps, envs_per_task=envs_per_task, seed=seeds[c])
+        c += 1
+        nxt = []
+        for (th, ph), s in zip(cur, segs, strict=False):
+            res = inner_step(nets, th, ph, segment_tensors(s, nets), inner)
+            nxt.append((_leaves(res.theta), _leaves(res.phi)))
+        cur = nxt
+    return out

@@ -1,0 +1,228 @@
+"""Inner loop, per task (eq. 5-8): n-step TD policy evaluation and policy improvement.
+
+One inner step on a segment of task T_i (all of it differentiable, functional):
+
+1. Policy evaluation (eq. 5-6): one value pass gives V_phi(s_t) and the bootstrap values; the
+   n-step TD errors delta_t (eq. 6, :func:`adaptdrive.learn.td.n_step_td`) define the critic loss
+   L_V = mean_t delta_t^2 / 2 (semi-gradient: the targets are detached) and
+   phi'_i = phi - omega * grad_phi L_V, i.e. V(s_t) moves by omega * delta_t (eq. 5).
+2. Policy improvement (eq. 7-8): with the *same* delta_t, detached (and standardised when
+   ``InnerConfig.normalize_delta``), J = mean_t log pi_theta(a_t|s_t) delta_t + c * entropy and
+   theta'_i = theta + alpha * grad_theta J (eq. 8; the paper's sum over t is a mean here so that
+   alpha does not scale with the segment length H x envs). The gradient is clipped to
+   ``InnerConfig.max_grad_norm`` (0: no clip); the clip is differentiable.
+
+Both steps use delta_t of the pre-step critic phi, as in one-step actor-critic (A2C): the paper's
+evaluate-then-improve order holds across inner steps (step j+1 uses phi'_j).
+
+``create_graph=True`` keeps the graph of the inner gradients (second-order meta-gradients);
+``keys``/``value_keys`` restrict which parameters are adapted (head-only/ANIL); ``lrs`` give
+per-parameter step sizes (Meta-SGD). :func:`inner_step` is what meta-training, Pre-RL's update
+rule and test-time adaptation share.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from adaptdrive.config import InnerConfig
+from adaptdrive.learn.policy import Networks, Params, policy_dist, values
+from adaptdrive.learn.td import bootstrap_from_values, n_step_td
+from adaptdrive.sampling.base import Segment
+
+
+@dataclass
+class SegmentTensors:
+    """A :class:`~adaptdrive.sampling.base.Segment` as tensors on the learner's device.
+
+    ``obs`` is flat ``(T*E, C, H, W)`` (row ``t * E + e``) and scaled to [0, 1]; ``boot_obs``
+    holds ``last_obs`` (E rows) then the F ``final_obs``, whose flat step indices are
+    ``final_index``.
+    """
+
+    obs: Tensor
+    actions: Tensor
+    rewards: Tensor
+    terminated: Tensor
+    truncated: Tensor
+    boot_obs: Tensor
+    final_index: Tensor
+    T: int
+    E: int
+
+    @property
+    def steps(self) -> int:
+        """Env steps T x E."""
+        return self.T * self.E
+
+    def segment_return(self) -> float:
+        """Sum of rewards per env (a return estimate that needs no finished episode)."""
+        return float(self.rewards.sum().item()) / self.E
+
+
+def segment_tensors(seg: Segment, nets: Networks) -> SegmentTensors:
+    """Convert a segment once (reused by every inner step and the outer loss)."""
+    T, E = seg.rewards.shape
+    keys = sorted(seg.final_obs)
+    finals = [seg.final_obs[k] for k in keys]
+    boot = np.concatenate([seg.last_obs] + ([np.stack(finals)] if finals else []), 0)
+    dev = nets.device
+    return SegmentTensors(
+        obs=nets.to_input(seg.obs.reshape((T * E,) + seg.obs.shape[2:])),
+        actions=torch.as_tensor(seg.actions.reshape(T * E, -1), device=dev).to(nets.dtype),
+        rewards=torch.as_tensor(seg.rewards, device=dev).to(nets.dtype),
+        terminated=torch.as_tensor(seg.terminated, device=dev),
+        truncated=torch.as_tensor(seg.truncated, device=dev),
+        boot_obs=nets.to_input(boot),
+        final_index=torch.as_tensor([t * E + e for t, e in keys], dtype=torch.long, device=dev),
+        T=T, E=E)
+
+
+def td_errors(nets: Networks, phi: Params, batch: SegmentTensors, inner: InnerConfig,
+              theta: Params | None = None) -> tuple[Tensor, Tensor]:
+    """n-step TD targets (detached) and errors (eq. 6) of ``batch`` under V_phi, both ``(T, E)``.
+
+    One value forward over the segment's observations plus its bootstrap observations.
+    """
+    v_all = values(nets, phi, torch.cat([batch.obs, batch.boot_obs], 0), theta)
+    n = batch.steps
+    v = v_all[:n].reshape(batch.T, batch.E)
+    boot = bootstrap_from_values(v.detach(), v_all[n:n + batch.E].detach(), v_all[n + batch.E:].detach(),
+                                 batch.final_index)
+    targets, _ = n_step_td(batch.rewards, v.detach(), boot, batch.terminated, batch.truncated,
+                           inner.gamma, inner.n_step)
+    return targets, targets - v
+
+
+def standardise(x: Tensor, eps: float = 1e-8) -> Tensor:
+    """(x - mean) / std over all entries (returns x - mean when there is one entry)."""
+    if x.numel() < 2:
+        return x - x.mean()
+    return (x - x.mean()) / (x.std() + eps)
+
+
+def advantages(deltas: Tensor, inner: InnerConfig) -> Tensor:
+    """Detached TD errors used as advantages (standardised per ``InnerConfig.normalize_delta``)."""
+    adv = deltas.detach().reshape(-1)
+    return standardise(adv) if inner.normalize_delta else adv
+
+
+def policy_objective(nets: Networks, theta: Params, batch: SegmentTensors, adv: Tensor,
+                     entropy_coef: float) -> tuple[Tensor, Tensor]:
+    """J(theta) = mean_t log pi_theta(a_t|s_t) adv_t + c * mean entropy (eq. 7), and the log-probs."""
+    dist = policy_dist(nets, theta, batch.obs)
+    logp = dist.log_prob(batch.actions)
+    obj = (logp * adv).mean()
+    if entropy_coef:
+        obj = obj + entropy_coef * dist.entropy().mean()
+    return obj, logp
+
+
+def clip_by_norm(grads: Sequence[Tensor], max_norm: float) -> tuple[list[Tensor], Tensor]:
+    """Scale ``grads`` so their global L2 norm is at most ``max_norm`` (0: unchanged); differentiable."""
+    norm = torch.sqrt(sum((g * g).sum() for g in grads))
+    if max_norm and max_norm > 0:
+        scale = torch.clamp(max_norm / (norm + 1e-12), max=1.0)
+        return [g * scale for g in grads], norm
+    return list(grads), norm
+
+
+@dataclass
+class InnerResult:
+    """Adapted parameters of one inner step and what it measured."""
+
+    theta: Params
+    phi: Params
+    logp: Tensor  # log pi_theta(a_t|s_t) of the pre-step segment, in theta's graph (for DiCE)
+    critic_loss: float
+    objective: float
+    grad_norm: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def inner_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors, inner: InnerConfig, *,
+               create_graph: bool = False, keys: Sequence[str] | None = None,
+               value_keys: Sequence[str] | None = None, lrs: Params | None = None,
+               value_lrs: Params | None = None, retain_graph: bool = False) -> InnerResult:
+    """One policy-evaluation and policy-improvement step (eq. 5-8); see the module docstring.
+
+    Args:
+        nets: the networks.
+        theta: policy parameters (leaves or already adapted tensors).
+        phi: value parameters.
+        batch: the segment collected with pi_theta on this task.
+        inner: step sizes alpha and omega, gamma, n, entropy, normalisation, clipping.
+        create_graph: keep the graph of the inner gradients (second-order meta-gradient). Without
+            it theta' = theta + alpha * g with g a constant (first-order: d theta'/d theta = I).
+        keys: policy parameters to adapt (default all); the others are passed through unchanged.
+        value_keys: value parameters to adapt (default all).
+        lrs: per-parameter policy step sizes (Meta-SGD), replacing alpha.
+        value_lrs: per-parameter value step sizes (Meta-SGD), replacing omega.
+        retain_graph: keep the forward graph of ``logp`` alive (needed for the DiCE term).
+
+    Returns:
+        :class:`InnerResult` with theta'_i, phi'_i.
+    """
+    keys = list(nets.policy_keys if keys is None else keys)
+    value_keys = list(nets.value_keys if value_keys is None else value_keys)
+    # policy evaluation (eq. 5-6)
+    _, deltas = td_errors(nets, phi, batch, inner, theta)
+    critic_loss = 0.5 * (deltas * deltas).mean()
+    new_phi = dict(phi)
+    if value_keys and (inner.omega > 0 or value_lrs is not None):
+        g_phi = torch.autograd.grad(critic_loss, [phi[k] for k in value_keys], create_graph=create_graph,
+                                    allow_unused=True)
+        for k, g in zip(value_keys, g_phi, strict=False):
+            if g is None:
+                continue
+            step = value_lrs[k] if value_lrs is not None else inner.omega
+            new_phi[k] = phi[k] - step * g
+    # policy improvement (eq. 7-8)
+    obj, logp = policy_objective(nets, theta, batch, advantages(deltas, inner), inner.entropy_coef)
+    g_theta = torch.autograd.grad(obj, [theta[k] for k in keys], create_graph=create_graph,
+                                  retain_graph=create_graph or retain_graph, allow_unused=True)
+    g_theta = [torch.zeros_like(theta[k]) if g is None else g for k, g in zip(keys, g_theta, strict=False)]
+    g_theta, norm = clip_by_norm(g_theta, inner.max_grad_norm)
+    new_theta = dict(theta)
+    for k, g in zip(keys, g_theta, strict=False):
+        step = lrs[k] if lrs is not None else inner.alpha
+        new_theta[k] = theta[k] + step * g
+    return InnerResult(theta=new_theta, phi=new_phi, logp=logp, critic_loss=float(critic_loss.detach()),
+                       objective=float(obj.detach()), grad_norm=float(norm.detach()))
+
+
+@dataclass
+class IterationStats:
+    """What one learner iteration (meta or Pre-RL) did; the trainer logs :meth:`as_dict`.
+
+    Vocabulary: an *iteration* is one update of the initialisation; ``env_steps`` counts every
+    env step it collected (inner and validation segments).
+    """
+
+    env_steps: int = 0
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    time_sample: float = 0.0
+    time_inner: float = 0.0
+    time_outer: float = 0.0
+    values: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, float]:
+        """Namespaced scalars: ``meta/...``, ``critic/...``, ``rollout/...``, ``time/...``."""
+        out = dict(self.values)
+        out["rollout/env_steps"] = float(self.env_steps)
+        out["rollout/episodes"] = float(len(self.episodes))
+        if self.episodes:
+            out["rollout/episode_reward"] = float(np.mean([float(e.get("episode_reward") or 0.0)
+                                                           for e in self.episodes]))
+            out["rollout/success_rate"] = float(np.mean([bool(e.get("success")) for e in self.episodes]))
+        out["time/sample_s"] = self.time_sample
+        out["time/inner_s"] = self.time_inner
+        out["time/outer_s"] = self.time_outer
+        total = self.time_sample + self.time_inner + self.time_outer
+        out["time/sps"] = self.env_steps / total if total > 0 else 0.0
+        return out

@@ -1,0 +1,453 @@
+"""Outer loop (eq. 9): MAML over a meta-batch of tasks, with four meta-gradient variants.
+
+One meta-iteration on tasks T_1..T_M (:meth:`MetaLearner.iteration`):
+
+1. Collect a segment on every task with pi_theta (one ``sampler.collect`` for all tasks) and run
+   the inner step (eq. 5-8, :func:`adaptdrive.learn.inner.inner_step`) per task: theta'_i, phi'_i.
+   With ``InnerConfig.steps = k > 1`` this repeats k times, each on a fresh segment collected with
+   the current theta'_i (``fresh_data=True``) or all on the first segment (``fresh_data=False``).
+2. Collect a validation segment on every task with pi_{theta'_i}.
+3. Meta-objective (eq. 9): R_{T_i}(theta'_i) is estimated by the policy-gradient surrogate
+   mean_t log pi_{theta'_i}(a_t|s_t) A_t on the validation segment, with A_t the n-step TD errors
+   of the adapted critic phi'_i (detached, standardised like the inner step), differentiated
+   through the inner update back to theta. The critic initialisation phi is meta-trained with its
+   own outer loss: the validation TD error of the adapted critic, mean delta'^2 / 2, through
+   phi'_i = phi - omega grad L_V (second-order for the second-order variants, first-order for
+   ``first_order``). Both losses are averaged over tasks; Adam steps theta (beta) and phi
+   (``MetaConfig.critic_lr``) after clipping each gradient to ``MetaConfig.max_grad_norm``.
+
+Variants (``MetaConfig.variant``):
+
+* ``second_order``: create_graph through the inner gradients (exact MAML meta-gradient of the
+  surrogate).
+* ``first_order``: FOMAML; the inner gradient is a constant, so d theta'/d theta = I.
+* ``head_only``: ANIL; the inner loop adapts only the policy head (``Networks.head_keys``) and the
+  value head; second-order through those, far cheaper than full second order.
+* ``meta_sgd``: Meta-SGD; a learned step size per parameter entry (initialised at alpha / omega)
+  replaces alpha and omega, meta-trained by the same outer losses (second-order).
+
+DiCE (``MetaConfig.dice``): the surrogate above ignores that theta also chose the pre-update
+segment. The DiCE-corrected objective adds, per task, (MB(S_i) - 1) * (R_i - b) with the magic
+box MB(x) = exp(x - stop_grad(x)) (value 1, gradient grad x), S_i = the per-step mean of
+log pi_theta(a|s) over the task's pre-update segment(s), R_i the validation segment return per
+env and b its mean over the meta-batch (a baseline; standardised by the meta-batch std when
+``InnerConfig.normalize_delta``). Its value is 0; its gradient is the missing term
+(R_i - b) grad S_i. With a meta-batch of one task the term is 0. Using the per-step mean (not the
+sum) of log pi is a documented rescaling that keeps the term on the surrogate's scale.
+
+Non-finite meta-losses or meta-gradients are rejected (:class:`MetaLearner` docs).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from adaptdrive.config import InnerConfig, MetaConfig
+from adaptdrive.errors import ConfigError, NonFiniteError
+from adaptdrive.learn.inner import (
+    InnerResult,
+    IterationStats,
+    SegmentTensors,
+    advantages,
+    inner_step,
+    policy_objective,
+    segment_tensors,
+    td_errors,
+)
+from adaptdrive.learn.policy import Networks, Params, make_act_fn
+from adaptdrive.sampling.base import Sampler, Segment
+from adaptdrive.tasks import DrivingTask
+
+#: Stats of one meta-iteration (same fields as Pre-RL's).
+MetaStats = IterationStats
+
+VARIANTS = ("second_order", "first_order", "head_only", "meta_sgd")
+
+
+@dataclass
+class VariantSpec:
+    """How a meta-gradient variant runs the inner step."""
+
+    create_graph: bool
+    keys: tuple[str, ...] | None
+    value_keys: tuple[str, ...] | None
+    learned_lrs: bool
+
+
+def variant_spec(nets: Networks, variant: str) -> VariantSpec:
+    """Inner-step settings of ``variant`` (see the module docstring).
+
+    Raises:
+        ConfigError: unknown variant.
+    """
+    if variant == "second_order":
+        return VariantSpec(True, None, None, False)
+    if variant == "first_order":
+        return VariantSpec(False, None, None, False)
+    if variant == "head_only":
+        return VariantSpec(True, tuple(nets.head_keys), tuple(nets.value_head_keys), False)
+    if variant == "meta_sgd":
+        return VariantSpec(True, None, None, True)
+    raise ConfigError("meta.variant", variant, "must be one of " + ", ".join(VARIANTS))
+
+
+def magic_box(x: Tensor) -> Tensor:
+    """DiCE's magic box: value 1, gradient ``grad x`` (exp(x - stop_grad(x)))."""
+    return torch.exp(x - x.detach())
+
+
+def adapt_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors, inner: InnerConfig,
+               spec: VariantSpec, lrs: Params | None = None, value_lrs: Params | None = None,
+               dice: bool = False) -> InnerResult:
+    """One inner step of task i under a meta-gradient variant (eq. 5-8)."""
+    return inner_step(nets, theta, phi, batch, inner, create_graph=spec.create_graph, keys=spec.keys,
+                      value_keys=spec.value_keys, lrs=lrs if spec.learned_lrs else None,
+                      value_lrs=value_lrs if spec.learned_lrs else None, retain_graph=dice)
+
+
+def dice_weights(val_batches: Sequence[SegmentTensors], normalize: bool) -> list[float]:
+    """(R_i - b) per task for the DiCE term: validation returns minus their meta-batch mean."""
+    r = np.array([b.segment_return() for b in val_batches], np.float64)
+    w = r - r.mean()
+    if normalize and len(r) > 1:
+        w = w / (r.std() + 1e-8)
+    return [float(x) for x in w]
+
+
+def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors, inner: InnerConfig,
+                      pre_logp_mean: Tensor | None = None, dice_weight: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Outer losses of one task: (policy loss = -surrogate of R_{T_i}(theta'_i) [+ DiCE], critic loss).
+
+    Args:
+        nets: the networks.
+        adapted: theta'_i, phi'_i from the inner loop.
+        val: validation segment collected with pi_{theta'_i}.
+        inner: gamma, n, normalisation, entropy (the entropy bonus is not part of the outer loss).
+        pre_logp_mean: S_i for DiCE (sum over inner steps of the mean pre-update log-prob).
+        dice_weight: (R_i - b) for DiCE (0: no DiCE term).
+    """
+    _, deltas = td_errors(nets, adapted.phi, val, inner, adapted.theta)
+    critic = 0.5 * (deltas * deltas).mean()
+    surrogate, _ = policy_objective(nets, adapted.theta, val, advantages(deltas, inner), 0.0)
+    if pre_logp_mean is not None and dice_weight:
+        surrogate = surrogate + (magic_box(pre_logp_mean) - 1.0) * dice_weight
+    return -surrogate, critic
+
+
+def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Sequence[SegmentTensors],
+                  val_batches: Sequence[SegmentTensors], inner: InnerConfig, meta: MetaConfig,
+                  lrs: Params | None = None, value_lrs: Params | None = None) -> dict[str, float]:
+    """Accumulate the meta-gradient (eq. 9) into ``.grad`` of theta, phi (and the step sizes).
+
+    All ``inner.steps`` inner steps run on ``pre_batches[i]`` (``fresh_data=False`` semantics):
+    this is the data-given core that :class:`MetaLearner` runs with collection in between, exposed
+    for gradient checks and the benchmark. Losses are averaged over tasks; one backward per task.
+
+    Returns:
+        ``{'loss': policy outer loss, 'critic_loss': ...}`` averaged over tasks.
+    """
+    spec = variant_spec(nets, meta.variant)
+    results = []
+    for batch in pre_batches:
+        th, ph, s = theta, phi, None
+        for _ in range(inner.steps):
+            res = adapt_step(nets, th, ph, batch, inner, spec, lrs, value_lrs, meta.dice)
+            th, ph = res.theta, res.phi
+            s = res.logp.mean() if s is None else s + res.logp.mean()
+        results.append((res, s))
+    return outer_backward(nets, results, val_batches, inner, meta.dice)
+
+
+def outer_backward(nets: Networks, results: Sequence[tuple[InnerResult, Tensor | None]],
+                   val_batches: Sequence[SegmentTensors], inner: InnerConfig, dice: bool) -> dict[str, float]:
+    """Per-task outer losses, each back-propagated at once (frees its graph); grads accumulate."""
+    m = len(results)
+    weights = dice_weights(val_batches, inner.normalize_delta) if dice else [0.0] * m
+    loss_sum, critic_sum = 0.0, 0.0
+    for (res, s), val, w in zip(results, val_batches, weights, strict=False):
+        pl, cl = task_outer_losses(nets, res, val, inner, s if dice else None, w)
+        ((pl + cl) / m).backward()
+        loss_sum += float(pl.detach())
+        critic_sum += float(cl.detach())
+    return {"loss": loss_sum / m, "critic_loss": critic_sum / m}
+
+
+def derive_seeds(seed: int, count: int) -> list[int]:
+    """``count`` distinct 31-bit seeds derived from one iteration seed."""
+    return [int(s) % (2**31 - 1) for s in np.random.SeedSequence(int(seed)).generate_state(count)]
+
+
+def _segment_summary(segs: Sequence[Segment]) -> tuple[float, float | None]:
+    ret = float(np.mean([s.rewards.sum() / s.rewards.shape[1] for s in segs]))
+    eps = [e for s in segs for e in s.episodes]
+    return ret, (float(np.mean([bool(e.get("success")) for e in eps])) if eps else None)
+
+
+def _grad_norm(params: Sequence[Tensor]) -> float:
+    gs = [p.grad for p in params if p.grad is not None]
+    if not gs:
+        return 0.0
+    return float(torch.sqrt(sum((g.detach() ** 2).sum() for g in gs)))
+
+
+def _all_finite(params: Params) -> bool:
+    return all(bool(torch.isfinite(v).all()) for v in params.values())
+
+
+def _finite(params: Sequence[Tensor]) -> bool:
+    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+
+
+class OuterState:
+    """Backoff bookkeeping shared by the meta and Pre-RL learners (non-finite updates)."""
+
+    def __init__(self, max_rejections: int) -> None:
+        self.backoff = 1.0
+        self.consecutive = 0
+        self.rejected = 0
+        self.max_rejections = max_rejections
+
+    def reject(self, what: str) -> None:
+        """Record a rejected update and halve the step size; raise after too many in a row.
+
+        Raises:
+            NonFiniteError: ``max_rejections`` consecutive rejections.
+        """
+        self.backoff *= 0.5
+        self.consecutive += 1
+        self.rejected += 1
+        if self.consecutive >= self.max_rejections:
+            raise NonFiniteError(f"{what} was NaN/inf in {self.consecutive} consecutive iterations "
+                                 f"(step sizes already scaled by {self.backoff:g}); lower the step sizes "
+                                 "(meta.beta, inner.alpha, inner.omega) or check the rewards")
+
+    def accept(self) -> None:
+        self.consecutive = 0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"backoff": self.backoff, "consecutive": self.consecutive, "rejected": self.rejected}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.backoff = float(state["backoff"])
+        self.consecutive = int(state["consecutive"])
+        self.rejected = int(state["rejected"])
+
+
+def set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    """Set the learning rate of every parameter group."""
+    for g in opt.param_groups:
+        g["lr"] = lr
+
+
+def load_params(dst: Params, src: dict[str, Tensor]) -> None:
+    """Copy ``src`` into the existing tensors of ``dst`` in place (optimizers keep their references)."""
+    with torch.no_grad():
+        for k, v in dst.items():
+            v.copy_(src[k].to(v.device, v.dtype))
+
+
+class MetaLearner:
+    """MAML meta-training of the policy and critic initialisations (eq. 9); see the module docstring.
+
+    Args:
+        nets: the networks (:func:`adaptdrive.learn.policy.build_networks`).
+        inner: inner-loop settings (alpha, omega, n, H = segment_steps, k = steps, fresh_data).
+        meta: outer-loop settings (beta, critic_lr, variant, dice, max_grad_norm).
+        device: torch device (must be the networks' device).
+        seed: initialisation seed of theta and phi.
+        envs_per_task: parallel envs per task in each collection (``SamplerConfig.envs_per_task``).
+        max_rejections: consecutive non-finite updates tolerated before :class:`NonFiniteError`.
+
+    Example::
+
+        nets = build_networks(env_cfg.obs_shape, ModelConfig())
+        learner = MetaLearner(nets, InnerConfig(), MetaConfig(variant="head_only"))
+        for it in range(10):
+            stats = learner.iteration(sampler, taskset.seen[:4], seed=it)
+            print(stats.as_dict()["meta/post_adapt_return"])
+    """
+
+    def __init__(self, nets: Networks, inner: InnerConfig, meta: MetaConfig, *, device: str | torch.device = "cpu",
+                 seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5) -> None:
+        if torch.device(device) != nets.device:
+            raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
+        self.nets, self.inner, self.meta = nets, inner, meta
+        self.spec = variant_spec(nets, meta.variant)
+        self.envs_per_task = int(envs_per_task)
+        self.theta, self.phi = nets.init_params(seed)
+        self.lrs: Params = {}
+        self.value_lrs: Params = {}
+        if self.spec.learned_lrs:
+            self.lrs = {k: torch.full_like(v.detach(), inner.alpha).requires_grad_(True) for k, v in self.theta.items()}
+            self.value_lrs = {k: torch.full_like(v.detach(), inner.omega).requires_grad_(True)
+                              for k, v in self.phi.items()}
+        self.opt_theta = torch.optim.Adam(list(self.theta.values()) + list(self.lrs.values()), lr=meta.beta)
+        self.opt_phi = torch.optim.Adam(list(self.phi.values()) + list(self.value_lrs.values()), lr=meta.critic_lr)
+        self.generator = torch.Generator(device=nets.device)
+        self.generator.manual_seed(seed)
+        self.outer = OuterState(max_rejections)
+        self.iterations = 0
+
+    # ------------------------------------------------------------------ state
+    def params(self) -> tuple[Params, Params]:
+        """Detached copies of the current initialisation (theta, phi)."""
+        return ({k: v.detach().clone() for k, v in self.theta.items()},
+                {k: v.detach().clone() for k, v in self.phi.items()})
+
+    def state_dict(self) -> dict[str, Any]:
+        """theta, phi, Meta-SGD step sizes, both Adam states, the generator, backoff, iteration count."""
+        return {"theta": {k: v.detach().clone() for k, v in self.theta.items()},
+                "phi": {k: v.detach().clone() for k, v in self.phi.items()},
+                "lrs": {k: v.detach().clone() for k, v in self.lrs.items()},
+                "value_lrs": {k: v.detach().clone() for k, v in self.value_lrs.items()},
+                "opt_theta": copy.deepcopy(self.opt_theta.state_dict()),
+                "opt_phi": copy.deepcopy(self.opt_phi.state_dict()),
+                "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
+                "iterations": self.iterations, "variant": self.meta.variant}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict` (same networks and variant).
+
+        Raises:
+            ConfigError: the state was saved with another meta-gradient variant.
+        """
+        if state.get("variant", self.meta.variant) != self.meta.variant:
+            raise ConfigError("meta.variant", self.meta.variant,
+                              f"the checkpoint was trained with {state['variant']!r}; use that variant to resume")
+        load_params(self.theta, state["theta"])
+        load_params(self.phi, state["phi"])
+        load_params(self.lrs, state["lrs"])
+        load_params(self.value_lrs, state["value_lrs"])
+        self.opt_theta.load_state_dict(copy.deepcopy(state["opt_theta"]))
+        self.opt_phi.load_state_dict(copy.deepcopy(state["opt_phi"]))
+        self.generator.set_state(state["generator"])
+        self.outer.load_state_dict(state["outer"])
+        self.iterations = int(state["iterations"])
+
+    # ------------------------------------------------------------------ iteration
+    def _collect(self, sampler: Sampler, thetas: Sequence[Params], tasks: Sequence[DrivingTask],
+                 seed: int) -> list[Segment]:
+        act = make_act_fn(self.nets, thetas, self.nets.device, generator=self.generator)
+        return sampler.collect(act, tasks, self.inner.segment_steps, envs_per_task=self.envs_per_task, seed=seed)
+
+    def iteration(self, sampler: Sampler, tasks: Sequence[DrivingTask], seed: int) -> MetaStats:
+        """One meta-iteration on ``tasks`` (the meta-batch); reproducible given ``seed`` and the state.
+
+        Raises:
+            ConfigError: empty task list.
+            NonFiniteError: too many consecutive non-finite meta-updates.
+        """
+        if not tasks:
+            raise ConfigError("tasks", [], "a meta-iteration needs at least one task")
+        k = self.inner.steps
+        seeds = derive_seeds(seed, k + 2)
+        self.generator.manual_seed(seeds[-1])
+        stats = MetaStats()
+        m = len(tasks)
+        current: list[tuple[Params, Params]] = [(self.theta, self.phi)] * m
+        s_pre: list[Tensor | None] = [None] * m
+        results: list[InnerResult] = []
+        batches: list[SegmentTensors] = []
+        inner_info: dict[str, list[float]] = {"critic": [], "obj": [], "norm": []}
+        pre_summary = (0.0, None)
+        for step in range(k):
+            if step == 0 or self.inner.fresh_data:
+                t0 = time.perf_counter()
+                segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[step])
+                stats.time_sample += time.perf_counter() - t0
+                self._record(stats, segs, "pre", step)
+                if step == 0:
+                    pre_summary = _segment_summary(segs)
+                batches = [segment_tensors(s, self.nets) for s in segs]
+            t0 = time.perf_counter()
+            results = []
+            for i in range(m):
+                res = adapt_step(self.nets, current[i][0], current[i][1], batches[i], self.inner, self.spec,
+                                 self.lrs, self.value_lrs, self.meta.dice)
+                results.append(res)
+                current[i] = (res.theta, res.phi)
+                s_pre[i] = res.logp.mean() if s_pre[i] is None else s_pre[i] + res.logp.mean()
+                inner_info["critic"].append(res.critic_loss)
+                inner_info["obj"].append(res.objective)
+                inner_info["norm"].append(res.grad_norm)
+            stats.time_inner += time.perf_counter() - t0
+        if not all(_all_finite(th) and _all_finite(ph) for th, ph in current):
+            # theta'_i is NaN/inf: no validation rollout with it; reject the whole update
+            stats.values = self._reject({"meta/loss": float("nan"), "critic/loss": float("nan")})
+            self.iterations += 1
+            return stats
+        t0 = time.perf_counter()
+        val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k])
+        stats.time_sample += time.perf_counter() - t0
+        self._record(stats, val_segs, "post", k)
+        post_summary = _segment_summary(val_segs)
+        t0 = time.perf_counter()
+        val_batches = [segment_tensors(s, self.nets) for s in val_segs]
+        self.opt_theta.zero_grad(set_to_none=True)
+        self.opt_phi.zero_grad(set_to_none=True)
+        losses = outer_backward(self.nets, list(zip(results, s_pre, strict=False)), val_batches, self.inner, self.meta.dice)
+        v = self._step(losses)
+        stats.time_outer += time.perf_counter() - t0
+        v.update({"meta/pre_adapt_return": pre_summary[0], "meta/post_adapt_return": post_summary[0],
+                  "meta/inner_objective": float(np.mean(inner_info["obj"])),
+                  "meta/inner_grad_norm": float(np.mean(inner_info["norm"])),
+                  "critic/inner_loss": float(np.mean(inner_info["critic"])),
+                  "meta/tasks": float(m)})
+        if pre_summary[1] is not None:
+            v["meta/pre_adapt_success"] = pre_summary[1]
+        if post_summary[1] is not None:
+            v["meta/post_adapt_success"] = post_summary[1]
+        if self.lrs:
+            v["meta/inner_lr_mean"] = float(torch.cat([x.detach().reshape(-1) for x in self.lrs.values()]).mean())
+        stats.values = v
+        self.iterations += 1
+        return stats
+
+    def _step(self, losses: dict[str, float]) -> dict[str, float]:
+        pol = list(self.theta.values()) + list(self.lrs.values())
+        val = list(self.phi.values()) + list(self.value_lrs.values())
+        gn, cgn = _grad_norm(pol), _grad_norm(val)
+        out = {"meta/loss": losses["loss"], "critic/loss": losses["critic_loss"], "meta/grad_norm": gn,
+               "critic/grad_norm": cgn}
+        finite = (np.isfinite(losses["loss"]) and np.isfinite(losses["critic_loss"]) and np.isfinite(gn)
+                  and np.isfinite(cgn) and _finite(pol) and _finite(val))
+        if not finite:
+            return self._reject(out)
+        self.outer.accept()
+        if self.meta.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(pol, self.meta.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(val, self.meta.max_grad_norm)
+        set_lr(self.opt_theta, self.meta.beta * self.outer.backoff)
+        set_lr(self.opt_phi, self.meta.critic_lr * self.outer.backoff)
+        self.opt_theta.step()
+        self.opt_phi.step()
+        out["meta/rejected"] = 0.0
+        out["meta/lr_backoff"] = self.outer.backoff
+        return out
+
+    def _reject(self, out: dict[str, float]) -> dict[str, float]:
+        """Drop the gradients (parameters untouched), halve the step sizes, maybe raise."""
+        self.opt_theta.zero_grad(set_to_none=True)
+        self.opt_phi.zero_grad(set_to_none=True)
+        out["meta/rejected"] = 1.0
+        self.outer.reject("the meta-loss or meta-gradient")
+        out["meta/lr_backoff"] = self.outer.backoff
+        return out
+
+    @staticmethod
+    def _record(stats: MetaStats, segs: Sequence[Segment], phase: str, step: int) -> None:
+        for s in segs:
+            stats.env_steps += s.steps
+            for e in s.episodes:
+                rec = dict(e)
+                rec.setdefault("task", s.task.name)
+                rec["phase"] = phase
+                rec["inner_step"] = step
+                stats.episodes.append(rec)

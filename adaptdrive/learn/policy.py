@@ -1,0 +1,270 @@
+"""CNN policy pi_theta and CNN value V_phi (the paper's "NN controller"), as functional parameters.
+
+The networks are torch modules used only as *templates*: their parameters live in plain
+``dict[str, Tensor]`` (theta for the policy, phi for the value) and every forward pass goes through
+:func:`torch.func.functional_call`, so an adapted parameter set theta'_i = theta + alpha g (eq. 8)
+is just another dict whose tensors stay in the autograd graph of theta -- no deep copy of a module.
+
+Policy: a diagonal Gaussian over (steering, throttle/brake). Its mean is ``tanh``-bounded to
+[-1, 1] and its log standard deviation is a state-independent parameter (clamped below at
+``ModelConfig.min_log_std``). Actions are sampled from the *unsquashed* Gaussian and the sampler
+clips them to [-1, 1] before the env sees them; ``Segment.actions`` keeps the raw sample, so
+``log pi(a|s)`` is the exact Gaussian log-density of what was sampled (no tanh Jacobian needed).
+
+Architecture (both networks): conv layers ``ModelConfig.channels`` (kernel 5 for the first layer,
+3 after, stride 2, 'same'-style padding, ReLU), a fully connected layer of ``ModelConfig.hidden``
+units (ReLU), then a linear head (policy: ``mu`` and ``log_std``; value: ``v``). The *head* --
+the parameters the head-only (ANIL) variant adapts -- is :attr:`Networks.head_keys`
+(``mu.weight, mu.bias, log_std``) and :attr:`Networks.value_head_keys` (``v.weight, v.bias``).
+
+With ``ModelConfig.shared_encoder`` the value network has no encoder of its own: it reads the
+policy encoder's features (from theta, *detached*, so the encoder is trained by the policy
+objective only) and phi holds only the value MLP; pass ``theta`` to :func:`values` then.
+
+Observations are ``(B, C, H, W)`` uint8 rasters scaled by 1/255.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.func import functional_call
+
+from adaptdrive.config import ModelConfig
+from adaptdrive.errors import ConfigError
+from adaptdrive.sampling.base import ActFn
+
+Params = dict[str, Tensor]
+
+
+class ConvEncoder(nn.Module):
+    """Conv stack (kernel 5 then 3, stride 2, ReLU) and a fully connected layer."""
+
+    def __init__(self, obs_shape: tuple[int, int, int], channels: Sequence[int], hidden: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = obs_shape[0]
+        for i, c in enumerate(channels):
+            k = 5 if i == 0 else 3
+            layers += [nn.Conv2d(c_in, c, k, stride=2, padding=k // 2), nn.ReLU()]
+            c_in = c
+        self.conv = nn.Sequential(*layers)
+        with torch.no_grad():
+            flat = int(self.conv(torch.zeros(1, *obs_shape)).numel())
+        self.fc = nn.Linear(flat, hidden)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.relu(self.fc(self.conv(x).flatten(1)))
+
+
+class PolicyNet(nn.Module):
+    """Encoder, mean head ``mu`` (tanh-bounded) and state-independent ``log_std``."""
+
+    def __init__(self, obs_shape: tuple[int, int, int], model: ModelConfig, action_dim: int) -> None:
+        super().__init__()
+        self.encoder = ConvEncoder(obs_shape, model.channels, model.hidden)
+        self.mu = nn.Linear(model.hidden, action_dim)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(model.init_log_std)))
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        return torch.tanh(self.mu(self.encoder(x))), self.log_std
+
+
+class ValueNet(nn.Module):
+    """Encoder (absent with a shared encoder: it then takes features) and scalar head ``v``."""
+
+    def __init__(self, obs_shape: tuple[int, int, int], model: ModelConfig) -> None:
+        super().__init__()
+        self.shared = model.shared_encoder
+        if self.shared:
+            self.fc = nn.Linear(model.hidden, model.hidden)
+        else:
+            self.encoder = ConvEncoder(obs_shape, model.channels, model.hidden)
+        self.v = nn.Linear(model.hidden, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = torch.relu(self.fc(x)) if self.shared else self.encoder(x)
+        return self.v(h).squeeze(-1)
+
+
+@dataclass
+class Networks:
+    """Module templates plus what is needed to build and use functional parameters.
+
+    Build it with :func:`build_networks`; get fresh parameters with :meth:`init_params`.
+    """
+
+    obs_shape: tuple[int, int, int]
+    model: ModelConfig
+    action_dim: int
+    device: torch.device
+    dtype: torch.dtype
+    seed: int
+    policy: PolicyNet
+    value: ValueNet
+    head_keys: tuple[str, ...] = ("mu.weight", "mu.bias", "log_std")
+    value_head_keys: tuple[str, ...] = ("v.weight", "v.bias")
+    policy_keys: tuple[str, ...] = field(default_factory=tuple)
+    value_keys: tuple[str, ...] = field(default_factory=tuple)
+
+    def init_params(self, seed: int | None = None) -> tuple[Params, Params]:
+        """Fresh leaf tensors (requires_grad) for the policy theta and the value phi.
+
+        Args:
+            seed: initialisation seed (default: the seed given to :func:`build_networks`). The
+                global torch RNG is left untouched.
+
+        Returns:
+            ``(theta, phi)``.
+        """
+        s = self.seed if seed is None else int(seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(s)
+            pol = PolicyNet(self.obs_shape, self.model, self.action_dim)
+            val = ValueNet(self.obs_shape, self.model)
+            with torch.no_grad():
+                pol.mu.weight.mul_(0.01)  # near-zero initial mean, as is usual for Gaussian policies
+                pol.mu.bias.zero_()
+        theta = {k: v.detach().to(self.device, self.dtype).clone().requires_grad_(True)
+                 for k, v in pol.named_parameters()}
+        phi = {k: v.detach().to(self.device, self.dtype).clone().requires_grad_(True)
+               for k, v in val.named_parameters()}
+        return theta, phi
+
+    def to_input(self, obs: np.ndarray | Tensor) -> Tensor:
+        """uint8 ``(B, C, H, W)`` observations as a float tensor in [0, 1] on the device."""
+        x = torch.as_tensor(obs, device=self.device)
+        if x.dtype == torch.uint8:
+            return x.to(self.dtype) / 255.0
+        return x.to(self.dtype)
+
+
+def build_networks(obs_shape: tuple[int, int, int], model: ModelConfig, action_dim: int = 2,
+                   device: str | torch.device = "cpu", seed: int = 0,
+                   dtype: torch.dtype = torch.float32) -> Networks:
+    """Build the policy and value templates for observations of ``obs_shape`` (C, H, W).
+
+    Args:
+        obs_shape: observation shape (C, H, W).
+        model: architecture (:class:`~adaptdrive.config.ModelConfig`).
+        action_dim: action dimensions (2: steering, throttle/brake).
+        device: 'cpu' (default) or a CUDA device.
+        seed: default seed of :meth:`Networks.init_params`.
+        dtype: parameter dtype (float64 for gradient checks).
+
+    Raises:
+        ConfigError: an empty channel list or an observation too small for the conv stack.
+    """
+    if len(obs_shape) != 3 or min(obs_shape) < 1:
+        raise ConfigError("obs_shape", obs_shape, "must be (C, H, W) with positive sizes")
+    if not model.channels or min(model.channels) < 1:
+        raise ConfigError("model.channels", model.channels, "must list at least one positive channel count")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device", str(device), "CUDA was asked for but torch sees no GPU; use device: cpu")
+    with torch.random.fork_rng(devices=[]):
+        pol = PolicyNet(tuple(obs_shape), model, action_dim).to(dev, dtype)
+        val = ValueNet(tuple(obs_shape), model).to(dev, dtype)
+    for p in list(pol.parameters()) + list(val.parameters()):
+        p.requires_grad_(False)
+    return Networks(obs_shape=tuple(obs_shape), model=model, action_dim=action_dim, device=dev, dtype=dtype,
+                    seed=seed, policy=pol, value=val,
+                    policy_keys=tuple(k for k, _ in pol.named_parameters()),
+                    value_keys=tuple(k for k, _ in val.named_parameters()))
+
+
+def _features(nets: Networks, theta: Params, x: Tensor) -> Tensor:
+    enc = {k[len("encoder."):]: v for k, v in theta.items() if k.startswith("encoder.")}
+    return functional_call(nets.policy.encoder, enc, (x,))
+
+
+def policy_dist(nets: Networks, theta: Params, obs: np.ndarray | Tensor) -> torch.distributions.Distribution:
+    """pi_theta(.|s): an ``Independent(Normal)`` over the action vector (log_prob sums over dims).
+
+    Args:
+        nets: the networks.
+        theta: policy parameters.
+        obs: ``(B, C, H, W)`` uint8 array/tensor, or an already scaled float tensor.
+    """
+    mu, log_std = functional_call(nets.policy, theta, (nets.to_input(obs),))
+    std = torch.clamp(log_std, min=nets.model.min_log_std).exp().expand_as(mu)
+    return torch.distributions.Independent(torch.distributions.Normal(mu, std, validate_args=False), 1,
+                                           validate_args=False)
+
+
+def values(nets: Networks, phi: Params, obs: np.ndarray | Tensor, theta: Params | None = None) -> Tensor:
+    """V_phi(s) of a batch, shape ``(B,)``.
+
+    Args:
+        nets: the networks.
+        phi: value parameters.
+        obs: ``(B, C, H, W)`` observations (uint8 or scaled float).
+        theta: the policy parameters; required with ``ModelConfig.shared_encoder`` (their encoder
+            features are used, detached).
+
+    Raises:
+        ConfigError: shared encoder without ``theta``.
+    """
+    x = nets.to_input(obs)
+    if nets.model.shared_encoder:
+        if theta is None:
+            raise ConfigError("model.shared_encoder", True, "values() needs theta (the shared encoder's owner)")
+        x = _features(nets, theta, x).detach()
+    return functional_call(nets.value, phi, (x,))
+
+
+def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.device | None = None,
+                deterministic: bool = False, generator: torch.Generator | None = None) -> ActFn:
+    """An :data:`~adaptdrive.sampling.base.ActFn` sampling from pi_{thetas[task_id]}.
+
+    Rows are grouped by task id and each distinct theta (by identity: tasks given the same dict
+    share it) runs one batched forward pass.
+
+    Args:
+        nets: the networks.
+        thetas: one parameter dict per task of the collection (indexed by ``task_ids``).
+        device: unused beyond documentation (the networks' device is used); kept for the API.
+        deterministic: return the mean action instead of a sample.
+        generator: torch generator for the action noise (reproducible collections).
+
+    Returns:
+        ``act(obs, task_ids) -> (actions, extras)``: raw (unclipped) actions ``(B, A)`` float32
+        and extras ``logp`` (B,) and ``mean`` (B, A).
+    """
+    # tasks sharing one parameter dict (e.g. every pre-update rollout of a meta-batch) share a forward
+    group_of: list[int] = []
+    frozen: list[Params] = []
+    seen: dict[int, int] = {}
+    for th in thetas:
+        if id(th) not in seen:
+            seen[id(th)] = len(frozen)
+            frozen.append({k: v.detach() for k, v in th.items()})
+        group_of.append(seen[id(th)])
+    group_arr = np.asarray(group_of, dtype=np.int64)
+
+    def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        ids = group_arr[np.asarray(task_ids, dtype=np.int64)]
+        b = len(ids)
+        actions = np.zeros((b, nets.action_dim), np.float32)
+        means = np.zeros((b, nets.action_dim), np.float32)
+        logp = np.zeros((b,), np.float32)
+        with torch.no_grad():
+            for tid in np.unique(ids):
+                rows = np.nonzero(ids == tid)[0]
+                dist = policy_dist(nets, frozen[int(tid)], obs[rows])
+                mu, std = dist.base_dist.loc, dist.base_dist.scale
+                if deterministic:
+                    a = mu
+                else:
+                    eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+                    a = mu + std * eps
+                actions[rows] = a.cpu().numpy()
+                means[rows] = mu.cpu().numpy()
+                logp[rows] = dist.log_prob(a).cpu().numpy()
+        return actions, {"logp": logp, "mean": means}
+
+    return act

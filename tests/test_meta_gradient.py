@@ -1,0 +1,291 @@
+"""Meta-gradients (eq. 9) of every variant, checked against finite differences and each other (float64)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+import pytest
+import torch
+
+from adaptdrive.config import InnerConfig, MetaConfig, ModelConfig
+from adaptdrive.errors import NonFiniteError
+from adaptdrive.learn.inner import segment_tensors
+from adaptdrive.learn.meta import MetaLearner, adapt_step, meta_gradient, task_outer_losses, variant_spec
+from adaptdrive.learn.policy import Networks, build_networks, make_act_fn, policy_dist, values
+from adaptdrive.sampling.base import ActFn, Segment
+from adaptdrive.tasks import DrivingTask
+
+OBS = (2, 8, 8)
+TASKS = [DrivingTask(name=f"t{i}", horizon=10) for i in range(3)]
+
+
+def tiny_nets(dtype: torch.dtype = torch.float64, shared: bool = False) -> Networks:
+    return build_networks(OBS, ModelConfig(channels=[3], hidden=8, shared_encoder=shared), seed=0, dtype=dtype)
+
+
+def synthetic_segment(task: DrivingTask, rng: np.random.Generator, T: int = 12, E: int = 2,
+                      act: ActFn | None = None, index: int = 0, nan_reward: bool = False) -> Segment:
+    obs = rng.integers(0, 256, size=(T, E) + OBS, dtype=np.uint8)
+    if act is None:
+        actions = rng.normal(size=(T, E, 2)).astype(np.float32)
+    else:
+        actions = np.stack([act(obs[t], np.full(E, index))[0] for t in range(T)])
+    goal = np.array([np.cos(index), np.sin(index)])
+    rewards = (np.clip(actions, -1, 1) @ goal).astype(np.float32) + rng.normal(0, 0.1, (T, E)).astype(np.float32)
+    if nan_reward:
+        rewards[0, 0] = np.nan
+    ends = rng.random((T, E)) < 0.2
+    term = ends & (rng.random((T, E)) < 0.5)
+    trunc = ends & ~term
+    finals = {(int(t), int(e)): rng.integers(0, 256, size=OBS, dtype=np.uint8) for t, e in zip(*np.nonzero(ends), strict=False)}
+    return Segment(task=task, obs=obs, actions=actions, rewards=rewards, terminated=term, truncated=trunc,
+                   last_obs=rng.integers(0, 256, size=(E,) + OBS, dtype=np.uint8), final_obs=finals)
+
+
+class SyntheticSampler:
+    """Random observations, the policy's actions, reward = progress of the action toward a per-task goal."""
+
+    num_envs = 8
+
+    def __init__(self, nan_reward: bool = False) -> None:
+        self.nan_reward = nan_reward
+
+    def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int, envs_per_task: int = 1,
+                reset: bool = True, seed: int | None = None) -> list[Segment]:
+        rng = np.random.default_rng(seed)
+        return [synthetic_segment(t, rng, steps, envs_per_task, act, i, self.nan_reward) for i, t in enumerate(tasks)]
+
+
+def data(nets: Networks, n_tasks: int = 3, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    pre = [segment_tensors(synthetic_segment(t, rng), nets) for t in TASKS[:n_tasks]]
+    val = [segment_tensors(synthetic_segment(t, rng), nets) for t in TASKS[:n_tasks]]
+    return pre, val
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny graphs run ~10x faster on one thread on a shared 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+INNER = InnerConfig(alpha=0.3, omega=0.2, n_step=3, gamma=0.9, max_grad_norm=0.0, entropy_coef=0.01)
+
+
+def grads(nets, theta, phi, pre, val, inner, meta, lrs=None, vlrs=None):
+    for p in list(theta.values()) + list(phi.values()) + list((lrs or {}).values()) + list((vlrs or {}).values()):
+        p.grad = None
+    meta_gradient(nets, theta, phi, pre, val, inner, meta, lrs, vlrs)
+    return ({k: v.grad.clone() for k, v in theta.items()}, {k: v.grad.clone() for k, v in phi.items()})
+
+
+def losses(nets, theta, phi, pre, val, inner, variant, lrs=None, vlrs=None) -> tuple[float, float]:
+    """Outer policy and critic losses, recomputed from the building blocks (for finite differences)."""
+    spec = variant_spec(nets, variant)
+    pl, cl = 0.0, 0.0
+    for b, v in zip(pre, val, strict=False):
+        res = adapt_step(nets, theta, phi, b, inner, spec, lrs, vlrs)
+        p, c = task_outer_losses(nets, res, v, inner)
+        pl, cl = pl + float(p.detach()) / len(pre), cl + float(c.detach()) / len(pre)
+    return pl, cl
+
+
+def leaves(params):
+    return {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
+
+
+def shifted(params, direction, eps):
+    return {k: (v.detach() + eps * direction[k]).requires_grad_(True) for k, v in params.items()}
+
+
+def directional_fd(fn, params, direction, eps=1e-6) -> float:
+    return (fn(shifted(params, direction, eps)) - fn(shifted(params, direction, -eps))) / (2 * eps)
+
+
+def random_direction(params, seed):
+    g = torch.Generator().manual_seed(seed)
+    return {k: torch.randn(v.shape, generator=g, dtype=v.dtype) for k, v in params.items()}
+
+
+@pytest.mark.parametrize("variant", ["second_order", "head_only"])
+def test_second_order_meta_gradient_matches_finite_differences(variant: str) -> None:
+    nets = tiny_nets()
+    theta, phi = nets.init_params(1)
+    with torch.no_grad():
+        theta["mu.weight"].mul_(100.0)  # a non-trivial policy head so second-order terms matter
+    pre, val = data(nets)
+    meta = MetaConfig(variant=variant)
+    g_th, _ = grads(nets, theta, phi, pre, val, INNER, meta)
+    for s in range(2):
+        d = random_direction(theta, s)
+        fd = directional_fd(lambda th: losses(nets, th, phi, pre, val, INNER, variant)[0], theta, d)
+        an = sum(float((g_th[k] * d[k]).sum()) for k in theta)
+        assert an == pytest.approx(fd, rel=1e-5, abs=1e-9), (s, an, fd)
+    # The critic's TD targets are semi-gradient (detached), so only with gamma = 0 (targets = rewards)
+    # is the analytic critic meta-gradient the derivative of the loss value.
+    inner0 = dataclasses.replace(INNER, gamma=0.0)
+    _, g_ph = grads(nets, theta, phi, pre, val, inner0, meta)
+    for s in range(2):
+        d = random_direction(phi, 10 + s)
+        fd = directional_fd(lambda ph: losses(nets, theta, ph, pre, val, inner0, variant)[1], phi, d)
+        an = sum(float((g_ph[k] * d[k]).sum()) for k in phi)
+        assert an == pytest.approx(fd, rel=1e-5, abs=1e-9), (s, an, fd)
+
+
+def test_first_order_differs_from_second_order_and_equals_it_at_alpha_zero() -> None:
+    nets = tiny_nets()
+    theta, phi = nets.init_params(2)
+    with torch.no_grad():
+        theta["mu.weight"].mul_(100.0)
+    pre, val = data(nets)
+    so = grads(nets, theta, phi, pre, val, INNER, MetaConfig(variant="second_order"))
+    fo = grads(nets, theta, phi, pre, val, INNER, MetaConfig(variant="first_order"))
+    diff = max(float((so[0][k] - fo[0][k]).abs().max()) for k in theta)
+    scale = max(float(so[0][k].abs().max()) for k in theta)
+    assert diff > 1e-3 * scale  # the Hessian term is there
+    cdiff = max(float((so[1][k] - fo[1][k]).abs().max()) for k in phi)
+    assert cdiff > 1e-6  # the critic's second-order term too
+    zero = dataclasses.replace(INNER, alpha=0.0, omega=0.0)
+    so0 = grads(nets, theta, phi, pre, val, zero, MetaConfig(variant="second_order"))
+    fo0 = grads(nets, theta, phi, pre, val, zero, MetaConfig(variant="first_order"))
+    for a, b in zip(so0, fo0, strict=False):
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=1e-12, atol=1e-14)
+
+
+def test_head_only_adapts_only_the_heads() -> None:
+    nets = tiny_nets()
+    theta, phi = nets.init_params(0)
+    pre, _ = data(nets, 1)
+    res = adapt_step(nets, theta, phi, pre[0], INNER, variant_spec(nets, "head_only"))
+    for k in nets.policy_keys:
+        if k in nets.head_keys:
+            assert not torch.equal(res.theta[k], theta[k]), k
+        else:
+            assert res.theta[k] is theta[k], k
+    for k in nets.value_keys:
+        if k in nets.value_head_keys:
+            assert not torch.equal(res.phi[k], phi[k]), k
+        else:
+            assert res.phi[k] is phi[k], k
+    assert set(nets.head_keys) == {"mu.weight", "mu.bias", "log_std"}
+
+
+def test_meta_sgd_step_sizes_get_gradients_that_match_finite_differences() -> None:
+    nets = tiny_nets()
+    theta, phi = nets.init_params(3)
+    pre, val = data(nets)
+    lrs = {k: torch.full_like(v.detach(), INNER.alpha).requires_grad_(True) for k, v in theta.items()}
+    vlrs = {k: torch.full_like(v.detach(), INNER.omega).requires_grad_(True) for k, v in phi.items()}
+    grads(nets, theta, phi, pre, val, INNER, MetaConfig(variant="meta_sgd"), lrs, vlrs)
+    g = {k: v.grad.clone() for k, v in lrs.items()}
+    assert all(torch.isfinite(x).all() for x in g.values())
+    assert sum(float(x.abs().sum()) for x in g.values()) > 0
+    assert all(float(v.grad.abs().sum()) > 0 for v in vlrs.values())
+    d = random_direction(lrs, 5)
+    fd = directional_fd(lambda lr: losses(nets, theta, phi, pre, val, INNER, "meta_sgd", lr, vlrs)[0], lrs, d)
+    an = sum(float((g[k] * d[k]).sum()) for k in lrs)
+    assert an == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_meta_sgd_iteration_moves_the_step_sizes() -> None:
+    nets = tiny_nets(torch.float32)
+    ml = MetaLearner(nets, dataclasses.replace(INNER, segment_steps=8), MetaConfig(variant="meta_sgd", beta=1e-2))
+    before = {k: v.detach().clone() for k, v in ml.lrs.items()}
+    ml.iteration(SyntheticSampler(), TASKS, seed=0)
+    assert any(not torch.equal(before[k], ml.lrs[k]) for k in before)
+
+
+def test_dice_keeps_the_loss_and_changes_the_gradient() -> None:
+    nets = tiny_nets()
+    theta, phi = nets.init_params(4)
+    pre, val = data(nets)
+    plain = grads(nets, theta, phi, pre, val, INNER, MetaConfig(variant="second_order"))
+    dice = grads(nets, theta, phi, pre, val, INNER, MetaConfig(variant="second_order", dice=True))
+    assert max(float((plain[0][k] - dice[0][k]).abs().max()) for k in theta) > 1e-6
+    for k in phi:  # DiCE touches the policy objective only
+        torch.testing.assert_close(plain[1][k], dice[1][k])
+    out_plain = meta_gradient(nets, leaves(theta), leaves(phi), pre, val, INNER, MetaConfig())
+    out_dice = meta_gradient(nets, leaves(theta), leaves(phi), pre, val, INNER, MetaConfig(dice=True))
+    assert out_plain["loss"] == pytest.approx(out_dice["loss"], rel=1e-12)
+
+
+def test_shared_encoder_runs_and_value_uses_policy_features() -> None:
+    nets = tiny_nets(shared=True)
+    theta, phi = nets.init_params(0)
+    assert not any(k.startswith("encoder.") for k in phi)
+    pre, val = data(nets, 2)
+    g_th, g_ph = grads(nets, theta, phi, pre, val, INNER, MetaConfig())
+    assert all(torch.isfinite(g).all() for g in list(g_th.values()) + list(g_ph.values()))
+    obs = np.zeros((3,) + OBS, np.uint8)
+    assert values(nets, phi, obs, theta).shape == (3,)
+
+
+def test_act_fn_groups_rows_by_task_and_reports_logp() -> None:
+    nets = tiny_nets(torch.float32)
+    th0, _ = nets.init_params(0)
+    th1 = {k: v.detach().clone() for k, v in th0.items()}
+    th1["mu.bias"] = torch.tensor([3.0, -3.0])
+    obs = np.random.default_rng(0).integers(0, 256, size=(4,) + OBS, dtype=np.uint8)
+    act = make_act_fn(nets, [th0, th1], deterministic=True)
+    a, ex = act(obs, np.array([0, 1, 0, 1]))
+    assert a.shape == (4, 2) and a.dtype == np.float32
+    assert np.all(a[[1, 3], 0] > 0.99) and np.all(np.abs(a[[0, 2]]) < 0.5)
+    lp = policy_dist(nets, th1, obs[[1]]).log_prob(torch.as_tensor(a[[1]])).item()
+    assert ex["logp"][1] == pytest.approx(lp, rel=1e-5)
+    g = torch.Generator().manual_seed(0)
+    a1, _ = make_act_fn(nets, [th0], generator=g)(obs, np.zeros(4, int))
+    g.manual_seed(0)
+    a2, _ = make_act_fn(nets, [th0], generator=g)(obs, np.zeros(4, int))
+    np.testing.assert_array_equal(a1, a2)
+
+
+def test_iteration_is_reproducible_and_state_dict_round_trips() -> None:
+    nets = tiny_nets(torch.float32)
+    inner = dataclasses.replace(INNER, segment_steps=8, steps=2, fresh_data=True)
+    a = MetaLearner(nets, inner, MetaConfig(), seed=0)
+    a.iteration(SyntheticSampler(), TASKS, seed=0)
+    b = MetaLearner(nets, inner, MetaConfig(), seed=7)
+    b.load_state_dict(a.state_dict())
+    sa = a.iteration(SyntheticSampler(), TASKS, seed=1).as_dict()
+    sb = b.iteration(SyntheticSampler(), TASKS, seed=1).as_dict()
+    for k in ("meta/loss", "critic/loss", "meta/post_adapt_return", "meta/grad_norm"):
+        assert sa[k] == sb[k], k
+    for k in a.theta:
+        torch.testing.assert_close(a.theta[k], b.theta[k], rtol=0, atol=0)
+    assert sa["rollout/env_steps"] == 3 * 8 * 1 * 3  # 2 fresh inner segments + validation, 3 tasks
+    for key in ("meta/pre_adapt_return", "meta/post_adapt_return", "meta/loss", "meta/grad_norm",
+                "critic/loss", "time/sample_s", "meta/rejected"):
+        assert key in sa
+
+
+def test_non_finite_update_is_rejected_then_raises() -> None:
+    nets = tiny_nets(torch.float32)
+    ml = MetaLearner(nets, dataclasses.replace(INNER, segment_steps=6), MetaConfig(), max_rejections=3)
+    before = {k: v.detach().clone() for k, v in ml.theta.items()}
+    bad = SyntheticSampler(nan_reward=True)
+    s = ml.iteration(bad, TASKS[:2], seed=0).as_dict()
+    assert s["meta/rejected"] == 1.0 and ml.outer.backoff == 0.5
+    for k in before:
+        torch.testing.assert_close(ml.theta[k], before[k], rtol=0, atol=0)
+    assert ml.state_dict()["outer"]["backoff"] == 0.5
+    ml.iteration(bad, TASKS[:2], seed=1)
+    with pytest.raises(NonFiniteError, match="3 consecutive"):
+        ml.iteration(bad, TASKS[:2], seed=2)
+
+
+def test_pretrain_rejects_non_finite_too() -> None:
+    from adaptdrive.config import PretrainConfig
+    from adaptdrive.learn.baselines import PretrainLearner
+
+    nets = tiny_nets(torch.float32)
+    pl = PretrainLearner(nets, dataclasses.replace(INNER, segment_steps=6), PretrainConfig(), max_rejections=2)
+    assert pl.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()["train/rejected"] == 0.0
+    assert pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=1).as_dict()["meta/rejected"] == 1.0
+    with pytest.raises(NonFiniteError):
+        pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=2)
