@@ -1,0 +1,255 @@
+"""ProcessSampler: equal to InlineSampler, task-level parallelism, real worker faults, cleanup."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from adaptdrive.config import SamplerConfig
+from adaptdrive.envs.base import EnvConfig
+from adaptdrive.errors import ConfigError, WorkerError
+from adaptdrive.sampling.base import Segment
+from adaptdrive.sampling.factory import make_sampler
+from adaptdrive.sampling.inline import InlineSampler
+from adaptdrive.sampling.workers import ProcessSampler, learner_threads
+from adaptdrive.tasks import DrivingTask, load_taskset
+
+POINT = EnvConfig(backend="point")
+
+
+def _tasks(n: int = 3, horizon: int = 25) -> list[DrivingTask]:
+    return [dataclasses.replace(t, horizon=horizon) for t in load_taskset("point").train_tasks[:n]]
+
+
+def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Deterministic in each row (so any batching gives the same actions)."""
+    m = obs.reshape(len(obs), -1).astype(np.float64).mean(1)
+    a = np.stack([np.sin(m + task_ids), 1.5 * np.cos(0.1 * m)], 1).astype(np.float32)
+    return a, {"logp": (m / 255).astype(np.float32)}
+
+
+def assert_same(a: list[Segment], b: list[Segment]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.task == y.task
+        for name in ("obs", "actions", "rewards", "terminated", "truncated", "last_obs"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
+        assert x.final_obs.keys() == y.final_obs.keys()
+        for key in x.final_obs:
+            np.testing.assert_array_equal(x.final_obs[key], y.final_obs[key])
+        assert x.extras.keys() == y.extras.keys()
+        for key in x.extras:
+            np.testing.assert_array_equal(x.extras[key], y.extras[key])
+        assert x.episodes == y.episodes
+
+
+def _alive(pids: list[int]) -> list[int]:
+    out = []
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                out.append(pid)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+@pytest.fixture
+def sampler():
+    s = ProcessSampler(POINT, num_workers=2, seed=3)
+    yield s
+    s.close()
+
+
+def test_equals_inline_seeded_and_unseeded(sampler: ProcessSampler) -> None:
+    inline = InlineSampler(POINT, num_envs=2, seed=3)
+    tasks = _tasks(3)
+    # 3 tasks x 2 envs = 6 pairs on 2 workers; then unseeded (the slots' own counters); then a task switch
+    for kwargs in (dict(seed=11), dict(seed=None), dict(seed=None, tasks=tasks[::-1][:2])):
+        ts = kwargs.pop("tasks", tasks)
+        got = sampler.collect(act, ts, 60, envs_per_task=2, **kwargs)
+        want = inline.collect(act, ts, 60, envs_per_task=2, **kwargs)
+        assert_same(got, want)
+        assert [s.obs.shape for s in got] == [(60, 2, *POINT.obs_shape)] * len(ts)
+        assert sum(len(s.episodes) for s in got) >= 2 * len(ts) * 2  # episodes ended and restarted
+        assert all(s.dones.any() for s in got)
+    assert sampler.restarts == 0
+
+
+def test_reset_false_continues_a_stream(sampler: ProcessSampler) -> None:
+    inline = InlineSampler(POINT, num_envs=2, seed=3)
+    task = _tasks(1, horizon=200)
+    first = sampler.collect(act, task, 15, envs_per_task=2, seed=1)
+    second = sampler.collect(act, task, 15, envs_per_task=2, reset=False, seed=1)
+    np.testing.assert_array_equal(second[0].obs[0], first[0].last_obs)  # the same episodes go on
+    assert_same(first, inline.collect(act, task, 15, envs_per_task=2, seed=1))
+    assert_same(second, inline.collect(act, task, 15, envs_per_task=2, reset=False, seed=1))
+
+
+def test_lockstep_false_gives_the_same_data() -> None:
+    with ProcessSampler(POINT, num_workers=2, seed=0, lockstep=False) as s:
+        got = s.collect(act, _tasks(3), 40, envs_per_task=1, seed=5)
+    assert_same(got, InlineSampler(POINT, num_envs=2, seed=0).collect(act, _tasks(3), 40, seed=5))
+
+
+def _killing_act(sampler: ProcessSampler, at_calls: set[int], sig: int = signal.SIGKILL, worker: int = 1):
+    calls = {"n": 0}
+
+    def killer(obs: np.ndarray, task_ids: np.ndarray):
+        calls["n"] += 1
+        if calls["n"] in at_calls:
+            os.kill(sampler.worker_pids()[worker], sig)
+        return act(obs, task_ids)
+
+    return killer
+
+
+def test_sigkill_mid_collection_is_replaced_and_data_complete(sampler: ProcessSampler) -> None:
+    tasks = _tasks(3)
+    clean = sampler.collect(act, tasks, 40, envs_per_task=1, seed=7)
+    before = sampler.worker_pids()
+    got = sampler.collect(_killing_act(sampler, {10}), tasks, 40, envs_per_task=1, seed=7)
+    assert sampler.restarts == 1
+    after = sampler.worker_pids()
+    assert after[0] == before[0] and after[1] != before[1]
+    assert not _alive([before[1]])  # killed and reaped, no zombie
+    assert_same(got, clean)
+    assert_same(sampler.collect(act, tasks, 40, seed=7), clean)  # and the sampler goes on
+
+
+def test_hang_is_detected_and_replaced() -> None:
+    tasks = _tasks(2)
+    with ProcessSampler(POINT, num_workers=2, seed=0, step_timeout=0.5) as s:
+        clean = s.collect(act, tasks, 30, seed=2)
+        s._debug(0, "sleep", after_steps=5, seconds=30)
+        t0 = time.monotonic()
+        got = s.collect(act, tasks, 30, seed=2)
+        assert time.monotonic() - t0 < 10
+        assert s.restarts == 1
+        assert_same(got, clean)
+        # a really stopped process (SIGSTOP) is a hang too
+        got = s.collect(_killing_act(s, {3}, signal.SIGSTOP, worker=0), tasks, 30, seed=2)
+        assert s.restarts == 2
+        assert_same(got, clean)
+
+
+def test_worker_exception_is_a_fault() -> None:
+    with ProcessSampler(POINT, num_workers=2, seed=0) as s:
+        clean = s.collect(act, _tasks(2), 20, seed=4)
+        s._debug(1, "raise", after_steps=3)
+        assert_same(s.collect(act, _tasks(2), 20, seed=4), clean)
+        assert s.restarts == 1
+
+
+def test_max_restarts_exceeded_raises_worker_error() -> None:
+    s = ProcessSampler(POINT, num_workers=2, seed=0, max_restarts=1)
+    pids = s.worker_pids()
+    with pytest.raises(WorkerError, match="max_restarts=1"):
+        s.collect(_killing_act(s, {5, 25}), _tasks(2), 40, seed=0)
+    assert not _alive(pids + s.worker_pids())  # the sampler closed itself
+    with pytest.raises(WorkerError, match="closed"):
+        s.collect(act, _tasks(2), 5)
+    s.close()
+
+
+def test_worker_dead_between_collections_is_replaced(sampler: ProcessSampler) -> None:
+    clean = sampler.collect(act, _tasks(2), 20, seed=9)
+    victim = sampler.worker_pids()[0]
+    os.kill(victim, signal.SIGKILL)
+    psutil.Process(victim).wait(5) if psutil.pid_exists(victim) else None
+    assert_same(sampler.collect(act, _tasks(2), 20, seed=9), clean)
+    assert sampler.restarts == 1
+
+
+def test_close_is_idempotent_and_leaves_nothing() -> None:
+    shm_before = set(os.listdir("/dev/shm")) if os.path.isdir("/dev/shm") else set()
+    s = ProcessSampler(POINT, num_workers=2, seed=0)
+    pids = s.worker_pids()
+    assert len(pids) == 2 and len(_alive(pids)) == 2
+    s.collect(act, _tasks(1), 5)
+    s.close()
+    s.close()
+    assert not _alive(pids)
+    assert not [c for c in psutil.Process().children() if c.pid in pids]
+    if shm_before or os.path.isdir("/dev/shm"):
+        assert set(os.listdir("/dev/shm")) - shm_before == set()
+
+
+def test_bad_settings_raise_config_error() -> None:
+    with pytest.raises(ConfigError, match="step_timeout"):
+        ProcessSampler(POINT, num_workers=1, step_timeout=0)
+    with pytest.raises(ConfigError, match="start_method"):
+        ProcessSampler(POINT, num_workers=1, start_method="fork")
+    with pytest.raises(ConfigError, match="num_workers"):
+        ProcessSampler(POINT, num_workers=-1)
+
+
+def test_learner_threads() -> None:
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert learner_threads(1, 0) == max(1, cores - 1)
+    assert learner_threads(cores + 5, 0) == 1
+    assert learner_threads(2, 3) == 3
+    with pytest.raises(ConfigError):
+        learner_threads(2, -1)
+
+
+def test_factory_kinds(monkeypatch: pytest.MonkeyPatch) -> None:
+    inline = make_sampler(POINT, SamplerConfig(kind="inline", num_workers=2), seed=0)
+    assert isinstance(inline, InlineSampler) and inline.num_envs == 2
+    inline.close()
+    proc = make_sampler(POINT, SamplerConfig(kind="process", num_workers=1, step_timeout=5, max_restarts=2), seed=0)
+    try:
+        assert isinstance(proc, ProcessSampler)
+        assert (proc.num_envs, proc.step_timeout, proc.max_restarts) == (1, 5.0, 2)
+    finally:
+        proc.close()
+    with pytest.raises(ConfigError, match="kind"):
+        make_sampler(POINT, SamplerConfig(kind="bogus"), seed=0)  # type: ignore[arg-type]
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
+    with pytest.raises(ConfigError, match="pip install"):
+        make_sampler(POINT, SamplerConfig(kind="ray", num_workers=1), seed=0)
+
+
+_METADRIVE = Path(__file__).resolve().parents[1] / "adaptdrive" / "envs" / "metadrive.py"
+
+
+@pytest.mark.metadrive
+@pytest.mark.skipif(not _METADRIVE.exists(), reason="MetaDrive backend not written yet")
+def test_metadrive_two_workers_collect() -> None:
+    pytest.importorskip("metadrive")
+    cfg = EnvConfig(backend="metadrive")
+    task = dataclasses.replace(load_taskset("urban").train_tasks[0], horizon=50)
+    with ProcessSampler(cfg, num_workers=2, seed=0, step_timeout=120) as s:
+        segs = s.collect(act, [task, task], 20, seed=0)
+        assert s.restarts == 0
+    assert [seg.obs.shape for seg in segs] == [(20, 1, *cfg.obs_shape)] * 2
+    assert all(seg.obs.dtype == np.uint8 and seg.obs.any() for seg in segs)
+    assert all(np.isfinite(seg.rewards).all() for seg in segs)
+
+
+def test_act_error_propagates_and_sampler_goes_on(sampler: ProcessSampler) -> None:
+    def bad(obs: np.ndarray, task_ids: np.ndarray):
+        raise ValueError("policy blew up")
+
+    tasks = _tasks(2)
+    clean = sampler.collect(act, tasks, 20, seed=3)
+    with pytest.raises(ValueError, match="blew up"):
+        sampler.collect(bad, tasks, 20, seed=3)
+    assert_same(sampler.collect(act, tasks, 20, seed=3), clean)
+    assert sampler.restarts == 0
+
+
+def test_recycle_on_memory_keeps_data_equal() -> None:
+    tasks = _tasks(3)
+    with ProcessSampler(POINT, num_workers=2, seed=1, recycle_rss_mb=1) as s:  # every re-task recycles
+        got = s.collect(act, tasks, 30, envs_per_task=1, seed=6)
+        assert s.recycled >= 1 and s.restarts == 0
+        assert_same(got, InlineSampler(POINT, num_envs=2, seed=1).collect(act, tasks, 30, seed=6))
