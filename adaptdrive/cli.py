@@ -178,7 +178,7 @@ def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, 
 def cmd_adapt(args: argparse.Namespace) -> int:
     exp, theta, phi, method = _init_from_args(args, "adapt")
     try:
-        exp.adapt(method, theta, phi, exp.cfg.seed)
+        exp.adapt({method: (theta, phi)}, exp.cfg.seed)
         report = exp.finish()
     finally:
         exp.close()

@@ -205,38 +205,48 @@ class Experiment:
             for task in tasks[: n or len(tasks)]:
                 yield group, task
 
-    def adapt(self, method: str, theta: dict, phi: dict, seed: int) -> None:
-        """Test-time adaptation of one initialisation on every (group, task); logs episode rows."""
-        from adaptdrive.learn.adapt import adapt_on_task
+    def adapt(self, inits: dict[str, tuple[dict, dict]], seed: int) -> None:
+        """Test-time adaptation of each initialisation on every (group, task); logs episode rows.
+
+        Units (method, group, task) run as parallel streams, as many at once as the sampler has
+        envs (:func:`adaptdrive.learn.adapt.adapt_streams`); a chunk of units is one stage for
+        ``--resume`` (chunks are laid out from the full unit list, so a resumed run replays them).
+        """
+        from adaptdrive.learn.adapt import adapt_streams
 
         nets = self.networks(seed)
-        done = self.run.done_stages()
-        for ti, (group, task) in enumerate(self.adapt_tasks()):
-            stage = f"adapt/{method}/seed{seed}/{group}/{task.name}"
-            if stage in done:
+        units = [(m, g, t) for g, t in self.adapt_tasks() for m in inits]
+        width = max(1, min(len(units), int(getattr(self.sampler, "num_envs", 1))))
+        for ci in range(0, len(units), width):
+            chunk = units[ci: ci + width]
+            stages = [f"adapt/{m}/seed{seed}/{g}/{t.name}" for m, g, t in chunk]
+            if set(stages) <= self.run.done_stages():
                 continue
-            self.run.truncate_metrics(lambda r, s=stage: _adapt_stage(r) != s)
-            bar = self.progress(self.cfg.adapt.steps, f"adapt {method} {task.name}")
+            self.run.truncate_metrics(lambda r, ss=set(stages): _adapt_stage(r) not in ss)
+            names = ", ".join(f"{m}:{t.name}" for m, _, t in chunk)
+            bar = self.progress(self.cfg.adapt.steps, f"adapt {names}"[:60])
             t0 = time.perf_counter()
 
-            def on_episode(rec: dict, group: str = group, bar: Any = bar) -> None:
-                self.run.log({"kind": "episode", "phase": "adapt", "method": method, "seed": seed,
-                              "group": group, **_episode_fields(rec)})
-                bar.set_postfix_str(f"R {rec.get('reward', 0):.1f} ok {int(bool(rec.get('success')))}")
+            def on_episode(i: int, rec: dict, chunk: list = chunk, bar: Any = bar) -> None:
+                m, g, _ = chunk[i]
+                self.run.log({"kind": "episode", "phase": "adapt", "method": m, "seed": seed, "group": g,
+                              **_episode_fields(rec)})
+                bar.set_postfix_str(f"{m} R {rec.get('reward', 0):.1f} ok {int(bool(rec.get('success')))}")
 
-            def on_update(stats: dict, bar: Any = bar) -> None:
-                bar.update(self.cfg.adapt.steps_per_update)
+            def on_update(i: int, row: dict, bar: Any = bar) -> None:
+                if i == 0:
+                    bar.update(self.cfg.adapt.steps_per_update)
 
             try:
-                result = adapt_on_task(nets, theta, phi, self.sampler, task, self.cfg.inner, self.cfg.adapt,
-                                       seed=derive_seed(seed, ti, 99), on_episode=on_episode, on_update=on_update,
-                                       device=self.device)
+                results = adapt_streams(nets, [inits[m] for m, _, _ in chunk], self.sampler, [t for _, _, t in chunk],
+                                        self.cfg.inner, self.cfg.adapt, seed=derive_seed(seed, ci, 99),
+                                        on_episode=on_episode, on_update=on_update, device=self.device)
             except WorkerError as err:
-                raise UserError(f"adaptation stopped on {task.name}: {err}; continue with --resume") from None
+                raise UserError(f"adaptation stopped ({names}): {err}; continue with --resume") from None
             finally:
                 bar.close()
-            self.run.add_compute("adapt", time.perf_counter() - t0, int(getattr(result, "env_steps", 0)))
-            self.run.mark_done(stage)
+            self.run.add_compute("adapt", time.perf_counter() - t0, sum(r.env_steps for r in results))
+            self.run.mark_done(*stages)
 
     # ------------------------------------------------------------------ commands
     def compare(self) -> Path:
@@ -248,8 +258,7 @@ class Experiment:
             budget = self.cfg.pretrain.env_step_budget or steps
             theta_p, phi_p, _ = self.train("pretrain", seed, budget_steps=budget)
             theta_r, phi_r = random_init(self.networks(seed), seed)
-            for method, (th, ph) in (("meta", (theta_m, phi_m)), ("pre", (theta_p, phi_p)), ("rand", (theta_r, phi_r))):
-                self.adapt(method, th, ph, seed)
+            self.adapt({"meta": (theta_m, phi_m), "pre": (theta_p, phi_p), "rand": (theta_r, phi_r)}, seed)
         return self.finish()
 
     def finish(self) -> Path:

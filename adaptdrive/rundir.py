@@ -159,8 +159,9 @@ class RunDir:
         p = self.path / "progress.json"
         return set(json.loads(p.read_text())) if p.exists() else set()
 
-    def mark_done(self, stage: str) -> None:
-        stages = self.done_stages() | {stage}
+    def mark_done(self, *stage: str) -> None:
+        """Record finished stages (all of them in one atomic write)."""
+        stages = self.done_stages() | set(stage)
         atomic_write_bytes(self.path / "progress.json", json.dumps(sorted(stages)).encode())
 
     # ------------------------------------------------------------------ metrics

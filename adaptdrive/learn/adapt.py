@@ -131,47 +131,71 @@ def adapt_on_task(nets: Networks, theta: Params, phi: Params, sampler: Sampler, 
     Returns:
         :class:`AdaptResult` (records, env steps, updates, final theta and phi).
     """
+    return adapt_streams(nets, [(theta, phi)], sampler, [task], inner, adapt, seed=seed,
+                         on_episode=None if on_episode is None else (lambda i, rec: on_episode(rec)),
+                         on_update=None if on_update is None else (lambda i, row: on_update(row)),
+                         device=device, max_rejections=max_rejections)[0]
+
+
+def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sampler: Sampler,
+                  tasks: Sequence[DrivingTask], inner: InnerConfig, adapt: AdaptConfig, *, seed: int,
+                  on_episode: Callable[[int, dict], None] | None = None,
+                  on_update: Callable[[int, dict], None] | None = None,
+                  device: str | torch.device = "cpu", max_rejections: int = 5) -> list[AdaptResult]:
+    """:func:`adapt_on_task` for several independent streams at once (one env each, in lockstep).
+
+    Stream ``i`` adapts ``inits[i]`` on ``tasks[i]`` exactly as :func:`adapt_on_task` would; the
+    streams only share the sampler calls, so every worker is busy (e.g. Meta-RL, Pre-RL and Rand-RL
+    on the same task, or one method on several tasks). There must be no more streams than the
+    sampler has envs, or a stream could not continue its episode between segments.
+    """
     if torch.device(device) != nets.device:
         raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
-    upd = _Updater(nets, theta, phi, inner, adapt)
-    guard = OuterState(max_rejections)
+    if len(inits) != len(tasks) or not tasks:
+        raise ConfigError("adapt streams", len(tasks), "need one (theta, phi) per task and at least one task")
+    if len(tasks) > getattr(sampler, "num_envs", len(tasks)):
+        raise ConfigError("adapt streams", len(tasks), f"must be at most the sampler's {sampler.num_envs} envs")
+    upds = [_Updater(nets, th, ph, inner, adapt) for th, ph in inits]
+    guards = [OuterState(max_rejections) for _ in tasks]
     n_seg = -(-adapt.steps // adapt.steps_per_update)
     seeds = derive_seeds(seed, n_seg + 1)
     gen = torch.Generator(device=nets.device)
     gen.manual_seed(seeds[-1])
-    result = AdaptResult(task=task.name)
-    ep_start_updates = 0
+    results = [AdaptResult(task=t.name) for t in tasks]
+    ep_start = [0 for _ in tasks]
     for u in range(n_seg):
-        steps = min(adapt.steps_per_update, adapt.steps - result.env_steps)
-        act = make_act_fn(nets, [upd.theta], nets.device, generator=gen)
-        seg = sampler.collect(act, [task], steps, envs_per_task=1, reset=(u == 0), seed=seeds[u])[0]
-        for t, ep in zip(_episode_rows(seg), seg.episodes, strict=False):
-            rec = dict(ep)
-            rec.update(task=task.name, env_steps=result.env_steps + t + 1, updates=result.updates,
-                       updates_at_start=ep_start_updates, reward=ep.get("episode_reward"),
-                       length=ep.get("episode_length"))
-            ep_start_updates = result.updates
-            result.episodes.append(rec)
-            if on_episode is not None:
-                on_episode(rec)
-        result.env_steps += seg.steps
-        info = upd.update(seg)
-        rejected = info is None
-        if rejected:
-            result.rejected += 1
-            guard.reject("the test-time update")
-            info = {}
-        else:
-            guard.accept()
-            result.updates += 1
-        row = {"task": task.name, "env_steps": result.env_steps, "updates": result.updates,
-               "segment_reward": float(seg.rewards.sum()), "rejected": float(rejected), **info}
-        result.updates_log.append(row)
-        if on_update is not None:
-            on_update(row)
-    result.theta = {k: v.detach().clone() for k, v in upd.theta.items()}
-    result.phi = {k: v.detach().clone() for k, v in upd.phi.items()}
-    return result
+        steps = min(adapt.steps_per_update, adapt.steps - results[0].env_steps)
+        act = make_act_fn(nets, [up.theta for up in upds], nets.device, generator=gen)
+        segs = sampler.collect(act, list(tasks), steps, envs_per_task=1, reset=(u == 0), seed=seeds[u])
+        for i, (seg, res, upd) in enumerate(zip(segs, results, upds, strict=True)):
+            for t, ep in zip(_episode_rows(seg), seg.episodes, strict=False):
+                rec = dict(ep)
+                rec.update(task=tasks[i].name, env_steps=res.env_steps + t + 1, updates=res.updates,
+                           updates_at_start=ep_start[i], reward=ep.get("episode_reward"),
+                           length=ep.get("episode_length"))
+                ep_start[i] = res.updates
+                res.episodes.append(rec)
+                if on_episode is not None:
+                    on_episode(i, rec)
+            res.env_steps += seg.steps
+            info = upd.update(seg)
+            rejected = info is None
+            if rejected:
+                res.rejected += 1
+                guards[i].reject("the test-time update")
+                info = {}
+            else:
+                guards[i].accept()
+                res.updates += 1
+            row = {"task": tasks[i].name, "env_steps": res.env_steps, "updates": res.updates,
+                   "segment_reward": float(seg.rewards.sum()), "rejected": float(rejected), **info}
+            res.updates_log.append(row)
+            if on_update is not None:
+                on_update(i, row)
+    for res, upd in zip(results, upds, strict=True):
+        res.theta = {k: v.detach().clone() for k, v in upd.theta.items()}
+        res.phi = {k: v.detach().clone() for k, v in upd.phi.items()}
+    return results
 
 
 def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sampler, tasks: Sequence[DrivingTask],
