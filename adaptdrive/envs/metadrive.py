@@ -1,0 +1,654 @@
+"""``metadrive``: the embedded default backend, MetaDrive 0.4.3 physics-only with a top-down view.
+
+:class:`MetaDriveEnv` keeps the contract of :mod:`adaptdrive.envs.base` on top of MetaDrive's
+``TopDownMetaDrive`` env: headless (no window, no asset download, see
+:mod:`adaptdrive.envs.offline`), observation the top-down semantic raster (C = 2 + frame_stack,
+H = W = ``cfg.obs_size``, uint8, transposed to (C, H, W)), actions (steering, throttle/brake).
+
+**One engine per process.** MetaDrive keeps its engine in a process-wide singleton: only one
+:class:`MetaDriveEnv` may live in a process, and building a second raises :class:`RuntimeError`.
+Run each env in its own worker process (``adaptdrive.sampling``); tests run it in a subprocess.
+Importing this module does not import MetaDrive (it is imported when the first env is built).
+
+**Tasks.** :meth:`MetaDriveEnv.set_task` takes effect at the next reset. Fields realised:
+
+* map: ``blocks`` -> ``map_config`` ``block_sequence``, ``num_blocks`` -> ``block_num``,
+  ``lane_num``, ``lane_width``; the map seed is MetaDrive's scenario seed (block shapes, spawn
+  lane, destination, traffic all follow from it).
+* route: MetaDrive's route runs from the first block to an exit of the last, chosen by the seed.
+  For ``straight``/``left``/``right`` the backend takes the first scenario seed in
+  ``[map.seed, map.seed + SEED_WINDOW)`` whose start-to-goal heading change matches (straight:
+  within +-20 deg, left: >= +45 deg, right: <= -45 deg), caches the choice per (map, kind) in the
+  process, and records ``map.seed`` as ``approx`` when it differs from the task's. An all-``S``
+  block string is straight for every seed. ``route.length`` cuts the target short along the route.
+* traffic: ``vehicle_density`` -> ``traffic_density``; ``obstacles`` -> ``accident_prob``;
+  ``behaviour`` aggressive/cautious approximated by the IDM parameters of every traffic vehicle
+  (target speed, time gap, jam distance); ``pedestrians`` > 0 refused (PG maps have none).
+* vehicle: ``agent_configs`` with ``vehicle_model='varying_dynamics'``: ``max_engine_force``,
+  ``max_brake_force``, ``max_steering``, ``wheel_friction`` (tyre friction x the weather's wetness
+  factor, :func:`adaptdrive.envs.perception.wetness_friction_factor`) and ``mass``; unset fields
+  take MetaDrive's nominal values (:data:`NOMINAL_DYNAMICS`), so a task fixes its dynamics.
+* weather/lighting: none in MetaDrive; fog, night and rain are approximated on the view by
+  :mod:`adaptdrive.envs.perception` when ``cfg.perception_effects`` (else refused).
+
+MetaDrive builds its engine once; REFERENCE-style close-and-rebuild on every task switch leaks
+about 160 MB per rebuild in 0.4.3, so a task switch reconfigures the live engine instead: map,
+lanes, traffic density and obstacle probability are read from the global config at each reset
+(``store_map=False``), and a new seed window renews MetaDrive's scenario-index bounds
+(:meth:`MetaDriveEnv._reconfigure`; set_task + reset takes about 0.1-0.6 s, memory stays flat).
+Vehicle dynamics go through the agent config at each reset. ``MetaDriveEnv.REBUILD = True``
+restores the rebuild path.
+
+**Reward and episode end** come from adaptdrive, never MetaDrive's reward:
+:class:`~adaptdrive.envs.base.StepEvents` from the simulator each step (remaining route length,
+speed, a collision impulse proxy, sidewalk and opposite-lane proxies, arrival) go through
+:class:`~adaptdrive.envs.base.EpisodeTracker`. Episodes terminate at the target, on a collision or
+off road, and truncate at ``task.horizon`` (MetaDrive's own horizon is off).
+
+**Seeds.** The map and traffic follow from the task; the ``reset`` seed seeds what randomness
+remains (the perception effects and the scripted expert). The same seed and actions give the same
+observations and rewards, in a fresh process and (objects are rebuilt each episode,
+``force_destroy=True``) when a seed is revisited in the same process.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import sys
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from adaptdrive.envs import offline, perception
+from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, observation_space
+from adaptdrive.errors import ConfigError
+from adaptdrive.tasks import DrivingTask, MapSpec
+
+#: Scenario seeds searched (from ``map.seed`` on) for a route of the requested kind.
+SEED_WINDOW = 32
+#: Blocks per map when a task gives neither ``blocks`` nor ``num_blocks`` (MetaDrive's default).
+DEFAULT_NUM_BLOCKS = 3
+#: A route is straight when its start-to-goal heading change is within this many degrees.
+STRAIGHT_TOLERANCE_DEG = 20.0
+#: A route turns left (right) when its heading change is at least (at most minus) this.
+TURN_MIN_DEG = 45.0
+#: MetaDrive's nominal ego dynamics, used for unset ``vehicle.*`` fields (adaptdrive names).
+NOMINAL_DYNAMICS = {"engine_force": 800.0, "brake_force": 130.0, "max_steering": 40.0,
+                    "tyre_friction": 0.9, "mass": 1100.0}
+#: IDM parameters of traffic vehicles per behaviour (MetaDrive's IDMPolicy: 30 km/h, 1.5 s, 10 m).
+BEHAVIOURS: dict[str, dict[str, float]] = {
+    "aggressive": {"NORMAL_SPEED": 45.0, "TIME_WANTED": 0.8, "DISTANCE_WANTED": 5.0},
+    "cautious": {"NORMAL_SPEED": 20.0, "TIME_WANTED": 2.5, "DISTANCE_WANTED": 15.0},
+}
+_MD_DYNAMICS_KEYS = {"engine_force": "max_engine_force", "brake_force": "max_brake_force",
+                     "max_steering": "max_steering", "tyre_friction": "wheel_friction", "mass": "mass"}
+_WEATHER_KEYS = ("precipitation", "wetness", "fog_density", "sun_altitude", "cloudiness")
+
+_LIVE: "MetaDriveEnv | None" = None
+_GC_FROZEN = False
+_ROUTE_SEEDS: dict[tuple[Any, ...], int] = {}
+
+
+# ------------------------------------------------------------------------------------ task plan
+@dataclass(frozen=True)
+class SimSpec:
+    """Engine-level settings; a change reconfigures the live engine (or rebuilds it, see ``REBUILD``)."""
+
+    map_type: str  # "block_sequence" or "block_num"
+    map_config: str | int
+    lane_num: int
+    lane_width: float
+    start_seed: int
+    traffic_density: float
+    accident_prob: float
+
+    def map_key(self) -> tuple[Any, ...]:
+        """The map part (what the route-seed cache is keyed by)."""
+        return (self.map_type, self.map_config, self.lane_num, self.lane_width, self.start_seed)
+
+
+@dataclass
+class TaskPlan:
+    """How one task is realised on MetaDrive (pure data, made by :func:`plan_task`)."""
+
+    sim: SimSpec
+    dynamics: dict[str, float]  # MetaDrive agent-config keys
+    route_kind: str
+    route_length: float | None
+    behaviour: str
+    view: perception.PerceptionParams
+    fields: dict[str, str]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def needs_route_search(self) -> bool:
+        """Whether a scenario seed must be searched for the route kind."""
+        if self.route_kind not in ("straight", "left", "right"):
+            return False
+        all_straight = self.sim.map_type == "block_sequence" and set(str(self.sim.map_config)) == {"S"}
+        return not (self.route_kind == "straight" and all_straight)
+
+
+def _map_plan(spec: MapSpec, fields: dict[str, str]) -> tuple[str, str | int]:
+    if spec.town is not None:
+        raise ConfigError("task.map.town", spec.town,
+                          "the metadrive backend has no CARLA towns; give map.blocks or map.num_blocks")
+    if spec.blocks is not None:
+        fields["map"] = "exact"
+        return "block_sequence", spec.blocks
+    if spec.num_blocks is not None:
+        fields["map"] = "exact"
+        return "block_num", int(spec.num_blocks)
+    fields["map"] = "approx"
+    return "block_num", DEFAULT_NUM_BLOCKS
+
+
+def _traffic_plan(task: DrivingTask, fields: dict[str, str], notes: list[str]) -> None:
+    tr = task.traffic
+    fields["traffic.vehicle_density"] = "exact"
+    fields["traffic.obstacles"] = "exact"
+    if tr.vehicles is not None:
+        fields["traffic.vehicles"] = "refused"
+        notes.append("traffic.vehicles (a CARLA count) is ignored; MetaDrive uses traffic.vehicle_density")
+    if tr.pedestrians > 0:
+        fields["traffic.pedestrians"] = "refused"
+        notes.append(f"traffic.pedestrians={tr.pedestrians} refused: MetaDrive PG maps have no pedestrians")
+    else:
+        fields["traffic.pedestrians"] = "exact"
+    fields["traffic.behaviour"] = "exact" if tr.behaviour == "normal" else "approx"
+
+
+def _weather_plan(weather: dict[str, float], effects: bool, fields: dict[str, str], notes: list[str]) -> None:
+    view = perception.params_from_weather(weather)
+    active = {"precipitation": view.dropout > 0, "fog_density": view.visibility < perception.FULL_VISIBILITY,
+              "sun_altitude": view.darkness > 0}
+    for key, on in active.items():
+        fields[f"weather.{key}"] = ("approx" if effects else "refused") if on else "exact"
+    fields["weather.wetness"] = "approx" if weather["wetness"] > 0 else "exact"
+    fields["weather.cloudiness"] = "refused" if weather["cloudiness"] > 0 else "exact"
+    if not effects and any(active.values()):
+        notes.append("weather effects on the view refused: cfg.perception_effects is off")
+    fields["weather.preset"] = "exact" if all(fields[f"weather.{k}"] == "exact" for k in _WEATHER_KEYS) else "approx"
+
+
+def plan_task(task: DrivingTask, cfg: EnvConfig) -> TaskPlan:
+    """How ``task`` is realised on MetaDrive; refuses what cannot be run at all.
+
+    Args:
+        task: the driving task.
+        cfg: the env config (``perception_effects`` decides the weather fields).
+
+    Returns:
+        The plan: engine-level spec, ego dynamics, route, view degradation and, per task field,
+        ``exact``, ``approx`` or ``refused``.
+
+    Raises:
+        ConfigError: a CARLA town, or a turn asked of a map made only of straight blocks.
+    """
+    fields: dict[str, str] = {}
+    notes: list[str] = []
+    map_type, map_config = _map_plan(task.map, fields)
+    fields["map.seed"] = "exact"
+    fields["map.lane_num"] = "exact"
+    fields["map.lane_width"] = "exact"
+    kind = task.route.kind
+    if kind in ("left", "right") and map_type == "block_sequence" and set(str(map_config)) == {"S"}:
+        raise ConfigError("task.route.kind", kind,
+                          f"map.blocks={map_config!r} is all straight; a {kind} route needs a C, X, T, O, r or R block")
+    fields["route"] = "approx" if kind == "navigation" else "exact"
+    if task.route.length is not None:
+        fields["route.length"] = "exact"
+    if task.route.start is not None or task.route.end is not None:
+        fields["route.start_end"] = "refused"
+        notes.append("route.start/route.end (CARLA spawn points) are ignored; the map seed sets the route")
+    _traffic_plan(task, fields, notes)
+    weather = task.weather.resolved()
+    _weather_plan(weather, cfg.perception_effects, fields, notes)
+    values = {k: getattr(task.vehicle, k) for k in NOMINAL_DYNAMICS}
+    dyn = {k: float(NOMINAL_DYNAMICS[k] if v is None else v) for k, v in values.items()}
+    dyn["tyre_friction"] *= perception.wetness_friction_factor(weather["wetness"])
+    for k in NOMINAL_DYNAMICS:
+        fields[f"vehicle.{k}"] = "exact"
+    fields["horizon"] = "exact"
+    sim = SimSpec(map_type=map_type, map_config=map_config, lane_num=int(task.map.lane_num),
+                  lane_width=float(task.map.lane_width), start_seed=int(task.map.seed),
+                  traffic_density=float(task.traffic.vehicle_density), accident_prob=float(task.traffic.obstacles))
+    view = perception.params_from_weather(weather) if cfg.perception_effects else perception.PerceptionParams()
+    return TaskPlan(sim=sim, dynamics={_MD_DYNAMICS_KEYS[k]: v for k, v in dyn.items()}, route_kind=kind,
+                    route_length=task.route.length, behaviour=task.traffic.behaviour, view=view,
+                    fields=fields, notes=notes)
+
+
+def route_matches(kind: str, heading_change_deg: float) -> bool:
+    """Whether a route whose heading changes by ``heading_change_deg`` (left positive) is ``kind``."""
+    if kind == "straight":
+        return abs(heading_change_deg) <= STRAIGHT_TOLERANCE_DEG
+    if kind == "left":
+        return heading_change_deg >= TURN_MIN_DEG
+    if kind == "right":
+        return heading_change_deg <= -TURN_MIN_DEG
+    return True
+
+
+def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -> dict[str, Any]:
+    """The ``TopDownMetaDrive`` config for an engine-level spec (MetaDrive's reward/horizon unused).
+
+    Args:
+        cfg: env config (observation size, frame stack, view distance).
+        sim: engine-level spec.
+        dynamics: ego dynamics in MetaDrive's agent-config keys.
+
+    Returns:
+        A config dict for ``metadrive.envs.top_down_env.TopDownMetaDrive``.
+    """
+    from metadrive.component.pgblock.first_block import FirstPGBlock
+
+    return dict(
+        use_render=False, log_level=logging.ERROR, norm_pixel=False,
+        resolution_size=int(cfg.obs_size), frame_stack=int(cfg.frame_stack), distance=float(cfg.top_down_distance),
+        map_config=dict(type=sim.map_type, config=sim.map_config, lane_num=sim.lane_num, lane_width=sim.lane_width),
+        start_seed=sim.start_seed, num_scenarios=SEED_WINDOW, store_map=False,
+        horizon=None, truncate_as_terminate=False,
+        # new objects every episode instead of recycled ones: a seed replays exactly in-process too
+        force_destroy=True,
+        traffic_density=sim.traffic_density, accident_prob=sim.accident_prob,
+        # adaptdrive ends episodes itself; MetaDrive's ends are a subset of ours (see _events).
+        out_of_road_done=True, on_continuous_line_done=False, crash_vehicle_done=True,
+        crash_object_done=True, crash_human_done=True,
+        agent_configs={"default_agent": dict(vehicle_model="varying_dynamics",
+                                             spawn_lane_index=(FirstPGBlock.NODE_1, FirstPGBlock.NODE_2, 0),
+                                             **dynamics)},
+    )
+
+
+def _default_task() -> DrivingTask:
+    return DrivingTask(name="metadrive-default", map=MapSpec(blocks="SS"))
+
+
+# ------------------------------------------------------------------------------------ the env
+class MetaDriveEnv(gym.Env):
+    """MetaDrive behind the adaptdrive env contract (see the module docstring).
+
+    Args:
+        cfg: env config (observation size, frame stack, view distance, reward weights, ...).
+        worker_index: index of the worker process; seeds the perception RNG before a seeded reset.
+
+    Raises:
+        RuntimeError: when another MetaDrive env or engine is alive in this process.
+    """
+
+    metadata = {"render_modes": []}
+    #: With ``REBUILD``: move the objects alive at the first engine build (mostly imported modules)
+    #: out of the cyclic garbage collector (``gc.freeze``). MetaDrive runs ``gc.collect()`` twice
+    #: per engine close, which otherwise scans ~300k long-lived objects and made a rebuilding task
+    #: switch 3-4x slower (1.4-2.1 s -> 0.3-0.5 s measured). Unused without ``REBUILD``.
+    FREEZE_GC = True
+    #: Close and rebuild the MetaDrive env when the map, seed window, traffic density or obstacles
+    #: change, instead of reconfiguring the live engine. Off by default: in MetaDrive 0.4.3 every
+    #: rebuild leaks about 160 MB of RSS (measured: 12 rebuilds, 620 MB -> 2.4 GB).
+    REBUILD = False
+
+    def __init__(self, cfg: EnvConfig | None = None, worker_index: int = 0) -> None:
+        global _LIVE
+        self._claimed = False
+        self._md: Any = None
+        _refuse_second_engine()
+        _LIVE = self
+        self._claimed = True
+        try:
+            self.cfg = cfg or EnvConfig()
+            self.worker_index = int(worker_index)
+            self.observation_space = observation_space(self.cfg)
+            self.action_space = action_space()
+            self.tracker = EpisodeTracker(self.cfg.reward)
+            self.task = _default_task()
+            self._plan = plan_task(self.task, self.cfg)
+        except BaseException:
+            self.close()
+            raise
+        self._built: SimSpec | None = None
+        self._builds = 0
+        self._reconfigures = 0
+        self._scenario_seed: int | None = None
+        self._rng = np.random.default_rng([self.worker_index, 0x5EED])
+        self._expert: Any = None
+        self._expert_seed = 0
+        self._fields: dict[str, str] = dict(self._plan.fields)
+        self._t = 0
+        self._damage = 0.0
+        self._target_length = 1.0
+
+    # ------------------------------------------------------------------ task
+    def set_task(self, task: DrivingTask) -> None:
+        """Use ``task`` from the next reset on (refusals raise here, before any simulation).
+
+        Raises:
+            ConfigError: when the task cannot be run on MetaDrive (see :func:`plan_task`).
+        """
+        plan = plan_task(task, self.cfg)
+        for note in plan.notes:
+            warnings.warn(f"task {task.name!r}: {note}", stacklevel=2)
+        self.task, self._plan = task, plan
+
+    def get_task(self) -> DrivingTask:
+        """The current task."""
+        return self.task
+
+    def task_fields(self) -> dict[str, str]:
+        """How each task field is realised: ``exact``, ``approx`` or ``refused`` (final after a reset)."""
+        return dict(self._fields)
+
+    # ------------------------------------------------------------------ engine
+    def _build(self, sim: SimSpec) -> None:
+        """Close any MetaDrive env of ours and start one for ``sim`` (the dynamics of the plan)."""
+        self._close_md()
+        offline.ensure_offline()
+        from metadrive.engine.engine_utils import engine_initialized
+
+        if engine_initialized():
+            raise RuntimeError("a MetaDrive engine is already running in this process; MetaDrive allows one "
+                               "engine per process: run each MetaDriveEnv in its own worker process")
+        _freeze_gc_once(self.FREEZE_GC and self.REBUILD)
+        self._md = _top_down_class()(metadrive_config(self.cfg, sim, self._plan.dynamics))
+        self._built = sim
+        self._builds += 1
+
+    def _reconfigure(self, sim: SimSpec) -> None:
+        """Switch the live engine to ``sim`` for the next reset, without a rebuild.
+
+        Map, lanes, traffic density and obstacle probability are read from the global config at
+        every reset (with ``store_map=False``); a new seed window also needs MetaDrive's
+        scenario-index bounds and the map manager's seed table renewed.
+        """
+        md = self._md
+        md.config["map_config"].update(dict(type=sim.map_type, config=sim.map_config,
+                                            lane_num=sim.lane_num, lane_width=sim.lane_width))
+        md.config["traffic_density"] = sim.traffic_density
+        md.config["accident_prob"] = sim.accident_prob
+        if self._built is None or sim.start_seed != self._built.start_seed:
+            md.config["start_seed"] = sim.start_seed
+            md.start_index = md.start_seed = sim.start_seed
+            if md.engine is not None:
+                md.engine.map_manager.clear_stored_maps()
+        self._built = sim
+        self._reconfigures += 1
+
+    def _close_md(self) -> None:
+        if self._md is not None:
+            self._destroy_expert()
+            self._md.close()
+            self._md = None
+            self._built = None
+
+    def _route_seed(self) -> int:
+        """MetaDrive scenario seed for the plan: the map seed, or the first matching the route kind."""
+        plan = self._plan
+        if not plan.needs_route_search:
+            return plan.sim.start_seed
+        key = (*plan.sim.map_key(), plan.route_kind)
+        if key not in _ROUTE_SEEDS:
+            for seed in range(plan.sim.start_seed, plan.sim.start_seed + SEED_WINDOW):
+                self._md.reset(seed=seed)
+                if route_matches(plan.route_kind, self.route_heading_change()):
+                    _ROUTE_SEEDS[key] = seed
+                    break
+            else:
+                raise ConfigError("task.route.kind", plan.route_kind,
+                                  f"no MetaDrive scenario seed in [{plan.sim.start_seed}, "
+                                  f"{plan.sim.start_seed + SEED_WINDOW}) of map {plan.sim.map_config!r} gives a "
+                                  f"{plan.route_kind} route; use route.kind 'any' or a map with an X, T or C block")
+        return _ROUTE_SEEDS[key]
+
+    def route_heading_change(self) -> float:
+        """Heading change in degrees from the route's start to its goal (left positive)."""
+        nav = self._md.agent.navigation
+        graph = nav.map.road_network.graph
+        first = graph[nav.checkpoints[0]][nav.checkpoints[1]][0]
+        last = nav.final_lane
+        delta = last.heading_theta_at(last.length) - first.heading_theta_at(0.0)
+        return math.degrees((delta + math.pi) % (2 * math.pi) - math.pi)
+
+    def _apply_behaviour(self) -> None:
+        params = BEHAVIOURS.get(self._plan.behaviour)
+        if not params:
+            return
+        engine = self._md.engine
+        manager = getattr(engine, "traffic_manager", None)
+        for obj_id in list(getattr(manager, "spawned_objects", {})):
+            policy = engine.get_policy(obj_id)
+            if policy is None:
+                continue
+            for name, value in params.items():
+                setattr(policy, name, value)
+            policy.target_speed = params["NORMAL_SPEED"]
+
+    # ------------------------------------------------------------------ gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start an episode of the current task.
+
+        Args:
+            seed: seeds the perception effects and the scripted expert (the map and traffic
+                follow from the task's map seed).
+            options: ``{"task": DrivingTask}`` sets the task first.
+
+        Returns:
+            The first observation and ``info`` with :data:`~adaptdrive.envs.base.INFO_KEYS`,
+            ``task``, ``task_fields`` and ``metadrive_seed``.
+        """
+        super().reset(seed=seed)
+        if options and options.get("task") is not None:
+            self.set_task(options["task"])
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._expert_seed = int(self._rng.integers(0, 2**31 - 1))  # drawn whether or not the expert is used
+        plan = self._plan
+        if self._md is None or (self.REBUILD and self._built != plan.sim):
+            self._build(plan.sim)
+        else:
+            if self._built != plan.sim:
+                self._reconfigure(plan.sim)
+            self._md.config["agent_configs"]["default_agent"].update(plan.dynamics)
+        scenario = self._route_seed()
+        md_obs, md_info = self._md.reset(seed=scenario)
+        self._scenario_seed = scenario
+        self._apply_behaviour()
+        self._destroy_expert()
+        total = float(self._md.agent.navigation.total_length)
+        self._target_length = min(plan.route_length, total) if plan.route_length else total
+        self._fields = dict(plan.fields)
+        if scenario != plan.sim.start_seed:
+            self._fields["map.seed"] = "approx"
+        if plan.route_length and plan.route_length > total:
+            self._fields["route.length"] = "approx"
+        self._t, self._damage = 0, 0.0
+        info = self.tracker.reset(self._events(md_info))
+        info.update(task=self.task.name, task_fields=dict(self._fields), metadrive_seed=scenario)
+        return self._obs(md_obs), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Advance 0.1 s (5 physics steps of 0.02 s).
+
+        Args:
+            action: (steering, throttle/brake), clipped to [-1, 1]; steering > 0 turns left.
+
+        Returns:
+            ``obs`` (C, H, W) uint8; ``reward`` (the paper's, from :class:`StepEvents`);
+            ``terminated`` (target reached, collision or off road); ``truncated`` (the task's
+            horizon reached without termination); ``info`` with the metrics and ``reward/<term>``.
+
+        Raises:
+            RuntimeError: when called before :meth:`reset`.
+            ValueError: when ``action`` does not have two elements.
+        """
+        if self._md is None or self._scenario_seed is None:
+            raise RuntimeError("MetaDriveEnv.step() called before reset()")
+        act = np.asarray(action, dtype=np.float64).reshape(-1)
+        if act.shape != (2,):
+            raise ValueError(f"action must have 2 elements (steering, throttle), got shape {np.shape(action)}")
+        md_obs, _, _, _, md_info = self._md.step(np.clip(act, -1.0, 1.0))
+        self._t += 1
+        events = self._events(md_info)
+        reward, info = self.tracker.step(events)
+        terminated = bool(events.arrived or events.collided or events.off_road)
+        truncated = bool(not terminated and self._t >= self.task.horizon)
+        info["task"] = self.task.name
+        return self._obs(md_obs), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        """Close the MetaDrive engine and free this process for another env."""
+        global _LIVE
+        self._close_md()
+        if self._claimed and _LIVE is self:
+            _LIVE = None
+        self._claimed = False
+
+    def __del__(self) -> None:  # pragma: no cover - interpreter shutdown order varies
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - never raise from a finaliser
+            pass
+
+    # ------------------------------------------------------------------ observations and events
+    def _obs(self, md_obs: np.ndarray) -> np.ndarray:
+        obs = np.ascontiguousarray(np.transpose(np.asarray(md_obs, dtype=np.uint8), (2, 0, 1)))
+        if obs.shape != self.cfg.obs_shape:
+            raise RuntimeError(f"MetaDrive returned a view of shape {obs.shape}, expected {self.cfg.obs_shape}")
+        return perception.apply(obs, self._plan.view, self._rng)
+
+    def _events(self, md_info: dict[str, Any]) -> StepEvents:
+        """Backend-neutral facts of the current simulator state.
+
+        * ``distance_to_target``: target length minus the navigation's travelled length (m);
+        * ``collision_damage``: cumulative impulse proxy, mass x speed (N s) per crash kind
+          (vehicle, object, building, human) in contact this step;
+        * ``sidewalk_overlap``: 1 on the sidewalk, 0.5 on the road's edge line, else 0;
+        * ``opposite_overlap``: 1 in a lane of the opposite direction, 0.5 on the centre line;
+        * ``off_road``: MetaDrive's ``out_of_road`` (not on any lane) or on the sidewalk.
+        """
+        agent = self._md.agent
+        nav = agent.navigation
+        travelled = float(nav.travelled_length)
+        completion = float(np.clip(travelled / max(self._target_length, 1e-6), 0.0, 1.0))
+        speed = float(agent.speed_km_h)
+        crashes = [bool(md_info.get(k, False)) for k in ("crash_vehicle", "crash_object", "crash_building", "crash_human")]
+        mass = float(self._plan.dynamics.get("mass", NOMINAL_DYNAMICS["mass"]))
+        self._damage += sum(crashes) * mass * max(speed, 0.0) / 3.6
+        on_sidewalk = bool(md_info.get("crash_sidewalk", False))
+        sidewalk = 1.0 if on_sidewalk else (0.5 if agent.on_white_continuous_line else 0.0)
+        lane_index = agent.lane_index
+        opposite_lane = bool(lane_index is not None and str(lane_index[0]).startswith("-"))
+        opposite = 1.0 if opposite_lane else (0.5 if agent.on_yellow_continuous_line else 0.0)
+        arrived = bool(md_info.get("arrive_dest", False)) or completion >= self.cfg.success_on_route_completion
+        return StepEvents(
+            distance_to_target=max(0.0, self._target_length - travelled), speed_kmh=speed,
+            collision_damage=self._damage, sidewalk_overlap=sidewalk, opposite_overlap=opposite,
+            arrived=arrived, collided=any(crashes), off_road=bool(md_info.get("out_of_road", False)) or on_sidewalk,
+            route_completion=completion,
+        )
+
+    # ------------------------------------------------------------------ expert and introspection
+    def _destroy_expert(self) -> None:
+        if self._expert is not None:
+            try:
+                self._expert.destroy()
+            except Exception:  # noqa: BLE001 - a stale policy must not stop a reset
+                pass
+            self._expert = None
+
+    def expert_action(self) -> np.ndarray:
+        """The action MetaDrive's IDM policy (lane keeping, car following) takes now.
+
+        A scripted expert for tests and demonstrations: step with it to follow the route.
+
+        Returns:
+            (steering, throttle/brake) float32 in [-1, 1].
+        """
+        if self._md is None or self._scenario_seed is None:
+            raise RuntimeError("MetaDriveEnv.expert_action() called before reset()")
+        if self._expert is None:
+            from metadrive.policy.idm_policy import IDMPolicy
+
+            self._expert = IDMPolicy(self._md.agent, self._expert_seed)
+        return np.clip(np.asarray(self._expert.act(), dtype=np.float32), -1.0, 1.0)
+
+    def sim_state(self) -> dict[str, Any]:
+        """What the simulator actually runs, read back from it (for tests and run records)."""
+        if self._md is None or self._scenario_seed is None:
+            raise RuntimeError("MetaDriveEnv.sim_state() called before reset()")
+        agent = self._md.agent
+        engine = self._md.engine
+        system = agent.system
+        cmap = engine.current_map
+        manager = getattr(engine, "traffic_manager", None)
+        block_ids = "".join(str(b.ID) for b in cmap.blocks)
+        return {
+            "wheel_friction": [float(system.getWheel(i).getFrictionSlip()) for i in range(system.getNumWheels())],
+            "max_engine_force": float(agent.config["max_engine_force"]),
+            "max_brake_force": float(agent.config["max_brake_force"]),
+            "max_steering": float(agent.max_steering),
+            "mass": float(system.getChassis().getMass()),
+            "traffic_density": float(engine.global_config["traffic_density"]),
+            "accident_prob": float(engine.global_config["accident_prob"]),
+            "traffic_vehicles": len(getattr(manager, "spawned_objects", {}) or {}),
+            "traffic_idm_speeds_kmh": sorted({float(getattr(engine.get_policy(i), "NORMAL_SPEED", -1.0))
+                                              for i in getattr(manager, "spawned_objects", {}) or {}}),
+            "obstacles": len(getattr(getattr(engine, "object_manager", None), "spawned_objects", {}) or {}),
+            "block_ids": block_ids,
+            "blocks": block_ids[1:],
+            "map_seed": int(cmap.config["seed"]),
+            "lane_num": int(cmap.config["lane_num"]),
+            "lane_width": float(cmap.config["lane_width"]),
+            "scenario_seed": int(self._scenario_seed),
+            "route_heading_change_deg": self.route_heading_change(),
+            "route_length_m": float(agent.navigation.total_length),
+            "engine_builds": self._builds,
+            "engine_reconfigures": self._reconfigures,
+            "assets_patched": offline.is_patched(),
+        }
+
+
+_TOP_DOWN_CLASS: Any = None
+
+
+def _top_down_class() -> Any:
+    """``TopDownMetaDrive`` that always registers the obstacle manager (so obstacles can be switched on later)."""
+    global _TOP_DOWN_CLASS
+    if _TOP_DOWN_CLASS is None:
+        from metadrive.envs.top_down_env import TopDownMetaDrive
+        from metadrive.manager.object_manager import TrafficObjectManager
+
+        class AdaptdriveTopDown(TopDownMetaDrive):
+            """``TopDownMetaDrive`` whose obstacle manager exists even at ``accident_prob=0``."""
+
+            def setup_engine(self) -> None:
+                super().setup_engine()
+                if not hasattr(self.engine, "object_manager"):
+                    self.engine.register_manager("object_manager", TrafficObjectManager())
+
+        _TOP_DOWN_CLASS = AdaptdriveTopDown
+    return _TOP_DOWN_CLASS
+
+
+def _freeze_gc_once(enabled: bool) -> None:
+    """``gc.freeze()`` once per process (see :attr:`MetaDriveEnv.FREEZE_GC`)."""
+    global _GC_FROZEN
+    if enabled and not _GC_FROZEN:
+        gc.collect()
+        gc.freeze()
+        _GC_FROZEN = True
+
+
+def _refuse_second_engine() -> None:
+    """Raise when a MetaDrive env or engine already lives in this process."""
+    if _LIVE is not None:
+        raise RuntimeError("a MetaDriveEnv already lives in this process; MetaDrive allows one engine per process: "
+                           "close() it first, or run each MetaDriveEnv in its own worker process")
+    utils = sys.modules.get("metadrive.engine.engine_utils")
+    if utils is not None and utils.engine_initialized():
+        raise RuntimeError("a MetaDrive engine is already running in this process; MetaDrive allows one engine "
+                           "per process: run each MetaDriveEnv in its own worker process")
