@@ -95,6 +95,7 @@ class AdaptConfig:
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
     groups: list[Literal["unseen", "seen"]] = field(doc="task groups to adapt on", factory=lambda: ["unseen", "seen"])
     tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)
+    seen_tasks: int = field(0, doc="tasks of the seen group to adapt on (0: as tasks_per_group)", ge=0)
     few_shot_updates: list[int] = field(doc="updates at which the few-shot table reads reward/success",
                                         factory=lambda: [0, 1, 2, 5, 10, 50, 500])
 
@@ -170,7 +171,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | tuple[str
     try:
         return from_dict(ExperimentConfig, data)
     except ConfigError as err:
-        raise err.with_file(file) if file and not err.file else err
+        raise (err.with_file(file) if file and not err.file else err) from None
 
 
 def _deep_merge(a: dict, b: dict) -> dict:

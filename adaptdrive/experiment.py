@@ -199,8 +199,10 @@ class Experiment:
 
     # ------------------------------------------------------------------ adaptation
     def adapt_tasks(self) -> Iterator[tuple[str, DrivingTask]]:
-        n = self.cfg.adapt.tasks_per_group
         for group in self.cfg.adapt.groups:
+            n = self.cfg.adapt.tasks_per_group
+            if group == "seen" and self.cfg.adapt.seen_tasks:
+                n = self.cfg.adapt.seen_tasks
             tasks = self.taskset.group(group)
             for task in tasks[: n or len(tasks)]:
                 yield group, task
@@ -378,7 +380,7 @@ def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str,
         eps: list[dict] = []
         k = 0
         while len(eps) < episodes:
-            segs = exp.sampler.collect(lambda o, t: act(o, np.zeros_like(t)), [task], task.horizon + 1,
+            segs = exp.sampler.collect(lambda o, t, act=act: act(o, np.zeros_like(t)), [task], task.horizon + 1,
                                        seed=derive_seed(seed, ti, k))
             eps.extend(segs[0].episodes)
             k += 1

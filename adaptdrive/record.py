@@ -48,6 +48,37 @@ def _run_episode(env_cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, m
         env.close()
 
 
+def _child(conn: Any, args: tuple) -> None:
+    try:
+        conn.send(("ok", _run_episode(*args)))
+    except BaseException as err:  # noqa: BLE001 - reported to the parent
+        conn.send(("error", err))
+    finally:
+        conn.close()
+
+
+def _episode_in_child(args: tuple, timeout: float) -> list:
+    """Run :func:`_run_episode` in a fresh spawned process (one engine per process)."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child, args=(child, args), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        if not parent.poll(timeout):
+            raise UserError(f"recording did not finish within {timeout:.0f} s")
+        status, payload = parent.recv()
+    except EOFError:
+        raise UserError(f"the recording process died (exit code {proc.exitcode})") from None
+    finally:
+        proc.join(5)
+        if proc.is_alive():
+            proc.kill()
+    if status == "error":
+        raise payload
+    return payload
+
+
 def colourise(obs: np.ndarray, scale: int = 4) -> np.ndarray:
     """(C, H, W) uint8 observation -> (H*scale, W*scale, 3) uint8 picture."""
     c = obs.astype(np.float32) / 255.0
@@ -83,9 +114,7 @@ def record_episode(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out
     if max_steps < 1:
         raise UserError(f"--max-steps = {max_steps}: must be >= 1")
     theta_cpu = {k: v.detach().cpu() for k, v in theta.items()}
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(1) as pool:
-        frames = pool.apply(_run_episode, (cfg.env, model_cfg, theta_cpu, task, max_steps, seed))
+    frames = _episode_in_child((cfg.env, model_cfg, theta_cpu, task, max_steps, seed), timeout=60 + max_steps)
     pictures = []
     total = 0.0
     for t, (obs, terms, r) in enumerate(frames):

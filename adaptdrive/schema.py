@@ -83,6 +83,66 @@ def _check_bounds(value: float, meta: typing.Mapping[str, Any], path: str) -> No
         raise ConfigError(path, value, "must be " + " and ".join(bounds))
 
 
+def _convert_literal(tp: Any, value: Any, path: str) -> Any:
+    allowed = get_args(tp)
+    if isinstance(value, bool) or value not in allowed or type(value) not in {type(a) for a in allowed}:
+        raise ConfigError(path, value, "must be one of " + ", ".join(repr(a) for a in allowed))
+    return value
+
+
+def _convert_union(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
+    args = get_args(tp)
+    if value is None and type(None) in args:
+        return None
+    errors = []
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return convert(arg, value, path, meta)
+        except ConfigError as err:
+            errors.append(err)
+    if len(errors) == 1:
+        raise errors[0]
+    raise ConfigError(path, value, "must be " + _type_name(tp))
+
+
+def _convert_sequence(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
+    origin = get_origin(tp)
+    if not isinstance(value, (list, tuple)):
+        raise ConfigError(path, value, "must be " + _type_name(tp))
+    args = get_args(tp)
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(value) != len(args):
+            raise ConfigError(path, value, f"must be a list of {len(args)} values")
+        return tuple(convert(a, v, f"{path}[{i}]", meta) for i, (a, v) in enumerate(zip(args, value, strict=True)))
+    inner = args[0] if args else Any
+    items = [convert(inner, v, f"{path}[{i}]", meta) for i, v in enumerate(value)]
+    return tuple(items) if origin is tuple else items
+
+
+def _convert_mapping(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
+    if not isinstance(value, dict):
+        raise ConfigError(path, value, "must be a mapping")
+    kt, vt = get_args(tp) or (Any, Any)
+    return {convert(kt, k, f"{path}.{k}"): convert(vt, v, f"{path}.{k}", meta) for k, v in value.items()}
+
+
+def _convert_number(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any]) -> Any:
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+                value = int(value)
+            else:
+                raise ConfigError(path, value, "must be an integer")
+    else:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(path, value, "must be a number")
+        value = float(value)
+    _check_bounds(value, meta, path)
+    return value
+
+
 def convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any] | None = None) -> Any:
     """Convert ``value`` to type ``tp`` or raise :class:`ConfigError` naming ``path``."""
     meta = meta or {}
@@ -90,63 +150,21 @@ def convert(tp: Any, value: Any, path: str, meta: typing.Mapping[str, Any] | Non
     if tp is Any:
         return value
     if origin is Literal:
-        allowed = get_args(tp)
-        if isinstance(value, bool) or value not in allowed or type(value) not in {type(a) for a in allowed}:
-            raise ConfigError(path, value, "must be one of " + ", ".join(repr(a) for a in allowed))
-        return value
+        return _convert_literal(tp, value, path)
     if origin in (Union, types.UnionType):
-        args = get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return convert(arg, value, path, meta)
-            except ConfigError as err:
-                errors.append(err)
-        if len(errors) == 1:
-            raise errors[0]
-        raise ConfigError(path, value, "must be " + _type_name(tp))
+        return _convert_union(tp, value, path, meta)
     if origin in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(path, value, "must be " + _type_name(tp))
-        args = get_args(tp)
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(value) != len(args):
-                raise ConfigError(path, value, f"must be a list of {len(args)} values")
-            return tuple(convert(a, v, f"{path}[{i}]", meta) for i, (a, v) in enumerate(zip(args, value)))
-        inner = args[0] if args else Any
-        items = [convert(inner, v, f"{path}[{i}]", meta) for i, v in enumerate(value)]
-        return tuple(items) if origin is tuple else items
+        return _convert_sequence(tp, value, path, meta)
     if origin is dict:
-        if not isinstance(value, dict):
-            raise ConfigError(path, value, "must be a mapping")
-        kt, vt = get_args(tp) or (Any, Any)
-        return {convert(kt, k, f"{path}.{k}"): convert(vt, v, f"{path}.{k}", meta) for k, v in value.items()}
+        return _convert_mapping(tp, value, path, meta)
     if dataclasses.is_dataclass(tp):
-        if isinstance(value, tp):
-            return value
-        return from_dict(tp, value, path)
+        return value if isinstance(value, tp) else from_dict(tp, value, path)
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(path, value, "must be true or false")
         return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            if isinstance(value, float) and value.is_integer() and math.isfinite(value):
-                value = int(value)
-            else:
-                raise ConfigError(path, value, "must be an integer")
-        _check_bounds(value, meta, path)
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(path, value, "must be a number")
-        value = float(value)
-        _check_bounds(value, meta, path)
-        return value
+    if tp in (int, float):
+        return _convert_number(tp, value, path, meta)
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(path, value, "must be a string")

@@ -286,7 +286,7 @@ class TaskSet:
                      description=str(data.get("description", "")), backend=backend)
             ts.validate()
         except ConfigError as err:
-            raise err.with_file(file) if file and not err.file else err
+            raise (err.with_file(file) if file and not err.file else err) from None
         return ts
 
     @classmethod
@@ -399,7 +399,7 @@ def sample_taskset(spec: dict[str, Any], file: str | None = None) -> TaskSet:
                      description=str(spec.get("description", "")), backend=str(spec.get("backend", "metadrive")))
         ts.validate()
     except ConfigError as err:
-        raise err.with_file(file) if file and not err.file else err
+        raise (err.with_file(file) if file and not err.file else err) from None
     return ts
 
 

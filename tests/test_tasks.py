@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from adaptdrive.errors import ConfigError
-from adaptdrive.tasks import (DrivingTask, TaskSet, builtin_suites, load_taskset, sample_taskset, sample_tasks)
+from adaptdrive.tasks import DrivingTask, TaskSet, builtin_suites, load_taskset, sample_tasks, sample_taskset
 
 
 def test_builtin_suites_load_and_split():

@@ -29,7 +29,6 @@ import numpy as np
 from adaptdrive.envs.reward import TERMS, RewardWeights, reward
 from adaptdrive.errors import ConfigError
 from adaptdrive.schema import field
-from adaptdrive.tasks import DrivingTask
 
 #: Keys every backend puts in ``info`` at every step (episode metrics for the reports).
 INFO_KEYS = ("success", "collision", "off_road", "route_completion", "speed_kmh", "distance_to_target",

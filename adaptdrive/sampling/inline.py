@@ -93,7 +93,7 @@ class InlineSampler:
         per_task: dict[int, list[Segment]] = {ti: [] for ti in range(len(tasks))}
         for start in range(0, len(pairs), self.num_envs):
             wave = pairs[start:start + self.num_envs]
-            for slot, (ti, k) in zip(self.slots, wave):
+            for slot, (ti, k) in zip(self.slots, wave, strict=False):
                 slot.begin(None if seed is None else (seed, ti, k))
             for seg_ti, seg in self._run_wave(act, tasks, wave, steps, reset):
                 per_task[seg_ti].append(seg)
@@ -102,7 +102,7 @@ class InlineSampler:
     def _run_wave(self, act: ActFn, tasks: Sequence[DrivingTask], wave: list[tuple[int, int]], steps: int,
                   reset: bool) -> list[tuple[int, Segment]]:
         slots = self.slots[: len(wave)]
-        cur = np.stack([s.ensure(tasks[ti], reset) for s, (ti, _) in zip(slots, wave)])
+        cur = np.stack([s.ensure(tasks[ti], reset) for s, (ti, _) in zip(slots, wave, strict=True)])
         task_ids = np.array([ti for ti, _ in wave])
         rows: dict[str, list] = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "extra")}
         finals: dict[tuple[int, int], np.ndarray] = {}
@@ -110,7 +110,7 @@ class InlineSampler:
         for t in range(steps):
             actions, extra = act(cur, task_ids)
             rows["obs"].append(cur)
-            out = [s.step(a) for s, a in zip(slots, actions)]
+            out = [s.step(a) for s, a in zip(slots, actions, strict=True)]
             cur = np.stack([o[0] for o in out])
             rows["act"].append(actions)
             rows["rew"].append([o[1] for o in out])
