@@ -31,6 +31,8 @@ class SamplerConfig:
     step_timeout: float = field(60.0, doc="seconds a worker may take for one step or reset before it counts as hung", gt=0, le=3600)
     max_restarts: int = field(5, doc="worker crashes/hangs tolerated per run before the run stops", ge=0, le=1000)
     ray_address: str | None = field(None, doc="Ray cluster address ('auto' or HOST:PORT); None starts a local Ray instance")
+    lockstep: bool = field(True, doc="process sampler: one policy call per step for all workers (reproducible); "
+                                     "false: act as soon as any worker waits (faster, batch order timing-dependent)")
     torch_threads: int = field(0, doc="torch threads in the learner process (0: cores minus busy workers, at least 1)", ge=0, le=256)
 
 

@@ -171,10 +171,12 @@ class Experiment:
         if phase == "meta-train":
             from adaptdrive.learn.meta import MetaLearner
 
-            return MetaLearner(nets, self.cfg.inner, self.cfg.meta, device=self.device, seed=seed)
+            return MetaLearner(nets, self.cfg.inner, self.cfg.meta, device=self.device, seed=seed,
+                               envs_per_task=self.cfg.sampler.envs_per_task)
         from adaptdrive.learn.baselines import PretrainLearner
 
-        return PretrainLearner(nets, self.cfg.inner, self.cfg.pretrain, device=self.device, seed=seed)
+        return PretrainLearner(nets, self.cfg.inner, self.cfg.pretrain, device=self.device, seed=seed,
+                               envs_per_task=self.cfg.sampler.envs_per_task)
 
     def _phase_limits(self, phase: str, budget_steps: int) -> tuple[int, int]:
         if phase == "meta-train":

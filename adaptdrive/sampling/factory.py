@@ -38,7 +38,8 @@ def make_sampler(env_cfg: EnvConfig, sampler_cfg: SamplerConfig, seed: int) -> S
         from adaptdrive.sampling.workers import ProcessSampler
 
         return ProcessSampler(env_cfg, num_workers=sampler_cfg.num_workers, seed=seed,
-                              step_timeout=sampler_cfg.step_timeout, max_restarts=sampler_cfg.max_restarts)
+                              step_timeout=sampler_cfg.step_timeout, max_restarts=sampler_cfg.max_restarts,
+                              lockstep=sampler_cfg.lockstep)
     if kind == "ray":
         return _ray_sampler(env_cfg, sampler_cfg, seed)
     raise ConfigError("sampler.kind", kind, "must be one of inline, process, ray")
