@@ -12,7 +12,6 @@ segments, hence between episodes), then does one update on all of them.
 
 from __future__ import annotations
 
-import copy
 import time
 from typing import Any, Sequence
 
@@ -29,7 +28,7 @@ from adaptdrive.learn.inner import (
     segment_tensors,
     td_errors,
 )
-from adaptdrive.learn.meta import OuterState, _segment_summary, derive_seeds, load_params, set_lr
+from adaptdrive.learn.meta import LearnerState, OuterState, _segment_summary, derive_seeds, set_lr
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.sampling.base import Sampler
 from adaptdrive.tasks import DrivingTask
@@ -43,7 +42,7 @@ def random_init(nets: Networks, seed: int) -> tuple[Params, Params]:
     return nets.init_params(seed)
 
 
-class PretrainLearner:
+class PretrainLearner(LearnerState):
     """Pre-RL: the inner loop's actor-critic trained conventionally across the seen tasks.
 
     Args:
@@ -71,29 +70,13 @@ class PretrainLearner:
         self.outer = OuterState(max_rejections)
         self.iterations = 0
 
-    def params(self) -> tuple[Params, Params]:
-        """Detached copies of the current parameters (theta, phi)."""
-        return ({k: v.detach().clone() for k, v in self.theta.items()},
-                {k: v.detach().clone() for k, v in self.phi.items()})
-
     def state_dict(self) -> dict[str, Any]:
         """theta, phi, both Adam states, the generator, backoff and the iteration count."""
-        return {"theta": {k: v.detach().clone() for k, v in self.theta.items()},
-                "phi": {k: v.detach().clone() for k, v in self.phi.items()},
-                "opt_theta": copy.deepcopy(self.opt_theta.state_dict()),
-                "opt_phi": copy.deepcopy(self.opt_phi.state_dict()),
-                "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
-                "iterations": self.iterations}
+        return self._base_state()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`."""
-        load_params(self.theta, state["theta"])
-        load_params(self.phi, state["phi"])
-        self.opt_theta.load_state_dict(copy.deepcopy(state["opt_theta"]))
-        self.opt_phi.load_state_dict(copy.deepcopy(state["opt_phi"]))
-        self.generator.set_state(state["generator"])
-        self.outer.load_state_dict(state["outer"])
-        self.iterations = int(state["iterations"])
+        self._load_base(state)
 
     def iteration(self, sampler: Sampler, tasks: Sequence[DrivingTask], seed: int) -> PretrainStats:
         """Draw tasks (from ``seed``), collect one segment per task with pi_theta, one actor-critic update.

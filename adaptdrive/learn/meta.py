@@ -253,7 +253,43 @@ def load_params(dst: Params, src: dict[str, Tensor]) -> None:
             v.copy_(src[k].to(v.device, v.dtype))
 
 
-class MetaLearner:
+class LearnerState:
+    """What Meta-RL and Pre-RL learners share: theta, phi, their Adam optimisers, the action-noise
+    generator, the non-finite backoff and the iteration count, with ``params``/``state_dict``.
+    """
+
+    theta: Params
+    phi: Params
+    opt_theta: torch.optim.Optimizer
+    opt_phi: torch.optim.Optimizer
+    generator: torch.Generator
+    outer: OuterState
+    iterations: int
+
+    def params(self) -> tuple[Params, Params]:
+        """Detached copies of the current parameters (theta, phi)."""
+        return ({k: v.detach().clone() for k, v in self.theta.items()},
+                {k: v.detach().clone() for k, v in self.phi.items()})
+
+    def _base_state(self) -> dict[str, Any]:
+        return {"theta": {k: v.detach().clone() for k, v in self.theta.items()},
+                "phi": {k: v.detach().clone() for k, v in self.phi.items()},
+                "opt_theta": copy.deepcopy(self.opt_theta.state_dict()),
+                "opt_phi": copy.deepcopy(self.opt_phi.state_dict()),
+                "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
+                "iterations": self.iterations}
+
+    def _load_base(self, state: dict[str, Any]) -> None:
+        load_params(self.theta, state["theta"])
+        load_params(self.phi, state["phi"])
+        self.opt_theta.load_state_dict(copy.deepcopy(state["opt_theta"]))
+        self.opt_phi.load_state_dict(copy.deepcopy(state["opt_phi"]))
+        self.generator.set_state(state["generator"])
+        self.outer.load_state_dict(state["outer"])
+        self.iterations = int(state["iterations"])
+
+
+class MetaLearner(LearnerState):
     """MAML meta-training of the policy and critic initialisations (eq. 9); see the module docstring.
 
     Args:
@@ -296,21 +332,11 @@ class MetaLearner:
         self.iterations = 0
 
     # ------------------------------------------------------------------ state
-    def params(self) -> tuple[Params, Params]:
-        """Detached copies of the current initialisation (theta, phi)."""
-        return ({k: v.detach().clone() for k, v in self.theta.items()},
-                {k: v.detach().clone() for k, v in self.phi.items()})
-
     def state_dict(self) -> dict[str, Any]:
         """theta, phi, Meta-SGD step sizes, both Adam states, the generator, backoff, iteration count."""
-        return {"theta": {k: v.detach().clone() for k, v in self.theta.items()},
-                "phi": {k: v.detach().clone() for k, v in self.phi.items()},
-                "lrs": {k: v.detach().clone() for k, v in self.lrs.items()},
+        return {**self._base_state(), "lrs": {k: v.detach().clone() for k, v in self.lrs.items()},
                 "value_lrs": {k: v.detach().clone() for k, v in self.value_lrs.items()},
-                "opt_theta": copy.deepcopy(self.opt_theta.state_dict()),
-                "opt_phi": copy.deepcopy(self.opt_phi.state_dict()),
-                "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
-                "iterations": self.iterations, "variant": self.meta.variant}
+                "variant": self.meta.variant}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict` (same networks and variant).
@@ -321,15 +347,9 @@ class MetaLearner:
         if state.get("variant", self.meta.variant) != self.meta.variant:
             raise ConfigError("meta.variant", self.meta.variant,
                               f"the checkpoint was trained with {state['variant']!r}; use that variant to resume")
-        load_params(self.theta, state["theta"])
-        load_params(self.phi, state["phi"])
+        self._load_base(state)
         load_params(self.lrs, state["lrs"])
         load_params(self.value_lrs, state["value_lrs"])
-        self.opt_theta.load_state_dict(copy.deepcopy(state["opt_theta"]))
-        self.opt_phi.load_state_dict(copy.deepcopy(state["opt_phi"]))
-        self.generator.set_state(state["generator"])
-        self.outer.load_state_dict(state["outer"])
-        self.iterations = int(state["iterations"])
 
     # ------------------------------------------------------------------ iteration
     def _collect(self, sampler: Sampler, thetas: Sequence[Params], tasks: Sequence[DrivingTask],
