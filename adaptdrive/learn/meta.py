@@ -254,8 +254,10 @@ def load_params(dst: Params, src: dict[str, Tensor]) -> None:
 
 
 class LearnerState:
-    """What Meta-RL and Pre-RL learners share: theta, phi, their Adam optimisers, the action-noise
-    generator, the non-finite backoff and the iteration count, with ``params``/``state_dict``.
+    """What Meta-RL and Pre-RL learners share.
+
+    theta, phi, their Adam optimisers, the action-noise generator, the non-finite backoff and the
+    iteration count, with ``params`` and the common part of ``state_dict``.
     """
 
     theta: Params
