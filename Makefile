@@ -25,6 +25,7 @@ demo: $(STAMP)
 	$(VENV)/bin/adaptdrive demo
 
 test: $(STAMP)
+	$(VENV)/bin/ruff check adaptdrive tests benchmarks
 	$(PY) -m pytest -q tests
 
 lint: $(STAMP)

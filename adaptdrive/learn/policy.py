@@ -26,6 +26,7 @@ Observations are ``(B, C, H, W)`` uint8 rasters scaled by 1/255.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -182,6 +183,12 @@ def _features(nets: Networks, theta: Params, x: Tensor) -> Tensor:
     return functional_call(nets.policy.encoder, enc, (x,))
 
 
+def policy_mean_log_std(nets: Networks, theta: Params, obs: np.ndarray | Tensor) -> tuple[Tensor, Tensor]:
+    """Mean ``(B, A)`` and clamped log standard deviation ``(B, A)`` of pi_theta(.|s)."""
+    mu, log_std = functional_call(nets.policy, theta, (nets.to_input(obs),))
+    return mu, torch.clamp(log_std, min=nets.model.min_log_std).expand_as(mu)
+
+
 def policy_dist(nets: Networks, theta: Params, obs: np.ndarray | Tensor) -> torch.distributions.Distribution:
     """pi_theta(.|s): an ``Independent(Normal)`` over the action vector (log_prob sums over dims).
 
@@ -215,6 +222,9 @@ def values(nets: Networks, phi: Params, obs: np.ndarray | Tensor, theta: Params 
             raise ConfigError("model.shared_encoder", True, "values() needs theta (the shared encoder's owner)")
         x = _features(nets, theta, x).detach()
     return functional_call(nets.value, phi, (x,))
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.device | None = None,
@@ -252,19 +262,19 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.de
         actions = np.zeros((b, nets.action_dim), np.float32)
         means = np.zeros((b, nets.action_dim), np.float32)
         logp = np.zeros((b,), np.float32)
-        with torch.no_grad():
+        with torch.inference_mode():
             for tid in np.unique(ids):
                 rows = np.nonzero(ids == tid)[0]
-                dist = policy_dist(nets, frozen[int(tid)], obs[rows])
-                mu, std = dist.base_dist.loc, dist.base_dist.scale
+                mu, log_std = policy_mean_log_std(nets, frozen[int(tid)], obs[rows])
                 if deterministic:
-                    a = mu
+                    eps = torch.zeros_like(mu)
                 else:
                     eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-                    a = mu + std * eps
+                a = mu + log_std.exp() * eps
                 actions[rows] = a.cpu().numpy()
                 means[rows] = mu.cpu().numpy()
-                logp[rows] = dist.log_prob(a).cpu().numpy()
+                # log N(a; mu, std) summed over action dims, with (a - mu) / std = eps exactly
+                logp[rows] = (-0.5 * eps * eps - log_std - _HALF_LOG_2PI).sum(-1).cpu().numpy()
         return actions, {"logp": logp, "mean": means}
 
     return act
