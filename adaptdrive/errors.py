@@ -69,5 +69,8 @@ class WorkerError(AdaptdriveError):
     """A rollout worker crashed or hung more often than the configured number of retries."""
 
 
-class NonFiniteError(AdaptdriveError):
-    """A loss or gradient was NaN/inf and the update was rejected."""
+class NonFiniteError(UserError):
+    """Losses or gradients stayed NaN/inf over several updates (each rejected, step sizes halved).
+
+    A user-facing stop (exit code 2): the message names the step sizes to lower.
+    """

@@ -25,7 +25,7 @@ import torch
 from adaptdrive.config import AdaptConfig, InnerConfig
 from adaptdrive.errors import ConfigError
 from adaptdrive.learn.inner import advantages, clip_by_norm, inner_step, policy_objective, segment_tensors, td_errors
-from adaptdrive.learn.meta import OuterState, derive_seeds
+from adaptdrive.learn.meta import OuterState, derive_seeds, set_lr
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
@@ -68,17 +68,24 @@ class _Updater:
         elif adapt.optimizer != "sgd":
             raise ConfigError("adapt.optimizer", adapt.optimizer, "must be 'sgd' or 'adam'")
 
-    def update(self, seg: Segment) -> dict[str, float] | None:
-        """Update from one segment; None when the result was non-finite (parameters untouched)."""
+    def update(self, seg: Segment, scale: float = 1.0) -> dict[str, float] | None:
+        """Update from one segment; None when the result was non-finite (parameters untouched).
+
+        ``scale`` multiplies the step sizes: the backoff after rejected (non-finite) updates.
+        """
         b = segment_tensors(seg, self.nets)
         if self.opts is None:
-            res = inner_step(self.nets, self.theta, self.phi, b, self.rule)
+            rule = self.rule if scale == 1.0 else dataclasses.replace(
+                self.rule, alpha=self.rule.alpha * scale, omega=self.rule.omega * scale)
+            res = inner_step(self.nets, self.theta, self.phi, b, rule)
             new_t, new_p = {k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}
             if not (_finite(new_t) and _finite(new_p)):
                 return None
             self.theta, self.phi = _leaves(new_t), _leaves(new_p)
             return {"critic_loss": res.critic_loss, "objective": res.objective, "grad_norm": res.grad_norm}
         opt_t, opt_p = self.opts
+        set_lr(opt_t, (self.adapt.lr if self.adapt.lr > 0 else self.inner.alpha) * scale)
+        set_lr(opt_p, self.inner.omega * scale)
         opt_t.zero_grad(set_to_none=True)
         opt_p.zero_grad(set_to_none=True)
         _, deltas = td_errors(self.nets, self.phi, b, self.inner, self.theta)
@@ -178,7 +185,7 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
                 if on_episode is not None:
                     on_episode(i, rec)
             res.env_steps += seg.steps
-            info = upd.update(seg)
+            info = upd.update(seg, scale=guards[i].backoff)
             rejected = info is None
             if rejected:
                 res.rejected += 1
