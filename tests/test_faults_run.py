@@ -63,3 +63,34 @@ def test_nan_rewards_are_rejected_and_parameters_stay_finite(tmp_path):
     after = learner.params()[0]
     assert all(torch.equal(before[k], after[k]) for k in before)
     exp.close()
+
+
+def test_adaptation_backs_off_after_non_finite_updates(tmp_path):
+    from adaptdrive.errors import NonFiniteError
+    from adaptdrive.learn.adapt import adapt_streams
+    from adaptdrive.learn.baselines import random_init
+
+    cfg = load_config(None, ["tasks=point", "env.backend=point", "sampler.kind=inline", "sampler.num_workers=1",
+                             "model.channels=[4,8]", "model.hidden=16", "adapt.steps=200", "adapt.steps_per_update=20",
+                             f"run.root={tmp_path}", "run.name=a", "run.tensorboard=false"])
+    exp = open_experiment(cfg, "adapt", quiet=True)
+    nets = exp.networks(0)
+    init = random_init(nets, 0)
+    real = exp.sampler.collect
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        calls["n"] += 1
+        segs = real(*args, **kwargs)
+        if calls["n"] in (2, 3):
+            segs[0].rewards[:] = float("nan")
+        return segs
+
+    exp.sampler.collect = poisoned
+    res = adapt_streams(nets, [init], exp.sampler, [exp.taskset.unseen[0]], cfg.inner, cfg.adapt, seed=0)[0]
+    assert res.rejected == 2 and res.updates == 8
+    assert all(torch.isfinite(v).all() for v in res.theta.values())
+    exp.sampler.collect = lambda *a, **k: [(lambda s: (s.rewards.fill(float("nan")), s)[1])(s) for s in real(*a, **k)]
+    with pytest.raises(NonFiniteError, match="lower the step sizes"):
+        adapt_streams(nets, [init], exp.sampler, [exp.taskset.unseen[0]], cfg.inner, cfg.adapt, seed=0)
+    exp.close()
