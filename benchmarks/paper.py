@@ -46,7 +46,16 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="toy scale: 1 seed, 3 meta-iterations, 600 adaptation steps")
     ap.add_argument("--resume", default=None, help="continue this run directory")
     ap.add_argument("--root", default=str(ROOT / "runs"), help="where the run directory goes (default: runs/)")
+    ap.add_argument("--report-only", default=None, metavar="RUN_DIR",
+                    help="no running: rebuild the report of RUN_DIR (e.g. an interrupted run) and copy it")
     args = ap.parse_args()
+    if args.report_only:
+        from adaptdrive.report import build_report
+
+        run_dir = Path(args.report_only)
+        build_report(run_dir)
+        return publish(run_dir, run_dir.name, "python benchmarks/paper.py --report-only " + args.report_only,
+                       ["adaptdrive", "report", str(run_dir)], 0.0)
 
     from adaptdrive.cli import main as cli
 
@@ -66,14 +75,19 @@ def main() -> int:
     if rc != 0:
         return rc
     wall = time.time() - t0
+    command = "python benchmarks/paper.py" + (" --quick" if args.quick else "")
+    return publish(run_dir, name, command, ["adaptdrive", *argv], wall)
+
+
+def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: float) -> int:
+    """Copy the report of ``run_dir`` to benchmarks/results/<name>/ with its provenance."""
     out = ROOT / "benchmarks" / "results" / name
     out.mkdir(parents=True, exist_ok=True)
     for f in (run_dir / "report").iterdir():
         shutil.copy2(f, out / f.name)
     shutil.copy2(run_dir / "config.yaml", out / "config.yaml")
     info = json.loads((run_dir / "run.json").read_text())
-    command = "python benchmarks/paper.py" + (" --quick" if args.quick else "")
-    stamp = {"command": command, "cli": " ".join(["adaptdrive", *argv]), "machine": machine_info(),
+    stamp = {"command": command, "cli": " ".join(cli_argv), "machine": machine_info(), "finished": info.get("finished"),
              "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "wall_s_this_invocation": round(wall, 1),
              "compute": info.get("compute"), "git_commit": info.get("git_commit")}
     (out / "provenance.json").write_text(json.dumps(stamp, indent=2))
