@@ -50,3 +50,14 @@ def run_scripts(*codes: str, timeout: float = 120.0, env: dict[str, str] | None 
 def isolated() -> Any:
     """The :func:`run_scripts` helper as a fixture."""
     return run_scripts
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Tiny graphs run ~10x faster on one torch thread on a shared 2-core machine."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -23,13 +23,7 @@ from adaptdrive.tasks import DrivingTask, MapSpec, load_taskset
 N_GOALS = 8
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny graphs run far faster on one thread on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 class CircleNav(gym.Env):

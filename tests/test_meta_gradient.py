@@ -65,13 +65,7 @@ def data(nets: Networks, n_tasks: int = 3, seed: int = 0):
     return pre, val
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny graphs run ~10x faster on one thread on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 INNER = InnerConfig(alpha=0.3, omega=0.2, n_step=3, gamma=0.9, max_grad_norm=0.0, entropy_coef=0.01)

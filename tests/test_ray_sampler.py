@@ -32,6 +32,8 @@ def test_bad_arguments_are_config_errors():
 
 
 ray = pytest.importorskip("ray", reason="the Ray sampler needs ray (pip install 'adaptdrive[ray]')")
+from helpers import assert_same_segments  # noqa: E402
+
 from adaptdrive.sampling.ray_sampler import RaySampler  # noqa: E402
 
 CFG = EnvConfig(backend="point")
@@ -55,19 +57,7 @@ def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np
     return a.astype(np.float32), {"logp": m.astype(np.float32)}
 
 
-def assert_same(a: list[Segment], b: list[Segment]) -> None:
-    assert [s.task.name for s in a] == [s.task.name for s in b]
-    for x, y in zip(a, b, strict=True):
-        assert x.steps == y.steps
-        for name in ("obs", "actions", "rewards", "terminated", "truncated", "last_obs"):
-            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
-        assert x.extras.keys() == y.extras.keys()
-        for k in x.extras:
-            np.testing.assert_array_equal(x.extras[k], y.extras[k])
-        assert x.final_obs.keys() == y.final_obs.keys()
-        for k in x.final_obs:
-            np.testing.assert_array_equal(x.final_obs[k], y.final_obs[k])
-        assert x.episodes == y.episodes
+assert_same = assert_same_segments
 
 
 def inline_reference(calls: list[dict]) -> list[list[Segment]]:

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
+from helpers import assert_same_segments
 
 from adaptdrive.config import SamplerConfig
 from adaptdrive.envs.base import EnvConfig
 from adaptdrive.errors import ConfigError, WorkerError
-from adaptdrive.sampling.base import Segment
 from adaptdrive.sampling.factory import make_sampler
 from adaptdrive.sampling.inline import InlineSampler
 from adaptdrive.sampling.workers import ProcessSampler, learner_threads
@@ -36,19 +36,7 @@ def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np
     return a, {"logp": (m / 255).astype(np.float32)}
 
 
-def assert_same(a: list[Segment], b: list[Segment]) -> None:
-    assert len(a) == len(b)
-    for x, y in zip(a, b, strict=True):
-        assert x.task == y.task
-        for name in ("obs", "actions", "rewards", "terminated", "truncated", "last_obs"):
-            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
-        assert x.final_obs.keys() == y.final_obs.keys()
-        for key in x.final_obs:
-            np.testing.assert_array_equal(x.final_obs[key], y.final_obs[key])
-        assert x.extras.keys() == y.extras.keys()
-        for key in x.extras:
-            np.testing.assert_array_equal(x.extras[key], y.extras[key])
-        assert x.episodes == y.episodes
+assert_same = assert_same_segments
 
 
 def _alive(pids: list[int]) -> list[int]:
