@@ -156,8 +156,6 @@ def cmd_compare(args: argparse.Namespace, base: dict | None = None, command: str
 def cmd_demo(args: argparse.Namespace) -> int:
     import yaml
 
-    from adaptdrive.tasks import _suite_path  # noqa: F401 - the suite ships in the package
-
     demo = Path(__file__).parent / "configs" / "demo.yaml"
     base = yaml.safe_load(demo.read_text())
     return cmd_compare(args, base=base, command="demo")

@@ -15,7 +15,6 @@ same parameters as an uninterrupted one on CPU.
 
 from __future__ import annotations
 
-import os
 import random
 import sys
 import time
@@ -30,8 +29,7 @@ from adaptdrive.errors import UserError, WorkerError
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
 from adaptdrive.tasks import DrivingTask, TaskSet, load_taskset
 
-METHODS = ("meta", "pre", "rand")
-PHASE_OF = {"meta": "meta-train", "pre": "pretrain"}
+TRAIN_PHASES = ("meta-train", "pretrain")
 
 
 def derive_seed(*parts: int) -> int:
@@ -336,7 +334,7 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[Experimen
     from adaptdrive.schema import from_dict
 
     state = load_checkpoint_file(checkpoint)
-    if state.get("phase") not in PHASE_OF.values():
+    if state.get("phase") not in TRAIN_PHASES:
         raise UserError(f"checkpoint {checkpoint} has unknown phase {state.get('phase')!r}")
     saved = from_dict(ExperimentConfig, state["config"])
     env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack)
@@ -364,10 +362,6 @@ def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict,
     learner.load_state_dict(state["learner"])
     theta, phi = learner.params()
     return theta, phi, "meta" if state["phase"] == "meta-train" else "pre"
-
-
-def cpu_count() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str, DrivingTask]], episodes: int,
