@@ -28,7 +28,7 @@ from adaptdrive.learn.inner import (
     segment_tensors,
     td_errors,
 )
-from adaptdrive.learn.meta import LearnerState, OuterState, _segment_summary, derive_seeds, set_lr
+from adaptdrive.learn.meta import LearnerState, OuterState, _segment_summary, derive_seeds
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.sampling.base import Sampler
 from adaptdrive.tasks import DrivingTask
@@ -143,14 +143,7 @@ class PretrainLearner(LearnerState):
             self.outer.reject("the Pre-RL loss or gradient")
             out["train/lr_backoff"] = self.outer.backoff
             return out
-        self.outer.accept()
-        if self.inner.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(pol, self.inner.max_grad_norm)
-            torch.nn.utils.clip_grad_norm_(val, self.inner.max_grad_norm)
-        set_lr(self.opt_theta, self.pretrain.lr * self.outer.backoff)
-        set_lr(self.opt_phi, self.pretrain.critic_lr * self.outer.backoff)
-        self.opt_theta.step()
-        self.opt_phi.step()
+        self._apply_step(pol, val, self.inner.max_grad_norm, self.pretrain.lr, self.pretrain.critic_lr)
         out["train/rejected"] = 0.0
         out["meta/rejected"] = 0.0
         out["train/lr_backoff"] = self.outer.backoff

@@ -281,6 +281,18 @@ class LearnerState:
                 "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
                 "iterations": self.iterations}
 
+    def _apply_step(self, pol: Sequence[Tensor], val: Sequence[Tensor], max_norm: float, lr: float,
+                    critic_lr: float) -> None:
+        """Accept the update: clip both gradients, scale the step sizes by the backoff, step Adam."""
+        self.outer.accept()
+        if max_norm > 0:
+            torch.nn.utils.clip_grad_norm_(pol, max_norm)
+            torch.nn.utils.clip_grad_norm_(val, max_norm)
+        set_lr(self.opt_theta, lr * self.outer.backoff)
+        set_lr(self.opt_phi, critic_lr * self.outer.backoff)
+        self.opt_theta.step()
+        self.opt_phi.step()
+
     def _load_base(self, state: dict[str, Any]) -> None:
         load_params(self.theta, state["theta"])
         load_params(self.phi, state["phi"])
@@ -442,14 +454,7 @@ class MetaLearner(LearnerState):
                   and np.isfinite(cgn) and _finite(pol) and _finite(val))
         if not finite:
             return self._reject(out)
-        self.outer.accept()
-        if self.meta.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(pol, self.meta.max_grad_norm)
-            torch.nn.utils.clip_grad_norm_(val, self.meta.max_grad_norm)
-        set_lr(self.opt_theta, self.meta.beta * self.outer.backoff)
-        set_lr(self.opt_phi, self.meta.critic_lr * self.outer.backoff)
-        self.opt_theta.step()
-        self.opt_phi.step()
+        self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta, self.meta.critic_lr)
         out["meta/rejected"] = 0.0
         out["meta/lr_backoff"] = self.outer.backoff
         return out
