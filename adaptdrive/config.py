@@ -94,6 +94,9 @@ class AdaptConfig:
     steps: int = field(10000, doc="env steps of adaptation per task (paper: 10,000)", ge=1)
     steps_per_update: int = field(20, doc="env steps between two updates (paper: 20, so 10,000 steps = 500 updates)", ge=1)
     lr: float = field(0.0, doc="policy step size at test time (0: inner.alpha)", ge=0)
+    critic_lr: float = field(0.0, doc="critic step size at test time (0: inner.omega)", ge=0)
+    max_kl: float = field(0.0, doc="trust region: largest mean KL(pi_old || pi_new) on the segment per test-time "
+                                   "update, the policy step is shrunk to meet it (0: off)", ge=0)
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
     groups: list[Literal["unseen", "seen"]] = field(doc="task groups to adapt on", factory=lambda: ["unseen", "seen"])
     tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)

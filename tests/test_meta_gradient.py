@@ -11,7 +11,7 @@ import torch
 
 from adaptdrive.config import InnerConfig, MetaConfig, ModelConfig
 from adaptdrive.errors import NonFiniteError
-from adaptdrive.learn.inner import segment_tensors
+from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.meta import MetaLearner, adapt_step, meta_gradient, task_outer_losses, variant_spec
 from adaptdrive.learn.policy import Networks, build_networks, make_act_fn, policy_dist, values
 from adaptdrive.sampling.base import ActFn, Segment
@@ -129,6 +129,29 @@ def test_second_order_meta_gradient_matches_finite_differences(variant: str) -> 
         fd = directional_fd(lambda ph: losses(nets, theta, ph, pre, val, inner0, variant)[1], phi, d)
         an = sum(float((g_ph[k] * d[k]).sum()) for k in phi)
         assert an == pytest.approx(fd, rel=1e-5, abs=1e-9), (s, an, fd)
+
+
+def test_critic_inner_step_is_clipped_and_its_meta_gradient_still_matches_finite_differences() -> None:
+    nets = tiny_nets()
+    theta, phi = nets.init_params(1)
+    pre, val = data(nets)
+    free = dataclasses.replace(INNER, gamma=0.0)
+    unclipped = inner_step(nets, theta, phi, pre[0], free)
+    free_norm = torch.sqrt(sum(((unclipped.phi[k] - phi[k]) ** 2).sum() for k in phi)) / free.omega
+    cap = float(free_norm.detach()) / 4  # the critic gradient is 4x above the clip
+    clipped_cfg = dataclasses.replace(free, max_grad_norm=cap)
+    res = inner_step(nets, theta, phi, pre[0], clipped_cfg)
+    step = torch.sqrt(sum(((res.phi[k] - phi[k]) ** 2).sum() for k in phi))
+    assert float(step) == pytest.approx(free.omega * cap, rel=1e-9)
+    # same direction as the unclipped step, a quarter of its length
+    for k in phi:
+        assert torch.allclose(res.phi[k] - phi[k], (unclipped.phi[k] - phi[k]) / 4, rtol=1e-9, atol=1e-12)
+    meta = MetaConfig(variant="second_order")
+    _, g_ph = grads(nets, theta, phi, pre, val, clipped_cfg, meta)
+    d = random_direction(phi, 3)
+    fd = directional_fd(lambda ph: losses(nets, theta, ph, pre, val, clipped_cfg, "second_order")[1], phi, d)
+    an = sum(float((g_ph[k] * d[k]).sum()) for k in phi)
+    assert an == pytest.approx(fd, rel=1e-5, abs=1e-9)
 
 
 def test_first_order_differs_from_second_order_and_equals_it_at_alpha_zero() -> None:
@@ -283,3 +306,28 @@ def test_pretrain_rejects_non_finite_too() -> None:
     assert pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=1).as_dict()["meta/rejected"] == 1.0
     with pytest.raises(NonFiniteError):
         pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=2)
+
+
+def test_gaussian_kl_matches_torch_and_trust_region_bounds_the_step() -> None:
+    from adaptdrive.learn.adapt import trust_region_step
+    from adaptdrive.learn.policy import gaussian_kl
+
+    nets = tiny_nets()
+    theta, _ = nets.init_params(1)
+    obs = torch.as_tensor(np.random.default_rng(0).integers(0, 256, (16, *OBS)), dtype=torch.uint8)
+    old = {k: v.detach() for k, v in theta.items()}
+    d = random_direction(old, 5)
+    new = {k: old[k] + 0.5 * d[k] for k in old}
+    ref = torch.distributions.kl_divergence(policy_dist(nets, old, obs), policy_dist(nets, new, obs)).mean()
+    assert float(gaussian_kl(nets, old, new, obs)) == pytest.approx(float(ref), rel=1e-9)
+    assert float(gaussian_kl(nets, old, old, obs)) == pytest.approx(0.0, abs=1e-12)
+    full = float(ref)
+    # a step above the bound is shrunk along its own direction until the KL meets the bound
+    out, kl, scale = trust_region_step(nets, old, new, obs, max_kl=full / 20)
+    assert 0 < scale < 1 and kl <= full / 20
+    for k in old:
+        assert torch.allclose(out[k] - old[k], scale * (new[k] - old[k]), atol=1e-12)
+    assert float(gaussian_kl(nets, old, out, obs)) == pytest.approx(kl, rel=1e-9)
+    # a step inside the bound is kept as it is
+    out, kl, scale = trust_region_step(nets, old, new, obs, max_kl=2 * full)
+    assert scale == 1.0 and all(torch.equal(out[k], new[k]) for k in old)

@@ -9,8 +9,11 @@ One inner step on a segment of task T_i (all of it differentiable, functional):
 2. Policy improvement (eq. 7-8): with the *same* delta_t, detached (and standardised when
    ``InnerConfig.normalize_delta``), J = mean_t log pi_theta(a_t|s_t) delta_t + c * entropy and
    theta'_i = theta + alpha * grad_theta J (eq. 8; the paper's sum over t is a mean here so that
-   alpha does not scale with the segment length H x envs). The gradient is clipped to
-   ``InnerConfig.max_grad_norm`` (0: no clip); the clip is differentiable.
+   alpha does not scale with the segment length H x envs). Both gradients (policy and critic)
+   are clipped to ``InnerConfig.max_grad_norm`` (0: no clip), each by its own global norm; the
+   clip is differentiable. Without the critic clip, hundreds of test-time SGD steps with the
+   semi-gradient TD loss let V_phi diverge (values of 1e37 after ~1,000 steps at omega 0.05 on
+   20-step segments, then NaN: measured on the urban suite).
 
 Both steps use delta_t of the pre-step critic phi, as in one-step actor-critic (A2C): the paper's
 evaluate-then-improve order holds across inner steps (step j+1 uses phi'_j).
@@ -177,6 +180,9 @@ def inner_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors
     if value_keys and (inner.omega > 0 or value_lrs is not None):
         g_phi = torch.autograd.grad(critic_loss, [phi[k] for k in value_keys], create_graph=create_graph,
                                     allow_unused=True)
+        used = [g for g in g_phi if g is not None]
+        clipped = iter(clip_by_norm(used, inner.max_grad_norm)[0]) if used else iter(())
+        g_phi = tuple(None if g is None else next(clipped) for g in g_phi)
         for k, g in zip(value_keys, g_phi, strict=False):
             if g is None:
                 continue

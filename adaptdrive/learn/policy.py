@@ -189,6 +189,20 @@ def policy_mean_log_std(nets: Networks, theta: Params, obs: np.ndarray | Tensor)
     return mu, torch.clamp(log_std, min=nets.model.min_log_std).expand_as(mu)
 
 
+def gaussian_kl(nets: Networks, theta_old: Params, theta_new: Params, obs: np.ndarray | Tensor) -> Tensor:
+    """Mean over the rows of ``obs`` of KL(pi_old(.|s) || pi_new(.|s)), summed over action dims.
+
+    For diagonal Gaussians: log(s_n / s_o) + (s_o^2 + (m_o - m_n)^2) / (2 s_n^2) - 1/2 per dim.
+    The test-time trust region (:func:`adaptdrive.learn.adapt.trust_region_step`) bounds it.
+    """
+    x = nets.to_input(obs)
+    mu_o, ls_o = policy_mean_log_std(nets, theta_old, x)
+    mu_n, ls_n = policy_mean_log_std(nets, theta_new, x)
+    var_o, var_n = torch.exp(2 * ls_o), torch.exp(2 * ls_n)
+    kl = ls_n - ls_o + (var_o + (mu_o - mu_n) ** 2) / (2 * var_n) - 0.5
+    return kl.sum(-1).mean()
+
+
 def policy_dist(nets: Networks, theta: Params, obs: np.ndarray | Tensor) -> torch.distributions.Distribution:
     """pi_theta(.|s): an ``Independent(Normal)`` over the action vector (log_prob sums over dims).
 
