@@ -72,19 +72,14 @@ class Experiment:
     @property
     def sampler(self) -> Any:
         if self._sampler is None:
-            from adaptdrive.sampling.factory import make_sampler
+            from adaptdrive.sampling.factory import PhaseThreads, make_sampler
+            from adaptdrive.sampling.workers import available_cpus, learner_threads
 
-            self._sampler = make_sampler(self.cfg.env, self.cfg.sampler, self.cfg.seed)
-            self._set_threads()
+            sampler = make_sampler(self.cfg.env, self.cfg.sampler, self.cfg.seed)
+            busy = 0 if self.cfg.sampler.kind == "inline" else getattr(sampler, "num_envs", 1)
+            self._sampler = PhaseThreads(sampler, learner_threads(busy, self.cfg.sampler.torch_threads),
+                                         self.cfg.sampler.learn_threads or available_cpus())
         return self._sampler
-
-    def _set_threads(self) -> None:
-        import torch
-
-        from adaptdrive.sampling.workers import learner_threads
-
-        busy = 0 if self.cfg.sampler.kind == "inline" else getattr(self._sampler, "num_envs", 1)
-        torch.set_num_threads(learner_threads(busy, self.cfg.sampler.torch_threads))
 
     def networks(self, seed: int) -> Any:
         from adaptdrive.learn.policy import build_networks

@@ -12,6 +12,11 @@ Two measurements with the same N, observation size, traffic and task, interleave
 
 The ratio sampler / raw (medians over rounds) is the sampler's efficiency; the target is >= 0.9.
 
+CPU accounting (``cpu_ms_per_env_step``): CPU time (user + system, from /proc via psutil) of the
+workers and of this learner process per env step, per mode. Wall-clock ratios move with the load
+of a shared machine; CPU per step says where the extra time goes (inference and sampler
+bookkeeping in the learner, or slower steps in the workers).
+
 Usage::
 
     python benchmarks/throughput.py --quick                       # MetaDrive, 2 workers, < 1 min
@@ -49,6 +54,17 @@ def bench_task(backend: str, traffic: float) -> DrivingTask:
 
 
 # ------------------------------------------------------------------------------------------ raw
+
+
+def _cpu_s(pids: list[int]) -> float:
+    """User + system CPU seconds used so far by the processes ``pids``."""
+    import psutil
+
+    total = 0.0
+    for pid in pids:
+        t = psutil.Process(pid).cpu_times()
+        total += t.user + t.system
+    return total
 
 
 def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any) -> None:
@@ -111,7 +127,8 @@ class RawPool:
 # ------------------------------------------------------------------------------------------ policy
 
 
-def make_policy(obs_shape: tuple[int, int, int], num_workers: int, kind: str = "cnn") -> tuple[Any, dict[str, float]]:
+def make_policy(obs_shape: tuple[int, int, int], num_workers: int, kind: str = "cnn",
+                threads: int = 0) -> tuple[Any, dict[str, float]]:
     """The project's CNN policy as an ActFn (a same-shaped stand-in if it is not there), timed.
 
     ``kind="random"`` gives uniform random actions instead (no inference cost): the ratio then
@@ -121,7 +138,7 @@ def make_policy(obs_shape: tuple[int, int, int], num_workers: int, kind: str = "
 
     from adaptdrive.sampling.workers import learner_threads
 
-    torch.set_num_threads(learner_threads(num_workers))
+    torch.set_num_threads(learner_threads(num_workers, threads))
     rng = np.random.default_rng(0)
     if kind == "random":
         inner: Any = lambda obs, ids: (rng.uniform(-1, 1, (len(obs), 2)).astype(np.float32), {})  # noqa: E731
@@ -197,22 +214,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     raw = RawPool(env_cfg, task, n)
     samplers = build_samplers(args, env_cfg)
     startup = time.perf_counter() - t0
-    act, timing = make_policy(env_cfg.obs_shape, n, args.policy)
+    act, timing = make_policy(env_cfg.obs_shape, n, args.policy, args.act_threads)
     rates: dict[str, list[float]] = {"raw": [], **{m: [] for m in samplers}}
     act_s: dict[str, float] = {m: 0.0 for m in samplers}
     env_ms: dict[str, list[float]] = {"raw": [], **{m: [] for m in samplers}}
+    cpu: dict[str, dict[str, list[float]]] = {k: {"workers": [], "learner": []} for k in rates}
+    me = [os.getpid()]
+
+    def account(key: str, pids: list[int], w0: float, l0: float) -> None:
+        cpu[key]["workers"].append(1000 * (_cpu_s(pids) - w0) / (n * steps))
+        cpu[key]["learner"].append(1000 * (_cpu_s(me) - l0) / (n * steps))
     try:
         raw.run(max(10, steps // 5))  # warm-up (not recorded)
         for s in samplers.values():
             s.collect(act, [task], max(10, steps // 5), envs_per_task=n, reset=True, seed=0)
         for r in range(args.rounds):
+            pids = [p.pid for p in raw.procs]
+            w0, l0 = _cpu_s(pids), _cpu_s(me)
             rate, per_step = raw.run(steps)
+            account("raw", pids, w0, l0)
             rates["raw"].append(rate)
             env_ms["raw"].append(1000 * per_step)
             for m, s in samplers.items():
+                pids = s.worker_pids() if hasattr(s, "worker_pids") else []
+                w0, l0 = _cpu_s(pids), _cpu_s(me)
                 a0, t1 = timing["act_s"], time.perf_counter()
                 s.collect(act, [task], steps, envs_per_task=n, reset=False)
                 rates[m].append(n * steps / (time.perf_counter() - t1))
+                account(m, pids, w0, l0)
                 act_s[m] += timing["act_s"] - a0
                 stats = getattr(s, "stats", {})
                 if stats.get("env_steps"):
@@ -235,6 +264,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             # time a worker spends inside env.step (incl. resets at episode ends): tells a slower
             # simulator (contention, other driving) apart from sampler overhead
             "env_ms_per_step_in_worker": {k: statistics.median(v) for k, v in env_ms.items() if v},
+            # CPU (user + system) per env step, median over rounds: workers summed, and this
+            # learner process (batched inference + sampler bookkeeping); Ray actors not counted
+            "cpu_ms_per_env_step": {k: {who: statistics.median(v) for who, v in d.items() if v}
+                                    for k, d in cpu.items()},
             "target_ratio": 0.9}
 
 
@@ -255,6 +288,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                    help="local sampler modes to measure, comma-separated (default lockstep,async; --quick: lockstep)")
     p.add_argument("--policy", choices=("cnn", "random"), default="cnn",
                    help="cnn: the project's CNN policy in the loop; random: no inference (sampler overhead only)")
+    p.add_argument("--act-threads", type=int, default=0,
+                   help="torch threads of the learner's act (default 0: cores minus workers, at least 1)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of each measurement")
     p.add_argument("--steps", type=int, default=1000, help="env steps per worker per round")
     p.add_argument("--quick", action="store_true", help="2 rounds of 150 steps, lockstep only (< 1 min)")
@@ -282,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{m}: {res['median_steps_per_s'][m]:.0f} steps/s vs raw {res['median_steps_per_s']['raw']:.0f}"
               f" -> ratio {ratio:.3f}, paired {res['paired_ratio_median'][m]:.3f} (target >= 0.9); act {res['act_ms_per_env_step'][m]:.3f} ms/env step")
     print("ms per step inside a worker: " + ", ".join(f"{k} {v:.2f}" for k, v in res["env_ms_per_step_in_worker"].items()))
+    print("CPU ms per env step (workers + learner): " + ", ".join(
+        f"{k} {d.get('workers', 0):.2f} + {d.get('learner', 0):.2f}" for k, d in res["cpu_ms_per_env_step"].items()))
     print(f"wrote {path}")
     return 0
 

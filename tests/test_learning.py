@@ -7,6 +7,7 @@ pretrained policy averages the goals (mean direction ~0), so only adaptation sol
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -135,3 +136,26 @@ def test_meta_iteration_and_adaptation_on_the_point_backend() -> None:
     r3 = adapt_on_task(nets, theta, phi, sampler, ts.unseen[0], inner,
                        AdaptConfig(steps=40, steps_per_update=20, optimizer="adam", lr=1e-3), seed=0)
     assert r3.updates == 2
+
+
+@pytest.mark.parametrize("optimizer", ["sgd", "adam"])
+def test_test_time_trust_region_bounds_every_update_and_critic_lr_is_used(optimizer: str) -> None:
+    ts = load_taskset("point")
+    cfg = EnvConfig(backend="point")
+    sampler = InlineSampler(cfg, num_envs=1, seed=0)
+    nets = build_networks(cfg.obs_shape, ModelConfig(channels=[4, 8], hidden=16), seed=0)
+    theta, phi = random_init(nets, 0)
+    inner = InnerConfig(segment_steps=15, n_step=5, alpha=5.0)  # a step far too large on purpose
+    big = AdaptConfig(steps=100, steps_per_update=20, optimizer=optimizer, lr=5.0)
+    rows: list[dict] = []
+    adapt_on_task(nets, theta, phi, sampler, ts.unseen[0], inner, dataclasses.replace(big, max_kl=1e-3), seed=0,
+                  on_update=rows.append)
+    assert len(rows) == 5
+    assert all(r["kl"] <= 1e-3 for r in rows) and any(r["step_scale"] < 1.0 for r in rows)
+    free: list[dict] = []
+    adapt_on_task(nets, theta, phi, sampler, ts.unseen[0], inner, big, seed=0, on_update=free.append)
+    assert "kl" not in free[0]
+    # critic_lr replaces omega: with it 0-like the critic stays where it was
+    r = adapt_on_task(nets, theta, phi, sampler, ts.unseen[0], inner,
+                      dataclasses.replace(big, critic_lr=1e-12), seed=0)
+    assert all(torch.allclose(r.phi[k], phi[k], atol=1e-9) for k in phi)

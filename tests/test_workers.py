@@ -241,3 +241,27 @@ def test_recycle_on_memory_keeps_data_equal() -> None:
         got = s.collect(act, tasks, 30, envs_per_task=1, seed=6)
         assert s.recycled >= 1 and s.restarts == 0
         assert_same(got, InlineSampler(POINT, num_envs=2, seed=1).collect(act, tasks, 30, seed=6))
+
+
+def test_phase_threads_collect_with_the_collection_threads_and_learn_with_the_rest() -> None:
+    import torch
+
+    from adaptdrive.sampling.factory import PhaseThreads
+
+    before = torch.get_num_threads()
+    seen: list[int] = []
+
+    def act(obs: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, dict]:
+        seen.append(torch.get_num_threads())
+        return np.zeros((len(obs), 2), np.float32), {}
+
+    try:
+        s = PhaseThreads(InlineSampler(EnvConfig(backend="point"), num_envs=1, seed=0), collect_threads=1,
+                         learn_threads=2)
+        assert torch.get_num_threads() == 2
+        s.collect(act, [load_taskset("point").seen[0]], 5, seed=0)
+        assert seen == [1] * 5 and torch.get_num_threads() == 2
+        assert s.num_envs == 1  # everything else is the wrapped sampler's
+        s.close()
+    finally:
+        torch.set_num_threads(before)

@@ -8,10 +8,13 @@ stays an optional dependency).
 
 from __future__ import annotations
 
+from typing import Any, Sequence
+
 from adaptdrive.config import SamplerConfig
 from adaptdrive.envs.base import EnvConfig
 from adaptdrive.errors import BackendUnavailable, ConfigError
-from adaptdrive.sampling.base import Sampler
+from adaptdrive.sampling.base import ActFn, Sampler, Segment
+from adaptdrive.tasks import DrivingTask
 
 
 def make_sampler(env_cfg: EnvConfig, sampler_cfg: SamplerConfig, seed: int) -> Sampler:
@@ -62,3 +65,39 @@ def _ray_sampler(env_cfg: EnvConfig, sampler_cfg: SamplerConfig, seed: int) -> S
         if "needs the ray package" in str(err):
             raise ConfigError("sampler.kind", "ray", hint) from None
         raise
+
+
+class PhaseThreads:
+    """A sampler whose collections run with ``collect_threads`` torch threads, the rest with ``learn_threads``.
+
+    While a collection runs, every worker keeps a core busy stepping its simulator, so the
+    learner's batched ``act`` should use only the cores left over
+    (:func:`~adaptdrive.sampling.workers.learner_threads`). Between collections the workers sit
+    idle on their pipes and the inner/outer updates may use every core. Everything but
+    ``collect`` is the wrapped sampler's.
+    """
+
+    def __init__(self, sampler: Sampler, collect_threads: int, learn_threads: int) -> None:
+        self.sampler = sampler
+        self.collect_threads = int(collect_threads)
+        self.learn_threads = int(learn_threads)
+        _set_threads(self.learn_threads)
+
+    def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int, envs_per_task: int = 1,
+                reset: bool = True, seed: int | None = None) -> list[Segment]:
+        """:meth:`Sampler.collect` with ``collect_threads`` torch threads, restored afterwards."""
+        _set_threads(self.collect_threads)
+        try:
+            return self.sampler.collect(act, tasks, steps, envs_per_task=envs_per_task, reset=reset, seed=seed)
+        finally:
+            _set_threads(self.learn_threads)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.sampler, name)
+
+
+def _set_threads(n: int) -> None:
+    import torch
+
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
