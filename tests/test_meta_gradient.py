@@ -13,7 +13,7 @@ from adaptdrive.config import InnerConfig, MetaConfig, ModelConfig
 from adaptdrive.errors import NonFiniteError
 from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.meta import MetaLearner, adapt_step, meta_gradient, task_outer_losses, variant_spec
-from adaptdrive.learn.policy import Networks, build_networks, make_act_fn, policy_dist, values
+from adaptdrive.learn.policy import Networks, build_networks, make_act_fn, policy_dist, policy_mean_log_std, values
 from adaptdrive.sampling.base import ActFn, Segment
 from adaptdrive.tasks import DrivingTask
 
@@ -260,6 +260,13 @@ def test_act_fn_groups_rows_by_task_and_reports_logp() -> None:
     g.manual_seed(0)
     a2, _ = make_act_fn(nets, [th0], generator=g)(obs, np.zeros(4, int))
     np.testing.assert_array_equal(a1, a2)
+    # the copied inference module acts like the functional policy (64 px CNN, float32, channels_last)
+    big = build_networks((5, 64, 64), ModelConfig(), seed=0)
+    th, _ = big.init_params(0)
+    o = np.random.default_rng(1).integers(0, 256, size=(3, 5, 64, 64), dtype=np.uint8)
+    mean, _ = make_act_fn(big, [th], deterministic=True)(o, np.zeros(3, int))
+    mu, _ = policy_mean_log_std(big, th, o)
+    np.testing.assert_allclose(mean, mu.detach().numpy(), rtol=1e-5, atol=1e-6)
 
 
 def test_iteration_is_reproducible_and_state_dict_round_trips() -> None:

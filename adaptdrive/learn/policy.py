@@ -26,6 +26,7 @@ Observations are ``(B, C, H, W)`` uint8 rasters scaled by 1/255.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -241,6 +242,28 @@ def values(nets: Networks, phi: Params, obs: np.ndarray | Tensor, theta: Params 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
+def inference_policy(nets: Networks, theta: Params) -> nn.Module:
+    """A detached copy of the policy module holding ``theta``, for acting only.
+
+    The one place a module is copied: once per collection (not per step), because a plain module
+    call skips the parameter swap of ``functional_call`` and, on CPU, runs its convolutions in
+    ``channels_last`` layout. Together that took the batched forward of the 64 px CNN from
+    0.87-1.0 ms to 0.57-0.8 ms for 2 rows on this 2-core machine (benchmarks/throughput.py); the
+    outputs equal :func:`policy_mean_log_std` to float rounding.
+    """
+    module = copy.deepcopy(nets.policy)
+    module.load_state_dict({k: v.detach() for k, v in theta.items()}, strict=True)
+    module.requires_grad_(False)
+    if nets.device.type == "cpu":
+        module = module.to(memory_format=torch.channels_last)
+    return module
+
+
+def _inference_input(nets: Networks, obs: np.ndarray) -> Tensor:
+    x = nets.to_input(obs)
+    return x.contiguous(memory_format=torch.channels_last) if nets.device.type == "cpu" else x
+
+
 def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.device | None = None,
                 deterministic: bool = False, generator: torch.Generator | None = None) -> ActFn:
     """An :data:`~adaptdrive.sampling.base.ActFn` sampling from pi_{thetas[task_id]}.
@@ -261,12 +284,12 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.de
     """
     # tasks sharing one parameter dict (e.g. every pre-update rollout of a meta-batch) share a forward
     group_of: list[int] = []
-    frozen: list[Params] = []
+    frozen: list[nn.Module] = []
     seen: dict[int, int] = {}
     for th in thetas:
         if id(th) not in seen:
             seen[id(th)] = len(frozen)
-            frozen.append({k: v.detach() for k, v in th.items()})
+            frozen.append(inference_policy(nets, th))
         group_of.append(seen[id(th)])
     group_arr = np.asarray(group_of, dtype=np.int64)
 
@@ -279,7 +302,8 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.de
         with torch.inference_mode():
             for tid in np.unique(ids):
                 rows = np.nonzero(ids == tid)[0]
-                mu, log_std = policy_mean_log_std(nets, frozen[int(tid)], obs[rows])
+                mu, log_std = frozen[int(tid)](_inference_input(nets, obs[rows]))
+                log_std = torch.clamp(log_std, min=nets.model.min_log_std).expand_as(mu)
                 if deterministic:
                     eps = torch.zeros_like(mu)
                 else:
