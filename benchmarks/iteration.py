@@ -32,6 +32,8 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=100, help="env steps per task per segment (default 100)")
     ap.add_argument("--iterations", type=int, default=2, help="timed iterations per variant (default 2)")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--learn-threads", type=int, default=0,
+                    help="torch threads for the updates between collections (default 0: all cores, as adaptdrive does)")
     ap.add_argument("--quick", action="store_true", help="point backend, 1 iteration, 50 steps")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -39,13 +41,13 @@ def main() -> int:
         args.backend, args.iterations, args.steps = "point", 1, 50
 
     import numpy as np
-    import torch
 
     from adaptdrive.config import InnerConfig, MetaConfig, ModelConfig
     from adaptdrive.envs.base import EnvConfig
     from adaptdrive.learn.meta import MetaLearner
     from adaptdrive.learn.policy import build_networks
-    from adaptdrive.sampling.workers import ProcessSampler, learner_threads
+    from adaptdrive.sampling.factory import PhaseThreads
+    from adaptdrive.sampling.workers import ProcessSampler, available_cpus, learner_threads
     from adaptdrive.tasks import load_taskset
 
     suite = load_taskset("urban" if args.backend == "metadrive" else "point")
@@ -53,9 +55,10 @@ def main() -> int:
     env_cfg = EnvConfig(backend=args.backend)
     inner = InnerConfig(segment_steps=args.steps)
     threads = learner_threads(args.workers)
-    torch.set_num_threads(threads)
+    learn_threads = args.learn_threads or available_cpus()
     results = {}
-    with ProcessSampler(env_cfg, num_workers=args.workers, seed=0) as sampler:
+    with ProcessSampler(env_cfg, num_workers=args.workers, seed=0) as workers:
+        sampler = PhaseThreads(workers, threads, learn_threads)  # as adaptdrive's Experiment runs it
         sampler.collect(lambda o, t: (np.zeros((len(o), 2), np.float32), {}), tasks[: args.workers], 5)  # warm-up
         for variant in args.variants:
             nets = build_networks(env_cfg.obs_shape, ModelConfig(), seed=0)
@@ -76,7 +79,8 @@ def main() -> int:
             print(f"{variant:13s} wall {med['wall_s']:6.2f} s  sample {med['sample_s']:6.2f}  inner {med['inner_s']:5.2f}"
                   f"  outer {med['outer_s']:5.2f}  {med['env_steps_per_s']:6.1f} env steps/s", flush=True)
     data = {"backend": args.backend, "workers": args.workers, "meta_batch": args.tasks, "steps_per_segment": args.steps,
-            "iterations": args.iterations, "torch_threads": threads, "variants": results}
+            "iterations": args.iterations, "torch_threads": threads, "learn_threads": learn_threads,
+            "variants": results}
     name = "iteration_quick" if args.quick else f"iteration_{args.backend}"
     path = write_result(name, data, args.out)
     print(f"wrote {path}")
