@@ -92,10 +92,69 @@ def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: f
              "compute": info.get("compute"), "git_commit": info.get("git_commit")}
     (out / "provenance.json").write_text(json.dumps(stamp, indent=2))
     report = out / "report.md"
+    early = early_windows(run_dir)
+    (out / "early_auc.json").write_text(json.dumps(early, indent=2))
     report.write_text(f"Produced by `{command}` on {stamp['date']} ({stamp['machine']}).\n\n"
-                      + report.read_text() + DESIGN)
+                      + report.read_text() + early_md(early) + diagnosis_md() + DESIGN)
     print(f"results: {out}")
     return 0
+
+
+EARLY_WINDOWS = (1000, 2500)
+
+
+def early_windows(run_dir: Path) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """Mean reward over the first 1,000 and 2,500 adaptation steps, per group and method (95% CI)."""
+    from adaptdrive.report import area_under_curve, load_rows
+
+    rows = load_rows(run_dir)
+    out: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
+    for group in ("unseen", "seen"):
+        for method in ("meta", "pre", "rand"):
+            for w in EARLY_WINDOWS:
+                a = area_under_curve(rows, method, group, max_steps=w)
+                if a["n"]:
+                    out.setdefault(group, {}).setdefault(method, {})[str(w)] = {
+                        k: a[k] for k in ("mean", "lo", "hi", "n") if k in a}
+    return out
+
+
+def early_md(early: dict) -> str:
+    """The early-window table (descriptive: the claims use the 10,000-step AUC)."""
+    names = {"meta": "Meta-RL", "pre": "Pre-RL", "rand": "Rand-RL"}
+    lines = ["", "## Early adaptation (descriptive)", "",
+             "Mean episodic reward over the first 1,000 and 2,500 adaptation steps (50 and 125 updates), "
+             "mean [95% CI] over (task, seed) pairs. The claims above use the 10,000-step window, as the "
+             "issue defines them; this table only shows where the curves differ.", "",
+             "| Group | Method | first 1,000 steps | first 2,500 steps |", "|---|---|---|---|"]
+    for group, methods in early.items():
+        for m, ws in methods.items():
+            cells = [f"{ws[str(w)]['mean']:.2f} [{ws[str(w)].get('lo', float('nan')):.2f}, "
+                     f"{ws[str(w)].get('hi', float('nan')):.2f}]" if str(w) in ws else "–" for w in EARLY_WINDOWS]
+            lines.append(f"| {group} | {names[m]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def diagnosis_md() -> str:
+    """The seen-task diagnosis of the v1 test-time rule (benchmarks/results/adapt_diagnosis.json)."""
+    path = ROOT / "benchmarks" / "results" / "adapt_diagnosis.json"
+    if not path.exists():
+        return ""
+    d = json.loads(path.read_text())
+    st = d["settings"]
+    lines = ["", "## Why the test-time rule changed after v1", "",
+             f"`{d['command']}` ({d['date'][:10]}): the v1 seed-{st['seed']} checkpoints adapted for "
+             f"{st['steps']:,} steps on the seen task `{st['task']}` ({st['steps_per_update']} steps per update) "
+             "under each rule; mean episode reward over the run (episodes).", "",
+             "| Rule | policy step | critic step | Meta-RL | Pre-RL |", "|---|---|---|---|---|"]
+    for name, c in d["conditions"].items():
+        cfg = c["settings"]
+        extra = f", {cfg['direction']} direction" if cfg.get("direction", "grad") != "grad" else ""
+        extra += f", max KL {cfg['max_kl']}" if cfg.get("max_kl") else ""
+        cells = [f"{c[m]['mean_reward']:.2f} ({c[m]['episodes']})" if c[m]["mean_reward"] is not None else "–"
+                 for m in ("Meta-RL", "Pre-RL")]
+        lines.append(f"| {name}{extra} | {cfg['lr']:g} | {cfg['critic_lr']:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
