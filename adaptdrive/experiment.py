@@ -242,6 +242,9 @@ class Experiment:
                 raise UserError(f"adaptation stopped ({names}): {err}; continue with --resume") from None
             finally:
                 bar.close()
+            for (m, g, task), res in zip(chunk, results, strict=True):
+                self.run.log({"kind": "adapt-stream", "phase": "adapt", "method": m, "seed": seed, "group": g,
+                              "task": task.name, **_stream_summary(res)})
             self.run.add_compute("adapt", time.perf_counter() - t0, sum(r.env_steps for r in results))
             self.run.mark_done(*stages)
 
@@ -334,6 +337,19 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[Experimen
     saved = from_dict(ExperimentConfig, state["config"])
     env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack)
     return dataclasses.replace(cfg, model=saved.model, env=env), state
+
+
+def _stream_summary(res: Any) -> dict[str, float]:
+    """Updates, rejected updates and (with ``adapt.max_kl``) the trust region's work in one stream."""
+    out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected)}
+    for key in ("kl", "step_scale", "grad_norm"):
+        vals = [u[key] for u in res.updates_log if key in u]
+        if vals:
+            out[f"mean_{key}"] = float(np.mean(vals))
+    scales = [u["step_scale"] for u in res.updates_log if "step_scale" in u]
+    if scales:
+        out["shrunk_fraction"] = float(np.mean([s < 1.0 for s in scales]))
+    return out
 
 
 def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict, dict, str]:

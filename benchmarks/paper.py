@@ -87,14 +87,22 @@ def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: f
         shutil.copy2(f, out / f.name)
     shutil.copy2(run_dir / "config.yaml", out / "config.yaml")
     info = json.loads((run_dir / "run.json").read_text())
+    now = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     stamp = {"command": command, "cli": " ".join(cli_argv), "machine": machine_info(), "finished": info.get("finished"),
-             "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()), "wall_s_this_invocation": round(wall, 1),
+             "date": now, "wall_s_this_invocation": round(wall, 1),
              "compute": info.get("compute"), "git_commit": info.get("git_commit")}
+    previous = out / "provenance.json"
+    if "--report-only" in command and previous.exists():
+        # a rebuilt report keeps the provenance of the run that produced the numbers
+        old = json.loads(previous.read_text())
+        if old.get("git_commit") == info.get("git_commit"):
+            stamp = {**old, "report_rebuilt": {"command": command, "date": now}}
     (out / "provenance.json").write_text(json.dumps(stamp, indent=2))
     report = out / "report.md"
     early = early_windows(run_dir)
     (out / "early_auc.json").write_text(json.dumps(early, indent=2))
-    report.write_text(f"Produced by `{command}` on {stamp['date']} ({stamp['machine']}).\n\n"
+    rebuilt = f" (report rebuilt by `{command}` on {now})" if "report_rebuilt" in stamp else ""
+    report.write_text(f"Produced by `{stamp['command']}` on {stamp['date']} ({stamp['machine']}){rebuilt}.\n\n"
                       + report.read_text() + early_md(early) + diagnosis_md() + DESIGN)
     print(f"results: {out}")
     return 0
@@ -149,7 +157,7 @@ def diagnosis_md() -> str:
              "| Rule | policy step | critic step | Meta-RL | Pre-RL |", "|---|---|---|---|---|"]
     for name, c in d["conditions"].items():
         cfg = c["settings"]
-        extra = f", {cfg['direction']} direction" if cfg.get("direction", "grad") != "grad" else ""
+        extra = ""
         extra += f", max KL {cfg['max_kl']}" if cfg.get("max_kl") else ""
         cells = [f"{c[m]['mean_reward']:.2f} ({c[m]['episodes']})" if c[m]["mean_reward"] is not None else "–"
                  for m in ("Meta-RL", "Pre-RL")]

@@ -67,8 +67,13 @@ def _cpu_s(pids: list[int]) -> float:
     return total
 
 
-def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any) -> None:
-    """A plain child: build the env, then on ``steps`` step it with random actions and time it."""
+def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any, actions: str = "uniform") -> None:
+    """A plain child: build the env, then on ``steps`` step it with random actions and time it.
+
+    ``actions``: ``uniform`` in [-1, 1], or ``gaussian``: N(0, exp(init_log_std)) clipped, what the
+    untrained CNN policy samples around its near-zero mean (it drives differently, and the
+    simulator's cost per step depends on how the car drives).
+    """
     env = make_env(env_cfg, index)
     env.set_task(task)
     env.reset(seed=index)
@@ -81,7 +86,8 @@ def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any) ->
             break
         t0 = time.perf_counter()
         for _ in range(msg):
-            _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+            a = rng.uniform(-1, 1, 2) if actions == "uniform" else np.clip(rng.normal(0.0, np.exp(-0.5), 2), -1, 1)
+            _, _, term, trunc, _ = env.step(a.astype(np.float32))
             if term or trunc:
                 episode += 1
                 env.reset(seed=index * 100_000 + episode)
@@ -92,12 +98,12 @@ def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any) ->
 class RawPool:
     """N persistent raw children (started once, excluded from the timing)."""
 
-    def __init__(self, env_cfg: EnvConfig, task: DrivingTask, n: int) -> None:
+    def __init__(self, env_cfg: EnvConfig, task: DrivingTask, n: int, actions: str = "uniform") -> None:
         ctx = mp.get_context("forkserver")
         self.conns, self.procs = [], []
         for i in range(n):
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_raw_worker, args=(i, env_cfg, task, child), daemon=True)
+            p = ctx.Process(target=_raw_worker, args=(i, env_cfg, task, child, actions), daemon=True)
             p.start()
             child.close()
             self.conns.append(parent)
@@ -211,7 +217,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     task = bench_task(args.backend, args.traffic)
     n, steps = args.workers, args.steps
     t0 = time.perf_counter()
-    raw = RawPool(env_cfg, task, n)
+    raw = RawPool(env_cfg, task, n, args.raw_actions)
     samplers = build_samplers(args, env_cfg)
     startup = time.perf_counter() - t0
     act, timing = make_policy(env_cfg.obs_shape, n, args.policy, args.act_threads)
@@ -254,7 +260,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     med = {k: statistics.median(v) for k, v in rates.items()}
     return {"settings": {"backend": args.backend, "workers": n, "obs_size": args.obs_size, "traffic": args.traffic,
                          "sampler": args.sampler, "steps_per_worker_per_round": steps, "rounds": args.rounds,
-                         "policy": timing["source"], "torch_threads": _threads(), "modes": args.modes},
+                         "policy": timing["source"], "torch_threads": _threads(), "modes": args.modes,
+                         "raw_actions": args.raw_actions},
             "startup_s": round(startup, 2), "steps_per_s": rates, "median_steps_per_s": med,
             "ratio_to_raw": {m: med[m] / med["raw"] for m in samplers},
             # sampler / raw of the same round (neighbours in time share the load), median over rounds
@@ -288,6 +295,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                    help="local sampler modes to measure, comma-separated (default lockstep,async; --quick: lockstep)")
     p.add_argument("--policy", choices=("cnn", "random"), default="cnn",
                    help="cnn: the project's CNN policy in the loop; random: no inference (sampler overhead only)")
+    p.add_argument("--raw-actions", choices=("uniform", "gaussian"), default="uniform",
+                   help="actions of the raw children: uniform in [-1, 1] (default) or N(0, 0.61) clipped, "
+                        "like the untrained CNN policy")
     p.add_argument("--act-threads", type=int, default=0,
                    help="torch threads of the learner's act (default 0: cores minus workers, at least 1)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved rounds of each measurement")

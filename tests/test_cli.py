@@ -124,6 +124,9 @@ def test_compare_writes_both_figures(tmp_path, capsys):
     eps = [r for r in RunDir(root / "cmp").rows() if r.get("phase") == "adapt"]
     assert {r["method"] for r in eps} == {"meta", "pre", "rand"}
     assert {r["group"] for r in eps} == {"seen", "unseen"}
+    streams = [r for r in eps if r["kind"] == "adapt-stream"]  # one summary per (method, task) stream
+    assert {r["method"] for r in streams} == {"meta", "pre", "rand"}
+    assert all(r["updates"] + r["rejected"] >= 1 and r["env_steps"] > 0 for r in streams)
     # pretrain used the same env-step budget as meta-training
     info = json.loads((root / "cmp" / "run.json").read_text())
     assert info["compute"]["pretrain"]["env_steps"] >= info["compute"]["meta-train"]["env_steps"]

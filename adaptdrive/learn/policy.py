@@ -247,8 +247,8 @@ def inference_policy(nets: Networks, theta: Params) -> nn.Module:
 
     The one place a module is copied: once per collection (not per step), because a plain module
     call skips the parameter swap of ``functional_call`` and, on CPU, runs its convolutions in
-    ``channels_last`` layout. Together that took the batched forward of the 64 px CNN from
-    0.87-1.0 ms to 0.57-0.8 ms for 2 rows on this 2-core machine (benchmarks/throughput.py); the
+    ``channels_last`` layout. Together that took ``act`` for the 64 px CNN from 0.99 to 0.69 ms
+    per env step (2 workers, lockstep, quiet 2-core machine; benchmarks/throughput.py); the
     outputs equal :func:`policy_mean_log_std` to float rounding.
     """
     module = copy.deepcopy(nets.policy)
