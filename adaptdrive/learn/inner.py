@@ -180,9 +180,10 @@ def inner_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors
     if value_keys and (inner.omega > 0 or value_lrs is not None):
         g_phi = torch.autograd.grad(critic_loss, [phi[k] for k in value_keys], create_graph=create_graph,
                                     allow_unused=True)
-        used = [g for g in g_phi if g is not None]
-        clipped = iter(clip_by_norm(used, inner.max_grad_norm)[0]) if used else iter(())
-        g_phi = tuple(None if g is None else next(clipped) for g in g_phi)
+        if inner.max_grad_norm > 0:
+            used = [g for g in g_phi if g is not None]
+            clipped = iter(clip_by_norm(used, inner.max_grad_norm)[0])
+            g_phi = tuple(None if g is None else next(clipped) for g in g_phi)
         for k, g in zip(value_keys, g_phi, strict=False):
             if g is None:
                 continue
