@@ -32,7 +32,9 @@ sampler:
   step_timeout: 60.0
   max_restarts: 5
   ray_address: null
+  lockstep: true
   torch_threads: 0
+  learn_threads: 0
 model:
   channels:
   - 16
@@ -70,7 +72,9 @@ pretrain:
 adapt:
   steps: 600
   steps_per_update: 20
-  lr: 0.0
+  lr: 0.02
+  critic_lr: 0.01
+  max_kl: 0.01
   optimizer: sgd
   groups:
   - unseen
