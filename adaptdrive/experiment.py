@@ -343,12 +343,11 @@ def _stream_summary(res: Any) -> dict[str, float]:
     """Updates, rejected updates and (with ``adapt.max_kl``) the trust region's work in one stream."""
     out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected)}
     for key in ("kl", "step_scale", "grad_norm"):
-        vals = [u[key] for u in res.updates_log if key in u]
-        if vals:
-            out[f"mean_{key}"] = float(np.mean(vals))
-    scales = [u["step_scale"] for u in res.updates_log if "step_scale" in u]
-    if scales:
-        out["shrunk_fraction"] = float(np.mean([s < 1.0 for s in scales]))
+        vals = np.array([u[key] for u in res.updates_log if key in u], dtype=float)
+        if vals.size:
+            out[f"mean_{key}"] = float(vals.mean())
+            if key == "step_scale":
+                out["shrunk_fraction"] = float((vals < 1.0).mean())
     return out
 
 

@@ -9,8 +9,9 @@ on log pi * delta, eq. 5-8; ``AdaptConfig.lr > 0`` replaces alpha, ``AdaptConfig
 replaces omega), or Adam with ``AdaptConfig.optimizer = 'adam'`` (the same two step sizes). Test
 time runs hundreds of updates on small segments where meta-training ran one step on
 ``inner.segment_steps x envs_per_task`` transitions: scaling alpha and omega by the batch ratio
-(linear scaling) keeps the per-transition step of the meta-trained rule. Every finished episode is recorded against the adaptation env steps and the
-number of updates done.
+(linear scaling) keeps the per-transition step of the meta-trained rule; ``AdaptConfig.max_kl``
+bounds each policy step in KL (:func:`trust_region_step`). Every finished episode is recorded
+against the adaptation env steps and the number of updates done.
 
 :func:`few_shot_returns` is the MAML test protocol (return after 0, 1, ..., k inner steps).
 """
@@ -126,9 +127,9 @@ def trust_region_step(nets: Networks, old: Params, new: Params, obs: torch.Tenso
     """Shrink the policy step old -> new until mean KL(pi_old || pi_new) on ``obs`` is <= ``max_kl``.
 
     A parameter-space step size says little about how far a trained policy moves: along the
-    policy gradient (the directions of largest change of log pi) a step of norm 0.006 changed a
-    pretrained MetaDrive policy's behaviour enough to halve its return, while a random step of
-    the same norm changed nothing (measured on the urban suite). Bounding the KL per update, as
+    policy gradient (the directions of largest change of log pi) steps of norm ~0.006 per update
+    cut a pretrained MetaDrive policy's mean episode reward from 23.2 to 2.7 within 1,500 steps,
+    while random steps of the same norm left it at 23.3 (benchmarks/adapt_diagnosis.py). Bounding the KL per update, as
     TRPO/PPO do, makes the step a statement about behaviour, the same for every initialisation.
     The first shrink factor is sqrt(max_kl / KL) (KL is quadratic in a small step), then halving.
 
