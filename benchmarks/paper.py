@@ -157,8 +157,7 @@ def diagnosis_md() -> str:
              "| Rule | policy step | critic step | Meta-RL | Pre-RL |", "|---|---|---|---|---|"]
     for name, c in d["conditions"].items():
         cfg = c["settings"]
-        extra = ""
-        extra += f", max KL {cfg['max_kl']}" if cfg.get("max_kl") else ""
+        extra = f", max KL {cfg['max_kl']}" if cfg.get("max_kl") else ""
         cells = [f"{c[m]['mean_reward']:.2f} ({c[m]['episodes']})" if c[m]["mean_reward"] is not None else "–"
                  for m in ("Meta-RL", "Pre-RL")]
         lines.append(f"| {name}{extra} | {cfg['lr']:g} | {cfg['critic_lr']:g} | " + " | ".join(cells) + " |")

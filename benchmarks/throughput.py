@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _common import write_result  # noqa: E402
 
+from adaptdrive.config import ModelConfig  # noqa: E402
 from adaptdrive.envs.base import EnvConfig, make_env  # noqa: E402
 from adaptdrive.tasks import DrivingTask, MapSpec, TrafficSpec  # noqa: E402
 
@@ -78,6 +79,7 @@ def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any, ac
     env.set_task(task)
     env.reset(seed=index)
     rng = np.random.default_rng(index)
+    std = float(np.exp(ModelConfig().init_log_std))  # the untrained policy's action noise
     conn.send("ready")
     episode = 0
     while True:
@@ -86,7 +88,7 @@ def _raw_worker(index: int, env_cfg: EnvConfig, task: DrivingTask, conn: Any, ac
             break
         t0 = time.perf_counter()
         for _ in range(msg):
-            a = rng.uniform(-1, 1, 2) if actions == "uniform" else np.clip(rng.normal(0.0, np.exp(-0.5), 2), -1, 1)
+            a = rng.uniform(-1, 1, 2) if actions == "uniform" else np.clip(rng.normal(0.0, std, 2), -1, 1)
             _, _, term, trunc, _ = env.step(a.astype(np.float32))
             if term or trunc:
                 episode += 1

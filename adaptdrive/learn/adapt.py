@@ -29,7 +29,7 @@ from adaptdrive.config import AdaptConfig, InnerConfig
 from adaptdrive.errors import ConfigError
 from adaptdrive.learn.inner import advantages, clip_by_norm, inner_step, policy_objective, segment_tensors, td_errors
 from adaptdrive.learn.meta import OuterState, derive_seeds, set_lr
-from adaptdrive.learn.policy import Networks, Params, gaussian_kl, make_act_fn
+from adaptdrive.learn.policy import Networks, Params, gaussian_kl_of, make_act_fn, policy_mean_log_std
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
 
@@ -137,15 +137,21 @@ def trust_region_step(nets: Networks, old: Params, new: Params, obs: torch.Tenso
         (parameters, KL of the accepted step, scale applied to the step).
     """
     with torch.no_grad():
+        x = nets.to_input(obs)
+        before = policy_mean_log_std(nets, old, x)  # the old policy's outputs, once for every try
+
+        def kl_to(params: Params) -> float:
+            return float(gaussian_kl_of(*before, *policy_mean_log_std(nets, params, x)))
+
         delta = {k: new[k] - old[k] for k in old}
-        kl = float(gaussian_kl(nets, old, new, obs))
+        kl = kl_to(new)
         scale, tried = 1.0, 0
         while np.isfinite(kl) and kl > max_kl:
             if tried == tries:
                 return dict(old), 0.0, 0.0  # no step meets the bound: keep the policy
             scale *= 0.95 * float(np.sqrt(max_kl / kl)) if tried == 0 else 0.5
             tried += 1
-            kl = float(gaussian_kl(nets, old, {k: old[k] + scale * delta[k] for k in old}, obs))
+            kl = kl_to({k: old[k] + scale * delta[k] for k in old})
         out = new if scale == 1.0 else {k: old[k] + scale * delta[k] for k in old}
     return out, kl, scale
 

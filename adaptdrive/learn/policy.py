@@ -197,8 +197,11 @@ def gaussian_kl(nets: Networks, theta_old: Params, theta_new: Params, obs: np.nd
     The test-time trust region (:func:`adaptdrive.learn.adapt.trust_region_step`) bounds it.
     """
     x = nets.to_input(obs)
-    mu_o, ls_o = policy_mean_log_std(nets, theta_old, x)
-    mu_n, ls_n = policy_mean_log_std(nets, theta_new, x)
+    return gaussian_kl_of(*policy_mean_log_std(nets, theta_old, x), *policy_mean_log_std(nets, theta_new, x))
+
+
+def gaussian_kl_of(mu_o: Tensor, ls_o: Tensor, mu_n: Tensor, ls_n: Tensor) -> Tensor:
+    """:func:`gaussian_kl` from the two policies' means and log standard deviations ``(B, A)``."""
     var_o, var_n = torch.exp(2 * ls_o), torch.exp(2 * ls_n)
     kl = ls_n - ls_o + (var_o + (mu_o - mu_n) ** 2) / (2 * var_n) - 0.5
     return kl.sum(-1).mean()
