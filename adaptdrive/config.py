@@ -39,10 +39,12 @@ class SamplerConfig:
 
 @dataclass
 class ModelConfig:
-    """CNN policy pi_theta and CNN value V_phi (the paper's 'NN controller')."""
+    """Policy pi_theta and value V_phi (the paper's 'NN controller'): CNNs on the top-down view, MLPs on the state."""
 
     channels: list[int] = field(doc="conv channels per layer (kernel 5/3, stride 2)", factory=lambda: [16, 32, 32])
     hidden: int = field(128, doc="width of the fully connected layer", ge=8, le=4096)
+    mlp_hidden: list[int] = field(doc="state observation: widths of the MLP encoder's layers (tanh)",
+                                  factory=lambda: [256, 256])
     shared_encoder: bool = field(False, doc="share the conv encoder between policy and value (paper: separate)")
     init_log_std: float = field(-0.5, doc="initial log standard deviation of the Gaussian policy", ge=-5, le=2)
     min_log_std: float = field(-3.0, doc="lower clamp of the log standard deviation", ge=-10, le=0)
@@ -56,6 +58,9 @@ class InnerConfig:
     omega: float = field(0.05, doc="critic step size omega (eq. 5)", ge=0, le=100)
     gamma: float = field(0.99, doc="discount factor", ge=0, le=1)
     n_step: int = field(10, doc="steps n of the multi-step TD error (eq. 6)", ge=1, le=10000)
+    advantage: Literal["nstep", "gae"] = field("nstep", doc="value targets and policy weights: nstep (eq. 6, the "
+                                                            "paper) or gae (GAE(lambda) lambda-returns)")
+    gae_lambda: float = field(0.95, doc="lambda of GAE (with advantage: gae)", ge=0, le=1)
     segment_steps: int = field(100, doc="env steps H per env collected for one inner update", ge=1, le=100000)
     steps: int = field(1, doc="inner gradient steps k", ge=1, le=50)
     fresh_data: bool = field(True, doc="each inner step on freshly collected data (True) or all on the same segment")
@@ -86,6 +91,10 @@ class PretrainConfig:
     critic_lr: float = field(1e-3, doc="critic step size (Adam)", gt=0, le=1)
     tasks_per_iteration: int = field(4, doc="seen tasks drawn per update (tasks change between episodes)", ge=1)
     env_step_budget: int = field(0, doc="env steps to train for (0: the same as meta-training used)", ge=0)
+    segment_steps: int = field(0, doc="env steps per env collected per iteration (0: inner.segment_steps)", ge=0, le=100000)
+    epochs: int = field(1, doc="passes over each iteration's batch (1: the paper's single actor-critic step)", ge=1, le=100)
+    minibatches: int = field(1, doc="minibatches per pass (each one Adam step)", ge=1, le=1024)
+    clip_ratio: float = field(0.2, doc="PPO ratio clip when epochs or minibatches > 1 (0: unclipped)", ge=0, le=10)
 
 
 @dataclass
@@ -113,6 +122,10 @@ class RunConfig:
     root: str = field("runs", doc="folder holding run directories")
     name: str | None = field(None, doc="run directory name (default {tasks}__{command}__{seed}__{time})")
     checkpoint_every: int = field(1, doc="iterations between checkpoints", ge=1)
+    eval_every: int = field(0, doc="iterations between mean-action evaluation episodes on the seen tasks during "
+                                   "meta-train/pretrain (0: none; always once at the end when set)", ge=0)
+    eval_episodes: int = field(1, doc="mean-action evaluation episodes per seen task", ge=1, le=100)
+    eval_tasks: int = field(0, doc="seen tasks evaluated (0: all)", ge=0)
     tensorboard: bool = field(True, doc="write TensorBoard event files")
 
 

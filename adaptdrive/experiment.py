@@ -148,16 +148,48 @@ class Experiment:
                 if it % self.cfg.run.checkpoint_every == 0 or it >= max_iters:
                     self._checkpoint(phase, seed, learner, it, env_steps, wall)
                 self.run.add_compute(phase, dt, stats.env_steps)
+                if self.cfg.run.eval_every and it % self.cfg.run.eval_every == 0:
+                    self.evaluate_training(phase, seed, learner, it, env_steps)
         except WorkerError as err:
             raise UserError(f"{phase} stopped at iteration {it}: {err}. The last checkpoint is "
                             f"{self.run.checkpoint_path(phase, seed)}; continue with --resume") from None
         finally:
             bar.close()
+        if self.cfg.run.eval_every and it % self.cfg.run.eval_every != 0:
+            self.evaluate_training(phase, seed, learner, it, env_steps)
         self._checkpoint(phase, seed, learner, it, env_steps, wall)
         self.run.mark_done(stage)
         self.say(f"{phase} seed {seed}: {it} iterations, {env_steps} env steps, {wall:.0f} s")
         theta, phi = learner.params()
         return theta, phi, env_steps
+
+    def evaluate_training(self, phase: str, seed: int, learner: Any, it: int, env_steps: int) -> dict[str, float]:
+        """Mean-action episodes on the seen tasks (Meta-RL: also after one inner step); logs ``eval-train`` rows.
+
+        Returns the summary of the learner's own policy (Meta-RL: of the adapted policies).
+        """
+        from adaptdrive.learn.evaluate import evaluate_adapted, evaluate_policy, summarise
+
+        t0 = time.perf_counter()
+        tasks = self.taskset.seen[: self.cfg.run.eval_tasks or None]
+        theta, phi = learner.params()
+        eval_seed = derive_seed(seed, it, 23)
+        n = self.cfg.run.eval_episodes
+        rows = [dict(r, adapted=False) for r in evaluate_policy(learner.nets, [theta] * len(tasks), self.sampler,
+                                                               tasks, seed=eval_seed, episodes=n)]
+        if phase == "meta-train":
+            rows += evaluate_adapted(learner.nets, theta, phi, self.sampler, tasks, self.cfg.inner,
+                                     seed=eval_seed + 1, episodes=n)
+        for r in rows:
+            self.run.log({"kind": "eval-train", "phase": phase, "seed": seed, "iteration": it,
+                          "env_steps": env_steps, "group": "seen", **r})
+        adapted = phase == "meta-train"
+        summary = summarise([r for r in rows if r["adapted"] == adapted])
+        self.run.log({"kind": "eval-summary", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
+                      "adapted": adapted, "eval_s": round(time.perf_counter() - t0, 2), **summary})
+        self.say(f"{phase} seed {seed} @ {env_steps} steps: mean-action success {summary['success_rate']:.2f}, "
+                 f"route {summary['route_completion']:.2f}{' (after one inner step)' if adapted else ''}")
+        return summary
 
     def _learner(self, phase: str, seed: int) -> Any:
         nets = self.networks(seed)
@@ -382,7 +414,7 @@ def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str,
     nets = exp.networks(seed)
     rows = []
     for ti, (group, task) in enumerate(tasks):
-        act = make_act_fn(nets, [theta], exp.device, deterministic=deterministic)
+        act = make_act_fn(nets, [theta], deterministic=deterministic)
         eps: list[dict] = []
         k = 0
         while len(eps) < episodes:

@@ -31,7 +31,7 @@ def _run_episode(env_cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, m
         env.set_task(task)
         obs, _ = env.reset(seed=seed)
         nets = build_networks(env_cfg.obs_shape, model_cfg, device="cpu", seed=seed)
-        act = make_act_fn(nets, [theta], "cpu", deterministic=True)
+        act = make_act_fn(nets, [theta], deterministic=True)
         frames = []
         for _ in range(max_steps):
             a, _ = act(obs[None], np.zeros(1, dtype=np.int64))

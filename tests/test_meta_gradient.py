@@ -310,7 +310,7 @@ def test_pretrain_rejects_non_finite_too() -> None:
     nets = tiny_nets(torch.float32)
     pl = PretrainLearner(nets, dataclasses.replace(INNER, segment_steps=6), PretrainConfig(), max_rejections=2)
     assert pl.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()["train/rejected"] == 0.0
-    assert pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=1).as_dict()["meta/rejected"] == 1.0
+    assert pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=1).as_dict()["train/rejected"] == 1.0
     with pytest.raises(NonFiniteError):
         pl.iteration(SyntheticSampler(nan_reward=True), TASKS, seed=2)
 

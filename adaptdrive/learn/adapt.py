@@ -27,8 +27,8 @@ import torch
 
 from adaptdrive.config import AdaptConfig, InnerConfig
 from adaptdrive.errors import ConfigError
-from adaptdrive.learn.inner import advantages, clip_by_norm, inner_step, policy_objective, segment_tensors, td_errors
-from adaptdrive.learn.meta import OuterState, derive_seeds, set_lr
+from adaptdrive.learn.common import UpdateGuard, derive_seeds, global_norm, params_finite, set_lr
+from adaptdrive.learn.inner import actor_critic_losses, inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, gaussian_kl_of, make_act_fn, policy_mean_log_std
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
@@ -50,10 +50,6 @@ class AdaptResult:
 
 def _leaves(params: Params) -> Params:
     return {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
-
-
-def _finite(params: Params) -> bool:
-    return all(bool(torch.isfinite(v).all()) for v in params.values())
 
 
 class _Updater:
@@ -83,7 +79,7 @@ class _Updater:
                 self.rule, alpha=self.rule.alpha * scale, omega=self.rule.omega * scale)
             res = inner_step(self.nets, self.theta, self.phi, b, rule)
             new_t, new_p = {k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}
-            if not (_finite(new_t) and _finite(new_p)):
+            if not (params_finite(new_t) and params_finite(new_p)):
                 return None
             info = {"critic_loss": res.critic_loss, "objective": res.objective, "grad_norm": res.grad_norm}
             if self.adapt.max_kl > 0:
@@ -96,23 +92,22 @@ class _Updater:
         set_lr(opt_p, self.critic_lr * scale)
         opt_t.zero_grad(set_to_none=True)
         opt_p.zero_grad(set_to_none=True)
-        _, deltas = td_errors(self.nets, self.phi, b, self.inner, self.theta)
-        cl = 0.5 * (deltas * deltas).mean()
-        obj, _ = policy_objective(self.nets, self.theta, b, advantages(deltas, self.inner), self.inner.entropy_coef)
+        loss = actor_critic_losses(self.nets, self.theta, self.phi, b, self.inner)
+        cl, obj = loss.critic, loss.objective
         (cl - obj).backward()
         pol, val = list(self.theta.values()), list(self.phi.values())
         grads = [p.grad for p in pol + val if p.grad is not None]
         if not (np.isfinite(float(cl.detach())) and np.isfinite(float(obj.detach()))
                 and all(bool(torch.isfinite(g).all()) for g in grads)):
             return None
-        _, gn = clip_by_norm([p.grad for p in pol if p.grad is not None], 0.0)
+        gn = global_norm([p.grad for p in pol])
         if self.inner.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(pol, self.inner.max_grad_norm)
             torch.nn.utils.clip_grad_norm_(val, self.inner.max_grad_norm)
         before = {k: v.detach().clone() for k, v in self.theta.items()}
         opt_t.step()
         opt_p.step()
-        info = {"critic_loss": float(cl.detach()), "objective": float(obj.detach()), "grad_norm": float(gn)}
+        info = {"critic_loss": float(cl.detach()), "objective": float(obj.detach()), "grad_norm": gn}
         if self.adapt.max_kl > 0:
             new_t, info["kl"], info["step_scale"] = trust_region_step(
                 self.nets, before, {k: v.detach() for k, v in self.theta.items()}, b.obs, self.adapt.max_kl)
@@ -213,7 +208,7 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     if len(tasks) > getattr(sampler, "num_envs", len(tasks)):
         raise ConfigError("adapt streams", len(tasks), f"must be at most the sampler's {sampler.num_envs} envs")
     upds = [_Updater(nets, th, ph, inner, adapt) for th, ph in inits]
-    guards = [OuterState(max_rejections) for _ in tasks]
+    guards = [UpdateGuard(max_rejections) for _ in tasks]
     n_seg = -(-adapt.steps // adapt.steps_per_update)
     seeds = derive_seeds(seed, n_seg + 1)
     gen = torch.Generator(device=nets.device)
@@ -222,7 +217,7 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     ep_start = [0 for _ in tasks]
     for u in range(n_seg):
         steps = min(adapt.steps_per_update, adapt.steps - results[0].env_steps)
-        act = make_act_fn(nets, [up.theta for up in upds], nets.device, generator=gen)
+        act = make_act_fn(nets, [up.theta for up in upds], generator=gen)
         segs = sampler.collect(act, list(tasks), steps, envs_per_task=1, reset=(u == 0), seed=seeds[u])
         for i, (seg, res, upd) in enumerate(zip(segs, results, upds, strict=True)):
             for t, ep in zip(_episode_rows(seg), seg.episodes, strict=False):
@@ -277,14 +272,14 @@ def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sample
     for j in range(steps + 1):
         rets = []
         for _ in range(eval_segments):
-            act = make_act_fn(nets, [th for th, _ in cur], nets.device, generator=gen)
+            act = make_act_fn(nets, [th for th, _ in cur], generator=gen)
             segs = sampler.collect(act, tasks, inner.segment_steps, envs_per_task=envs_per_task, seed=seeds[c])
             c += 1
             rets.append(np.mean([s.rewards.sum() / s.rewards.shape[1] for s in segs]))
         out.append(float(np.mean(rets)))
         if j == steps:
             break
-        act = make_act_fn(nets, [th for th, _ in cur], nets.device, generator=gen)
+        act = make_act_fn(nets, [th for th, _ in cur], generator=gen)
         segs = sampler.collect(act, tasks, inner.segment_steps, envs_per_task=envs_per_task, seed=seeds[c])
         c += 1
         nxt = []

@@ -1,5 +1,12 @@
 """Baselines: Pre-RL (conventional multi-task actor-critic) and Rand-RL (a fresh random init).
 
+With ``PretrainConfig.epochs`` / ``minibatches`` above 1 (and ``clip_ratio``) each iteration's
+batch is reused PPO-style: advantages and value targets are computed once, then every minibatch
+takes one Adam step on the critic loss (eq. 5-6 against the fixed targets) and the clipped-ratio
+policy objective (eq. 7-8 at its first step; :func:`~adaptdrive.learn.inner.policy_objective`).
+With 1 and 1 (the default) it is the plain n-step TD actor-critic step below.
+
+
 Pre-RL uses the same networks and the same n-step TD actor-critic update as the inner loop
 (eq. 5-8: critic loss mean delta^2 / 2, policy objective mean log pi(a|s) delta with delta
 detached and standardised, the same entropy bonus and gradient clip), but steps theta and phi with
@@ -13,6 +20,7 @@ segments, hence between episodes), then does one update on all of them.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -20,16 +28,24 @@ import torch
 
 from adaptdrive.config import InnerConfig, PretrainConfig
 from adaptdrive.errors import ConfigError
-from adaptdrive.learn.inner import (
+from adaptdrive.learn.common import (
     IterationStats,
+    LearnerState,
+    UpdateGuard,
+    derive_seeds,
+    global_norm,
+    segment_summary,
+)
+from adaptdrive.learn.inner import (
+    SegmentTensors,
+    actor_critic_losses,
     advantages,
-    clip_by_norm,
+    critic_loss,
     policy_objective,
     segment_tensors,
     td_errors,
 )
-from adaptdrive.learn.meta import LearnerState, OuterState, _segment_summary, derive_seeds
-from adaptdrive.learn.policy import Networks, Params, make_act_fn
+from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist, values
 from adaptdrive.sampling.base import Sampler
 from adaptdrive.tasks import DrivingTask
 
@@ -40,6 +56,33 @@ PretrainStats = IterationStats
 def random_init(nets: Networks, seed: int) -> tuple[Params, Params]:
     """Rand-RL: a fresh random initialisation (theta, phi) from ``seed``."""
     return nets.init_params(seed)
+
+
+@dataclass
+class FlatBatch:
+    """The segments of one Pre-RL iteration as rows, with what the epochs keep fixed."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    adv: torch.Tensor
+    targets: torch.Tensor
+    old_logp: torch.Tensor
+
+    @property
+    def rows(self) -> int:
+        return int(self.adv.shape[0])
+
+
+def flatten_for_epochs(nets: Networks, theta: Params, phi: Params, batches: Sequence[SegmentTensors],
+                       inner: InnerConfig) -> FlatBatch:
+    """Advantages, value targets (eq. 6 or GAE) and behaviour log-probs, computed once before the epochs."""
+    with torch.no_grad():
+        parts = []
+        for b in batches:
+            targets, deltas = td_errors(nets, phi, b, inner, theta)
+            parts.append((b.obs, b.actions, advantages(deltas, inner), targets.reshape(-1),
+                          policy_dist(nets, theta, b.obs).log_prob(b.actions)))
+    return FlatBatch(*(torch.cat([p[i] for p in parts], 0) for i in range(5)))
 
 
 class PretrainLearner(LearnerState):
@@ -67,7 +110,7 @@ class PretrainLearner(LearnerState):
         self.opt_phi = torch.optim.Adam(list(self.phi.values()), lr=pretrain.critic_lr)
         self.generator = torch.Generator(device=nets.device)
         self.generator.manual_seed(seed)
-        self.outer = OuterState(max_rejections)
+        self.outer = UpdateGuard(max_rejections)
         self.iterations = 0
 
     def state_dict(self) -> dict[str, Any]:
@@ -94,9 +137,9 @@ class PretrainLearner(LearnerState):
         chosen = [tasks[int(i)] for i in rng.choice(len(tasks), size=n, replace=False)]
         stats = PretrainStats()
         t0 = time.perf_counter()
-        act = make_act_fn(self.nets, [self.theta] * n, self.nets.device, generator=self.generator)
-        segs = sampler.collect(act, chosen, self.inner.segment_steps, envs_per_task=self.envs_per_task,
-                               reset=False, seed=seed_collect)
+        act = make_act_fn(self.nets, [self.theta] * n, generator=self.generator)
+        steps = self.pretrain.segment_steps or self.inner.segment_steps
+        segs = sampler.collect(act, chosen, steps, envs_per_task=self.envs_per_task, reset=False, seed=seed_collect)
         stats.time_sample = time.perf_counter() - t0
         for s in segs:
             stats.env_steps += s.steps
@@ -105,21 +148,13 @@ class PretrainLearner(LearnerState):
                 rec.setdefault("task", s.task.name)
                 stats.episodes.append(rec)
         t0 = time.perf_counter()
-        self.opt_theta.zero_grad(set_to_none=True)
-        self.opt_phi.zero_grad(set_to_none=True)
-        pl_sum, cl_sum = 0.0, 0.0
-        for s in segs:
-            b = segment_tensors(s, self.nets)
-            _, deltas = td_errors(self.nets, self.phi, b, self.inner, self.theta)
-            cl = 0.5 * (deltas * deltas).mean()
-            obj, _ = policy_objective(self.nets, self.theta, b, advantages(deltas, self.inner),
-                                      self.inner.entropy_coef)
-            ((cl - obj) / n).backward()
-            pl_sum += float(-obj.detach())
-            cl_sum += float(cl.detach())
-        v = self._step(pl_sum / n, cl_sum / n)
+        batches = [segment_tensors(s, self.nets) for s in segs]
+        if self.pretrain.epochs == 1 and self.pretrain.minibatches == 1:
+            v = self._one_step(batches)
+        else:
+            v = self._epochs(flatten_for_epochs(self.nets, self.theta, self.phi, batches, self.inner))
         stats.time_inner = time.perf_counter() - t0
-        ret, succ = _segment_summary(segs)
+        ret, succ = segment_summary(segs)
         v["train/segment_return"] = ret
         if succ is not None:
             v["train/success_rate"] = succ
@@ -127,24 +162,57 @@ class PretrainLearner(LearnerState):
         self.iterations += 1
         return stats
 
+    def _one_step(self, batches: Sequence[SegmentTensors]) -> dict[str, float]:
+        """The n-step TD actor-critic step (eq. 5-8) on all segments, averaged over tasks, with Adam."""
+        self._zero_grad()
+        pl_sum, cl_sum = 0.0, 0.0
+        for b in batches:
+            loss = actor_critic_losses(self.nets, self.theta, self.phi, b, self.inner)
+            ((loss.critic - loss.objective) / len(batches)).backward()
+            pl_sum += float(-loss.objective.detach())
+            cl_sum += float(loss.critic.detach())
+        return self._step(pl_sum / len(batches), cl_sum / len(batches))
+
+    def _epochs(self, flat: FlatBatch) -> dict[str, float]:
+        """PPO-style reuse of one batch: epochs x minibatches Adam steps (see the module docstring)."""
+        cfg = self.pretrain
+        out: dict[str, float] = {}
+        kls: list[float] = []
+        clipped: list[float] = []
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(flat.rows, generator=self.generator, device=flat.adv.device)
+            for idx in torch.chunk(perm, cfg.minibatches):
+                self._zero_grad()
+                v = values(self.nets, self.phi, flat.obs[idx], self.theta)
+                cl = critic_loss(flat.targets[idx] - v)
+                obj, logp = policy_objective(self.nets, self.theta, flat.obs[idx], flat.actions[idx], flat.adv[idx],
+                                             self.inner.entropy_coef, flat.old_logp[idx], cfg.clip_ratio)
+                (cl - obj).backward()
+                with torch.no_grad():
+                    log_ratio = logp.detach() - flat.old_logp[idx]
+                    kls.append(float(((log_ratio.exp() - 1) - log_ratio).mean()))
+                    clipped.append(float(((log_ratio.exp() - 1).abs() > cfg.clip_ratio).float().mean()))
+                out = self._step(float(-obj.detach()), float(cl.detach()))
+        out["train/approx_kl"] = float(np.mean(kls))
+        out["train/clip_fraction"] = float(np.mean(clipped))
+        return out
+
+    def _zero_grad(self) -> None:
+        self.opt_theta.zero_grad(set_to_none=True)
+        self.opt_phi.zero_grad(set_to_none=True)
+
     def _step(self, policy_loss: float, critic_loss: float) -> dict[str, float]:
         pol, val = list(self.theta.values()), list(self.phi.values())
-        grads_p = [p.grad if p.grad is not None else torch.zeros_like(p) for p in pol]
-        grads_v = [p.grad if p.grad is not None else torch.zeros_like(p) for p in val]
-        _, gn = clip_by_norm(grads_p, 0.0)
-        _, cgn = clip_by_norm(grads_v, 0.0)
-        out = {"train/policy_loss": policy_loss, "critic/loss": critic_loss, "train/grad_norm": float(gn),
-               "critic/grad_norm": float(cgn)}
-        if not all(np.isfinite(x) for x in (policy_loss, critic_loss, float(gn), float(cgn))):
-            self.opt_theta.zero_grad(set_to_none=True)
-            self.opt_phi.zero_grad(set_to_none=True)
+        gn, cgn = global_norm([p.grad for p in pol]), global_norm([p.grad for p in val])
+        out = {"train/policy_loss": policy_loss, "critic/loss": critic_loss, "train/grad_norm": gn,
+               "critic/grad_norm": cgn}
+        if not all(np.isfinite(x) for x in (policy_loss, critic_loss, gn, cgn)):
+            self._zero_grad()
             out["train/rejected"] = 1.0
-            out["meta/rejected"] = 1.0
             self.outer.reject("the Pre-RL loss or gradient")
             out["train/lr_backoff"] = self.outer.backoff
             return out
         self._apply_step(pol, val, self.inner.max_grad_norm, self.pretrain.lr, self.pretrain.critic_lr)
         out["train/rejected"] = 0.0
-        out["meta/rejected"] = 0.0
         out["train/lr_backoff"] = self.outer.backoff
         return out

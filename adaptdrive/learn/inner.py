@@ -35,7 +35,7 @@ from torch import Tensor
 
 from adaptdrive.config import InnerConfig
 from adaptdrive.learn.policy import Networks, Params, policy_dist, values
-from adaptdrive.learn.td import bootstrap_from_values, n_step_td
+from adaptdrive.learn.td import bootstrap_from_values, gae, n_step_td
 from adaptdrive.sampling.base import Segment
 
 
@@ -88,18 +88,35 @@ def segment_tensors(seg: Segment, nets: Networks) -> SegmentTensors:
 
 def td_errors(nets: Networks, phi: Params, batch: SegmentTensors, inner: InnerConfig,
               theta: Params | None = None) -> tuple[Tensor, Tensor]:
-    """n-step TD targets (detached) and errors (eq. 6) of ``batch`` under V_phi, both ``(T, E)``.
+    """Value targets (detached) and errors delta_t = target_t - V_phi(s_t) of ``batch``, both ``(T, E)``.
 
-    One value forward over the segment's observations plus its bootstrap observations.
+    The targets are the n-step TD targets of eq. 6 (:func:`~adaptdrive.learn.td.n_step_td`,
+    ``inner.advantage = 'nstep'``, the paper) or GAE(lambda)'s lambda-returns
+    (:func:`~adaptdrive.learn.td.gae`, ``'gae'``); either way delta is what the critic regresses
+    and what the policy step weighs. One value forward over the segment's observations plus its
+    bootstrap observations.
     """
     v_all = values(nets, phi, torch.cat([batch.obs, batch.boot_obs], 0), theta)
     n = batch.steps
     v = v_all[:n].reshape(batch.T, batch.E)
     boot = bootstrap_from_values(v.detach(), v_all[n:n + batch.E].detach(), v_all[n + batch.E:].detach(),
                                  batch.final_index)
-    targets, _ = n_step_td(batch.rewards, v.detach(), boot, batch.terminated, batch.truncated,
-                           inner.gamma, inner.n_step)
+    if inner.advantage == "gae":
+        targets, _ = gae(batch.rewards, v.detach(), boot, batch.terminated, batch.truncated, inner.gamma,
+                         inner.gae_lambda)
+    else:
+        targets, _ = n_step_td(batch.rewards, v.detach(), boot, batch.terminated, batch.truncated,
+                               inner.gamma, inner.n_step)
     return targets, targets - v
+
+
+def critic_loss(deltas: Tensor) -> Tensor:
+    """Policy evaluation loss L_V = mean_t delta_t^2 / 2 (eq. 5-6).
+
+    With the targets detached (semi-gradient), - grad_phi L_V = mean_t delta_t grad V_phi(s_t):
+    a step of omega along it moves V(s_t) by omega * delta_t, the paper's critic rule (eq. 5).
+    """
+    return 0.5 * (deltas * deltas).mean()
 
 
 def standardise(x: Tensor, eps: float = 1e-8) -> Tensor:
@@ -115,15 +132,62 @@ def advantages(deltas: Tensor, inner: InnerConfig) -> Tensor:
     return standardise(adv) if inner.normalize_delta else adv
 
 
-def policy_objective(nets: Networks, theta: Params, batch: SegmentTensors, adv: Tensor,
-                     entropy_coef: float) -> tuple[Tensor, Tensor]:
-    """J(theta) = mean_t log pi_theta(a_t|s_t) adv_t + c * mean entropy (eq. 7), and the log-probs."""
-    dist = policy_dist(nets, theta, batch.obs)
-    logp = dist.log_prob(batch.actions)
-    obj = (logp * adv).mean()
+def policy_objective(nets: Networks, theta: Params, obs: Tensor, actions: Tensor, adv: Tensor,
+                     entropy_coef: float, old_logp: Tensor | None = None,
+                     clip: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Policy improvement objective (eq. 7-8) and the log-probs log pi_theta(a_t|s_t).
+
+    J(theta) = mean_t log pi_theta(a_t|s_t) adv_t + c * mean entropy: its gradient is the paper's
+    policy step with the TD error in place of the return (theta' = theta + alpha grad J, eq. 8;
+    the sum over t is a mean so that alpha does not scale with the batch).
+
+    With ``old_logp`` (the behaviour policy's log-probs) and ``clip > 0`` the surrogate is PPO's
+    clipped ratio, mean_t min(rho_t adv_t, clip(rho_t, 1 - clip, 1 + clip) adv_t) with
+    rho_t = pi_theta / pi_old, for several epochs over one batch. At theta = theta_old its
+    gradient equals eq. 7's, so one epoch of it is the paper's step.
+    """
+    dist = policy_dist(nets, theta, obs)
+    logp = dist.log_prob(actions)
+    if old_logp is not None and clip > 0:
+        ratio = torch.exp(logp - old_logp)
+        obj = torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
+    else:
+        obj = (logp * adv).mean()
     if entropy_coef:
         obj = obj + entropy_coef * dist.entropy().mean()
     return obj, logp
+
+
+@dataclass
+class ActorCriticLoss:
+    """The critic loss (eq. 5-6) and the policy objective (eq. 7-8) of one segment, in the graph."""
+
+    critic: Tensor
+    objective: Tensor
+    logp: Tensor
+    deltas: Tensor
+
+
+def actor_critic_losses(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors, inner: InnerConfig,
+                        entropy_coef: float | None = None) -> ActorCriticLoss:
+    """Both losses of the n-step TD actor-critic on a segment, as every learner uses them.
+
+    The inner step, Pre-RL, test-time adaptation and the outer loss all call this: delta_t from
+    :func:`td_errors` (eq. 6), :func:`critic_loss` (eq. 5-6) and :func:`policy_objective` with the
+    detached (standardised) delta as advantage (eq. 7-8).
+
+    Args:
+        nets: the networks.
+        theta: policy parameters.
+        phi: value parameters.
+        batch: the segment.
+        inner: gamma, n (or GAE lambda), normalisation, entropy.
+        entropy_coef: entropy weight (default ``inner.entropy_coef``; the outer loss uses 0).
+    """
+    _, deltas = td_errors(nets, phi, batch, inner, theta)
+    coef = inner.entropy_coef if entropy_coef is None else entropy_coef
+    obj, logp = policy_objective(nets, theta, batch.obs, batch.actions, advantages(deltas, inner), coef)
+    return ActorCriticLoss(critic=critic_loss(deltas), objective=obj, logp=logp, deltas=deltas)
 
 
 def clip_by_norm(grads: Sequence[Tensor], max_norm: float) -> tuple[list[Tensor], Tensor]:
@@ -173,12 +237,11 @@ def inner_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors
     """
     keys = list(nets.policy_keys if keys is None else keys)
     value_keys = list(nets.value_keys if value_keys is None else value_keys)
+    losses = actor_critic_losses(nets, theta, phi, batch, inner)
     # policy evaluation (eq. 5-6)
-    _, deltas = td_errors(nets, phi, batch, inner, theta)
-    critic_loss = 0.5 * (deltas * deltas).mean()
     new_phi = dict(phi)
     if value_keys and (inner.omega > 0 or value_lrs is not None):
-        g_phi = torch.autograd.grad(critic_loss, [phi[k] for k in value_keys], create_graph=create_graph,
+        g_phi = torch.autograd.grad(losses.critic, [phi[k] for k in value_keys], create_graph=create_graph,
                                     allow_unused=True)
         if inner.max_grad_norm > 0:
             used = [g for g in g_phi if g is not None]
@@ -190,8 +253,7 @@ def inner_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors
             step = value_lrs[k] if value_lrs is not None else inner.omega
             new_phi[k] = phi[k] - step * g
     # policy improvement (eq. 7-8)
-    obj, logp = policy_objective(nets, theta, batch, advantages(deltas, inner), inner.entropy_coef)
-    g_theta = torch.autograd.grad(obj, [theta[k] for k in keys], create_graph=create_graph,
+    g_theta = torch.autograd.grad(losses.objective, [theta[k] for k in keys], create_graph=create_graph,
                                   retain_graph=create_graph or retain_graph, allow_unused=True)
     g_theta = [torch.zeros_like(theta[k]) if g is None else g for k, g in zip(keys, g_theta, strict=False)]
     g_theta, norm = clip_by_norm(g_theta, inner.max_grad_norm)
@@ -199,37 +261,5 @@ def inner_step(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors
     for k, g in zip(keys, g_theta, strict=False):
         step = lrs[k] if lrs is not None else inner.alpha
         new_theta[k] = theta[k] + step * g
-    return InnerResult(theta=new_theta, phi=new_phi, logp=logp, critic_loss=float(critic_loss.detach()),
-                       objective=float(obj.detach()), grad_norm=float(norm.detach()))
-
-
-@dataclass
-class IterationStats:
-    """What one learner iteration (meta or Pre-RL) did; the trainer logs :meth:`as_dict`.
-
-    Vocabulary: an *iteration* is one update of the initialisation; ``env_steps`` counts every
-    env step it collected (inner and validation segments).
-    """
-
-    env_steps: int = 0
-    episodes: list[dict[str, Any]] = field(default_factory=list)
-    time_sample: float = 0.0
-    time_inner: float = 0.0
-    time_outer: float = 0.0
-    values: dict[str, float] = field(default_factory=dict)
-
-    def as_dict(self) -> dict[str, float]:
-        """Namespaced scalars: ``meta/...``, ``critic/...``, ``rollout/...``, ``time/...``."""
-        out = dict(self.values)
-        out["rollout/env_steps"] = float(self.env_steps)
-        out["rollout/episodes"] = float(len(self.episodes))
-        if self.episodes:
-            out["rollout/episode_reward"] = float(np.mean([float(e.get("episode_reward") or 0.0)
-                                                           for e in self.episodes]))
-            out["rollout/success_rate"] = float(np.mean([bool(e.get("success")) for e in self.episodes]))
-        out["time/sample_s"] = self.time_sample
-        out["time/inner_s"] = self.time_inner
-        out["time/outer_s"] = self.time_outer
-        total = self.time_sample + self.time_inner + self.time_outer
-        out["time/sps"] = self.env_steps / total if total > 0 else 0.0
-        return out
+    return InnerResult(theta=new_theta, phi=new_phi, logp=losses.logp, critic_loss=float(losses.critic.detach()),
+                       objective=float(losses.objective.detach()), grad_norm=float(norm.detach()))

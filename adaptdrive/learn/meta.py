@@ -40,7 +40,6 @@ Non-finite meta-losses or meta-gradients are rejected (:class:`MetaLearner` docs
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -50,17 +49,19 @@ import torch
 from torch import Tensor
 
 from adaptdrive.config import InnerConfig, MetaConfig
-from adaptdrive.errors import ConfigError, NonFiniteError
-from adaptdrive.learn.inner import (
-    InnerResult,
+from adaptdrive.errors import ConfigError
+from adaptdrive.learn.common import (
     IterationStats,
-    SegmentTensors,
-    advantages,
-    inner_step,
-    policy_objective,
-    segment_tensors,
-    td_errors,
+    LearnerState,
+    UpdateGuard,
+    derive_seeds,
+    global_norm,
+    grads_finite,
+    load_params,
+    params_finite,
+    segment_summary,
 )
+from adaptdrive.learn.inner import InnerResult, SegmentTensors, actor_critic_losses, inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
@@ -133,12 +134,11 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
         pre_logp_mean: S_i for DiCE (sum over inner steps of the mean pre-update log-prob).
         dice_weight: (R_i - b) for DiCE (0: no DiCE term).
     """
-    _, deltas = td_errors(nets, adapted.phi, val, inner, adapted.theta)
-    critic = 0.5 * (deltas * deltas).mean()
-    surrogate, _ = policy_objective(nets, adapted.theta, val, advantages(deltas, inner), 0.0)
+    losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0)
+    surrogate = losses.objective
     if pre_logp_mean is not None and dice_weight:
         surrogate = surrogate + (magic_box(pre_logp_mean) - 1.0) * dice_weight
-    return -surrogate, critic
+    return -surrogate, losses.critic
 
 
 def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Sequence[SegmentTensors],
@@ -177,130 +177,6 @@ def outer_backward(nets: Networks, results: Sequence[tuple[InnerResult, Tensor |
         loss_sum += float(pl.detach())
         critic_sum += float(cl.detach())
     return {"loss": loss_sum / m, "critic_loss": critic_sum / m}
-
-
-def derive_seeds(seed: int, count: int) -> list[int]:
-    """``count`` distinct 31-bit seeds derived from one iteration seed."""
-    return [int(s) % (2**31 - 1) for s in np.random.SeedSequence(int(seed)).generate_state(count)]
-
-
-def _segment_summary(segs: Sequence[Segment]) -> tuple[float, float | None]:
-    ret = float(np.mean([s.rewards.sum() / s.rewards.shape[1] for s in segs]))
-    eps = [e for s in segs for e in s.episodes]
-    return ret, (float(np.mean([bool(e.get("success")) for e in eps])) if eps else None)
-
-
-def _grad_norm(params: Sequence[Tensor]) -> float:
-    gs = [p.grad for p in params if p.grad is not None]
-    if not gs:
-        return 0.0
-    return float(torch.sqrt(sum((g.detach() ** 2).sum() for g in gs)))
-
-
-def _all_finite(params: Params) -> bool:
-    return all(bool(torch.isfinite(v).all()) for v in params.values())
-
-
-def _finite(params: Sequence[Tensor]) -> bool:
-    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
-
-
-class OuterState:
-    """Backoff bookkeeping shared by the meta and Pre-RL learners (non-finite updates)."""
-
-    def __init__(self, max_rejections: int) -> None:
-        self.backoff = 1.0
-        self.consecutive = 0
-        self.rejected = 0
-        self.max_rejections = max_rejections
-
-    def reject(self, what: str) -> None:
-        """Record a rejected update and halve the step size; raise after too many in a row.
-
-        Raises:
-            NonFiniteError: ``max_rejections`` consecutive rejections.
-        """
-        self.backoff *= 0.5
-        self.consecutive += 1
-        self.rejected += 1
-        if self.consecutive >= self.max_rejections:
-            raise NonFiniteError(f"{what} was NaN/inf in {self.consecutive} consecutive iterations "
-                                 f"(step sizes already scaled by {self.backoff:g}); lower the step sizes "
-                                 "(meta.beta, inner.alpha, inner.omega) or check the rewards")
-
-    def accept(self) -> None:
-        self.consecutive = 0
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"backoff": self.backoff, "consecutive": self.consecutive, "rejected": self.rejected}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.backoff = float(state["backoff"])
-        self.consecutive = int(state["consecutive"])
-        self.rejected = int(state["rejected"])
-
-
-def set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
-    """Set the learning rate of every parameter group."""
-    for g in opt.param_groups:
-        g["lr"] = lr
-
-
-def load_params(dst: Params, src: dict[str, Tensor]) -> None:
-    """Copy ``src`` into the existing tensors of ``dst`` in place (optimizers keep their references)."""
-    with torch.no_grad():
-        for k, v in dst.items():
-            v.copy_(src[k].to(v.device, v.dtype))
-
-
-class LearnerState:
-    """What Meta-RL and Pre-RL learners share.
-
-    theta, phi, their Adam optimisers, the action-noise generator, the non-finite backoff and the
-    iteration count, with ``params`` and the common part of ``state_dict``.
-    """
-
-    theta: Params
-    phi: Params
-    opt_theta: torch.optim.Optimizer
-    opt_phi: torch.optim.Optimizer
-    generator: torch.Generator
-    outer: OuterState
-    iterations: int
-
-    def params(self) -> tuple[Params, Params]:
-        """Detached copies of the current parameters (theta, phi)."""
-        return ({k: v.detach().clone() for k, v in self.theta.items()},
-                {k: v.detach().clone() for k, v in self.phi.items()})
-
-    def _base_state(self) -> dict[str, Any]:
-        return {"theta": {k: v.detach().clone() for k, v in self.theta.items()},
-                "phi": {k: v.detach().clone() for k, v in self.phi.items()},
-                "opt_theta": copy.deepcopy(self.opt_theta.state_dict()),
-                "opt_phi": copy.deepcopy(self.opt_phi.state_dict()),
-                "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
-                "iterations": self.iterations}
-
-    def _apply_step(self, pol: Sequence[Tensor], val: Sequence[Tensor], max_norm: float, lr: float,
-                    critic_lr: float) -> None:
-        """Accept the update: clip both gradients, scale the step sizes by the backoff, step Adam."""
-        self.outer.accept()
-        if max_norm > 0:
-            torch.nn.utils.clip_grad_norm_(pol, max_norm)
-            torch.nn.utils.clip_grad_norm_(val, max_norm)
-        set_lr(self.opt_theta, lr * self.outer.backoff)
-        set_lr(self.opt_phi, critic_lr * self.outer.backoff)
-        self.opt_theta.step()
-        self.opt_phi.step()
-
-    def _load_base(self, state: dict[str, Any]) -> None:
-        load_params(self.theta, state["theta"])
-        load_params(self.phi, state["phi"])
-        self.opt_theta.load_state_dict(copy.deepcopy(state["opt_theta"]))
-        self.opt_phi.load_state_dict(copy.deepcopy(state["opt_phi"]))
-        self.generator.set_state(state["generator"])
-        self.outer.load_state_dict(state["outer"])
-        self.iterations = int(state["iterations"])
 
 
 class MetaLearner(LearnerState):
@@ -342,7 +218,7 @@ class MetaLearner(LearnerState):
         self.opt_phi = torch.optim.Adam(list(self.phi.values()) + list(self.value_lrs.values()), lr=meta.critic_lr)
         self.generator = torch.Generator(device=nets.device)
         self.generator.manual_seed(seed)
-        self.outer = OuterState(max_rejections)
+        self.outer = UpdateGuard(max_rejections)
         self.iterations = 0
 
     # ------------------------------------------------------------------ state
@@ -368,7 +244,7 @@ class MetaLearner(LearnerState):
     # ------------------------------------------------------------------ iteration
     def _collect(self, sampler: Sampler, thetas: Sequence[Params], tasks: Sequence[DrivingTask],
                  seed: int) -> list[Segment]:
-        act = make_act_fn(self.nets, thetas, self.nets.device, generator=self.generator)
+        act = make_act_fn(self.nets, thetas, generator=self.generator)
         return sampler.collect(act, tasks, self.inner.segment_steps, envs_per_task=self.envs_per_task, seed=seed)
 
     def iteration(self, sampler: Sampler, tasks: Sequence[DrivingTask], seed: int) -> MetaStats:
@@ -398,7 +274,7 @@ class MetaLearner(LearnerState):
                 stats.time_sample += time.perf_counter() - t0
                 self._record(stats, segs, "pre", step)
                 if step == 0:
-                    pre_summary = _segment_summary(segs)
+                    pre_summary = segment_summary(segs)
                 batches = [segment_tensors(s, self.nets) for s in segs]
             t0 = time.perf_counter()
             results = []
@@ -412,7 +288,7 @@ class MetaLearner(LearnerState):
                 inner_info["obj"].append(res.objective)
                 inner_info["norm"].append(res.grad_norm)
             stats.time_inner += time.perf_counter() - t0
-        if not all(_all_finite(th) and _all_finite(ph) for th, ph in current):
+        if not all(params_finite(th) and params_finite(ph) for th, ph in current):
             # theta'_i is NaN/inf: no validation rollout with it; reject the whole update
             stats.values = self._reject({"meta/loss": float("nan"), "critic/loss": float("nan")})
             self.iterations += 1
@@ -421,7 +297,7 @@ class MetaLearner(LearnerState):
         val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k])
         stats.time_sample += time.perf_counter() - t0
         self._record(stats, val_segs, "post", k)
-        post_summary = _segment_summary(val_segs)
+        post_summary = segment_summary(val_segs)
         t0 = time.perf_counter()
         val_batches = [segment_tensors(s, self.nets) for s in val_segs]
         self.opt_theta.zero_grad(set_to_none=True)
@@ -447,11 +323,11 @@ class MetaLearner(LearnerState):
     def _step(self, losses: dict[str, float]) -> dict[str, float]:
         pol = list(self.theta.values()) + list(self.lrs.values())
         val = list(self.phi.values()) + list(self.value_lrs.values())
-        gn, cgn = _grad_norm(pol), _grad_norm(val)
+        gn, cgn = global_norm([p.grad for p in pol]), global_norm([p.grad for p in val])
         out = {"meta/loss": losses["loss"], "critic/loss": losses["critic_loss"], "meta/grad_norm": gn,
                "critic/grad_norm": cgn}
         finite = (np.isfinite(losses["loss"]) and np.isfinite(losses["critic_loss"]) and np.isfinite(gn)
-                  and np.isfinite(cgn) and _finite(pol) and _finite(val))
+                  and np.isfinite(cgn) and grads_finite(pol) and grads_finite(val))
         if not finite:
             return self._reject(out)
         self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta, self.meta.critic_lr)

@@ -21,7 +21,8 @@ With ``ModelConfig.shared_encoder`` the value network has no encoder of its own:
 policy encoder's features (from theta, *detached*, so the encoder is trained by the policy
 objective only) and phi holds only the value MLP; pass ``theta`` to :func:`values` then.
 
-Observations are ``(B, C, H, W)`` uint8 rasters scaled by 1/255.
+Observations are ``(B, C, H, W)`` uint8 rasters scaled by 1/255 (CNN encoder), or ``(B, D)``
+float state vectors taken as they are (MLP encoder, ``ModelConfig.mlp_hidden``, tanh).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ Params = dict[str, Tensor]
 class ConvEncoder(nn.Module):
     """Conv stack (kernel 5 then 3, stride 2, ReLU) and a fully connected layer."""
 
-    def __init__(self, obs_shape: tuple[int, int, int], channels: Sequence[int], hidden: int) -> None:
+    def __init__(self, obs_shape: tuple[int, ...], channels: Sequence[int], hidden: int) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c_in = obs_shape[0]
@@ -58,18 +59,43 @@ class ConvEncoder(nn.Module):
         with torch.no_grad():
             flat = int(self.conv(torch.zeros(1, *obs_shape)).numel())
         self.fc = nn.Linear(flat, hidden)
+        self.out_features = hidden
 
     def forward(self, x: Tensor) -> Tensor:
         return torch.relu(self.fc(self.conv(x).flatten(1)))
 
 
+class MLPEncoder(nn.Module):
+    """Fully connected layers (tanh) on a state vector: ``ModelConfig.mlp_hidden`` units each."""
+
+    def __init__(self, obs_shape: tuple[int, ...], hidden: Sequence[int]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        d_in = int(obs_shape[0])
+        for h in hidden:
+            layers += [nn.Linear(d_in, int(h)), nn.Tanh()]
+            d_in = int(h)
+        self.net = nn.Sequential(*layers)
+        self.out_features = d_in
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+def make_encoder(obs_shape: tuple[int, ...], model: ModelConfig) -> nn.Module:
+    """The encoder for an observation shape: CNN for (C, H, W) rasters, MLP for (D,) state vectors."""
+    if len(obs_shape) == 1:
+        return MLPEncoder(obs_shape, model.mlp_hidden)
+    return ConvEncoder(obs_shape, model.channels, model.hidden)
+
+
 class PolicyNet(nn.Module):
     """Encoder, mean head ``mu`` (tanh-bounded) and state-independent ``log_std``."""
 
-    def __init__(self, obs_shape: tuple[int, int, int], model: ModelConfig, action_dim: int) -> None:
+    def __init__(self, obs_shape: tuple[int, ...], model: ModelConfig, action_dim: int) -> None:
         super().__init__()
-        self.encoder = ConvEncoder(obs_shape, model.channels, model.hidden)
-        self.mu = nn.Linear(model.hidden, action_dim)
+        self.encoder = make_encoder(obs_shape, model)
+        self.mu = nn.Linear(self.encoder.out_features, action_dim)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(model.init_log_std)))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -79,14 +105,16 @@ class PolicyNet(nn.Module):
 class ValueNet(nn.Module):
     """Encoder (absent with a shared encoder: it then takes features) and scalar head ``v``."""
 
-    def __init__(self, obs_shape: tuple[int, int, int], model: ModelConfig) -> None:
+    def __init__(self, obs_shape: tuple[int, ...], model: ModelConfig) -> None:
         super().__init__()
         self.shared = model.shared_encoder
         if self.shared:
-            self.fc = nn.Linear(model.hidden, model.hidden)
+            width = int(model.mlp_hidden[-1]) if len(obs_shape) == 1 else model.hidden
+            self.fc = nn.Linear(width, width)
         else:
-            self.encoder = ConvEncoder(obs_shape, model.channels, model.hidden)
-        self.v = nn.Linear(model.hidden, 1)
+            self.encoder = make_encoder(obs_shape, model)
+            width = self.encoder.out_features
+        self.v = nn.Linear(width, 1)
 
     def forward(self, x: Tensor) -> Tensor:
         h = torch.relu(self.fc(x)) if self.shared else self.encoder(x)
@@ -100,7 +128,7 @@ class Networks:
     Build it with :func:`build_networks`; get fresh parameters with :meth:`init_params`.
     """
 
-    obs_shape: tuple[int, int, int]
+    obs_shape: tuple[int, ...]
     model: ModelConfig
     action_dim: int
     device: torch.device
@@ -145,13 +173,16 @@ class Networks:
         return x.to(self.dtype)
 
 
-def build_networks(obs_shape: tuple[int, int, int], model: ModelConfig, action_dim: int = 2,
+def build_networks(obs_shape: tuple[int, ...], model: ModelConfig, action_dim: int = 2,
                    device: str | torch.device = "cpu", seed: int = 0,
                    dtype: torch.dtype = torch.float32) -> Networks:
-    """Build the policy and value templates for observations of ``obs_shape`` (C, H, W).
+    """Build the policy and value templates for observations of ``obs_shape``.
+
+    A (C, H, W) raster gets the CNN encoder, a (D,) state vector the MLP encoder
+    (``ModelConfig.mlp_hidden``); heads, parameters and every function below are the same.
 
     Args:
-        obs_shape: observation shape (C, H, W).
+        obs_shape: observation shape, (C, H, W) or (D,).
         model: architecture (:class:`~adaptdrive.config.ModelConfig`).
         action_dim: action dimensions (2: steering, throttle/brake).
         device: 'cpu' (default) or a CUDA device.
@@ -161,9 +192,11 @@ def build_networks(obs_shape: tuple[int, int, int], model: ModelConfig, action_d
     Raises:
         ConfigError: an empty channel list or an observation too small for the conv stack.
     """
-    if len(obs_shape) != 3 or min(obs_shape) < 1:
-        raise ConfigError("obs_shape", obs_shape, "must be (C, H, W) with positive sizes")
-    if not model.channels or min(model.channels) < 1:
+    if len(obs_shape) not in (1, 3) or min(obs_shape) < 1:
+        raise ConfigError("obs_shape", obs_shape, "must be (C, H, W) (top-down) or (D,) (state) with positive sizes")
+    if len(obs_shape) == 1 and (not model.mlp_hidden or min(model.mlp_hidden) < 1):
+        raise ConfigError("model.mlp_hidden", model.mlp_hidden, "must list at least one positive layer width")
+    if len(obs_shape) == 3 and (not model.channels or min(model.channels) < 1):
         raise ConfigError("model.channels", model.channels, "must list at least one positive channel count")
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
@@ -257,18 +290,18 @@ def inference_policy(nets: Networks, theta: Params) -> nn.Module:
     module = copy.deepcopy(nets.policy)
     module.load_state_dict({k: v.detach() for k, v in theta.items()}, strict=True)
     module.requires_grad_(False)
-    if nets.device.type == "cpu":
+    if nets.device.type == "cpu" and len(nets.obs_shape) == 3:
         module = module.to(memory_format=torch.channels_last)
     return module
 
 
 def _inference_input(nets: Networks, obs: np.ndarray) -> Tensor:
     x = nets.to_input(obs)
-    return x.contiguous(memory_format=torch.channels_last) if nets.device.type == "cpu" else x
+    return x.contiguous(memory_format=torch.channels_last) if nets.device.type == "cpu" and x.dim() == 4 else x
 
 
-def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.device | None = None,
-                deterministic: bool = False, generator: torch.Generator | None = None) -> ActFn:
+def make_act_fn(nets: Networks, thetas: Sequence[Params], *, deterministic: bool = False,
+                generator: torch.Generator | None = None) -> ActFn:
     """An :data:`~adaptdrive.sampling.base.ActFn` sampling from pi_{thetas[task_id]}.
 
     Rows are grouped by task id and each distinct theta (by identity: tasks given the same dict
@@ -277,7 +310,6 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], device: str | torch.de
     Args:
         nets: the networks.
         thetas: one parameter dict per task of the collection (indexed by ``task_ids``).
-        device: unused beyond documentation (the networks' device is used); kept for the API.
         deterministic: return the mean action instead of a sample.
         generator: torch generator for the action noise (reproducible collections).
 

@@ -100,3 +100,43 @@ def bootstrap_from_values(step_values: Tensor, last_values: Tensor, final_values
     if final_index.numel():
         boot = boot.index_copy(0, final_index, final_values)
     return boot.reshape(T, E)
+
+
+def gae(rewards: Tensor, values: Tensor, bootstrap: Tensor, terminated: Tensor, truncated: Tensor,
+        gamma: float, lam: float) -> tuple[Tensor, Tensor]:
+    r"""GAE(lambda) targets (lambda-returns) and advantages; an option beside eq. 6.
+
+    .. math::
+        \delta^1_t = r_t + \gamma [\neg \text{term}_t] \text{boot}_t - V(s_t), \qquad
+        A_t = \delta^1_t + \gamma \lambda [\neg \text{done}_t] A_{t+1}, \qquad G^\lambda_t = A_t + V(s_t)
+
+    with done = terminated or truncated (advantages never run across an episode boundary) and
+    A_T = 0 after the segment's last step (its ``bootstrap`` is V(last_obs)). lambda = 0 gives the
+    one-step TD error, lambda = 1 the segment's Monte-Carlo return bootstrapped at its end --
+    the n-step error of :func:`n_step_td` with n = 1 and n >= T respectively. The shape contract
+    and the ``bootstrap`` convention are :func:`n_step_td`'s. Returns ``(targets, advantages)``.
+
+    Raises:
+        ValueError: shapes differ or gamma, lam outside [0, 1].
+    """
+    shape = rewards.shape
+    for name, x in (("values", values), ("bootstrap", bootstrap), ("terminated", terminated),
+                    ("truncated", truncated)):
+        if x.shape != shape:
+            raise ValueError(f"gae: {name} has shape {tuple(x.shape)}, expected {tuple(shape)} like rewards")
+    if not (0.0 <= gamma <= 1.0 and 0.0 <= lam <= 1.0):
+        raise ValueError(f"gae: gamma = {gamma}, lam = {lam}, expected both in [0, 1]")
+    dtype = values.dtype
+    term = terminated.to(torch.bool)
+    done = term | truncated.to(torch.bool)
+    boot = torch.where(term, torch.zeros((), dtype=dtype, device=values.device), bootstrap.to(dtype))
+    delta = rewards.to(dtype) + gamma * boot - values
+    carry = (gamma * lam) * (~done).to(dtype)
+    adv = torch.zeros_like(values)
+    nxt = torch.zeros_like(values[0])
+    rows = []
+    for t in range(shape[0] - 1, -1, -1):
+        nxt = delta[t] + carry[t] * nxt
+        rows.append(nxt)
+    adv = torch.stack(rows[::-1], 0)
+    return adv + values, adv
