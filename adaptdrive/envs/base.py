@@ -2,12 +2,19 @@
 
 A backend is a real :class:`gymnasium.Env`:
 
-* ``observation_space``: ``Box(0, 255, (C, H, W), uint8)``, the top-down semantic view
-  (C = 2 + frame_stack: road with the route drawn in, past ego positions, traffic frames),
-  H = W = ``EnvConfig.obs_size`` (64 or 84).
+* ``observation_space`` (``EnvConfig.observation``):
+
+  - ``topdown`` (default): ``Box(0, 255, (C, H, W), uint8)``, the top-down semantic view
+    (C = 2 + frame_stack: road with the route drawn in, past ego positions, traffic frames),
+    H = W = ``EnvConfig.obs_size`` (64 or 84). With ``EnvConfig.speed_bar`` the ego's own speed
+    is drawn into the past-positions channel (:func:`draw_speed_bar`): the raster alone shows no
+    speed otherwise.
+  - ``state``: ``Box(0, 1, (D,), float32)``, a state vector (MetaDrive: its 259-d lidar/state
+    observation; ``point``: position, heading, speed). :data:`STATE_DIMS` gives D per backend;
+    CARLA has none and refuses it.
 * ``action_space``: ``Box(-1, 1, (2,), float32)``: steering and throttle/brake.
 * ``reset(*, seed=None, options=None) -> (obs, info)``; ``step(a) -> (obs, r, terminated,
-  truncated, info)``. ``terminated``: target reached, collision or off road.
+  truncated, info)``. ``terminated``: target reached, collision or (``EnvConfig.terminate_off_road``) off road.
   ``truncated``: the task's horizon (never both).
 * ``set_task(task)``: re-configure for a :class:`~adaptdrive.tasks.DrivingTask`; takes effect at
   the next ``reset``. ``get_task()`` returns it.
@@ -36,6 +43,13 @@ INFO_KEYS = ("success", "collision", "off_road", "route_completion", "speed_kmh"
 
 BACKENDS = ("metadrive", "carla", "point")
 
+#: Length D of the ``state`` observation per backend (CARLA has none).
+STATE_DIMS = {"metadrive": 259, "point": 5}
+#: Speed at which the speed bar spans the whole view width (km/h).
+SPEED_BAR_FULL_KMH = 80.0
+#: Rows of the speed bar, at the bottom of the past-positions channel.
+SPEED_BAR_ROWS = 2
+
 
 @dataclass
 class StepEvents:
@@ -51,6 +65,10 @@ class StepEvents:
     off_road: bool = False
     route_completion: float = 0.0
 
+    def ends_episode(self, terminate_off_road: bool = True) -> bool:
+        """Whether these events terminate the episode: target reached, collision, off road (optional)."""
+        return bool(self.arrived or self.collided or (terminate_off_road and self.off_road))
+
 
 @dataclass
 class CarlaServer:
@@ -65,6 +83,12 @@ class EnvConfig:
     """How environments are built (shared by all tasks of a run)."""
 
     backend: Literal["metadrive", "carla", "point"] = field("metadrive", doc="simulator backend")
+    observation: Literal["topdown", "state"] = field(
+        "topdown", doc="topdown: the top-down semantic raster (CNN); state: the backend's state vector (MLP; "
+                       "MetaDrive: 259-d lidar/state; not on carla)")
+    speed_bar: bool = field(True, doc="topdown: draw the ego's speed as a bar in the past-positions channel")
+    terminate_off_road: bool = field(True, doc="end the episode when the car leaves the road (paper: only at the "
+                                               "target or on a collision; see README 'Episode end and reward')")
     obs_size: Literal[64, 84] = field(64, doc="top-down observation side in pixels")
     frame_stack: int = field(3, doc="number of traffic frames stacked in the observation", ge=1, le=8)
     top_down_distance: float = field(30.0, doc="metres covered by the top-down view", gt=5, le=200)
@@ -78,14 +102,52 @@ class EnvConfig:
     carla_camera: bool = field(False, doc="CARLA: add an RGB camera observation under info['rgb']")
 
     @property
-    def obs_shape(self) -> tuple[int, int, int]:
-        """(C, H, W) of the observation."""
+    def obs_shape(self) -> tuple[int, ...]:
+        """(C, H, W) of the top-down observation, or (D,) of the state vector.
+
+        Raises:
+            ConfigError: the ``state`` observation on a backend that has none (CARLA).
+        """
+        if self.observation == "state":
+            if self.backend not in STATE_DIMS:
+                raise ConfigError("env.observation", "state",
+                                  f"the {self.backend} backend has no state vector; use env.observation: topdown "
+                                  f"(state is available on: {', '.join(STATE_DIMS)})")
+            return (STATE_DIMS[self.backend],)
         return (2 + self.frame_stack, self.obs_size, self.obs_size)
+
+    @property
+    def obs_dtype(self) -> type:
+        """Numpy dtype of the observation: uint8 (topdown) or float32 (state)."""
+        return np.float32 if self.observation == "state" else np.uint8
 
 
 def observation_space(cfg: EnvConfig) -> gym.spaces.Box:
     """The observation space every backend uses for ``cfg``."""
+    if cfg.observation == "state":
+        return gym.spaces.Box(0.0, 1.0, cfg.obs_shape, np.float32)
     return gym.spaces.Box(0, 255, cfg.obs_shape, np.uint8)
+
+
+def draw_speed_bar(obs: np.ndarray, speed_kmh: float) -> np.ndarray:
+    """Draw the ego's speed into a top-down view, in place: the bottom rows of channel 1.
+
+    The bar starts at the left edge and spans ``speed / SPEED_BAR_FULL_KMH`` of the width (full
+    at 80 km/h and above), value 255; the rows are cleared first, so the bar replaces the oldest
+    part of the past-positions trail there (the ego sits at the view's centre).
+
+    Args:
+        obs: (C, H, W) uint8 view.
+        speed_kmh: the ego's speed.
+
+    Returns:
+        ``obs``.
+    """
+    width = obs.shape[-1]
+    n = int(round(width * float(np.clip(speed_kmh / SPEED_BAR_FULL_KMH, 0.0, 1.0))))
+    obs[1, -SPEED_BAR_ROWS:, :] = 0
+    obs[1, -SPEED_BAR_ROWS:, :n] = 255
+    return obs
 
 
 def action_space() -> gym.spaces.Box:

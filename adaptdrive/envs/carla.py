@@ -56,7 +56,7 @@ import gymnasium as gym
 import numpy as np
 
 from adaptdrive.envs import perception, raster
-from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, observation_space
+from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, draw_speed_bar, observation_space
 from adaptdrive.errors import BackendUnavailable, ConfigError
 from adaptdrive.tasks import CARLA_TOWNS, DrivingTask
 
@@ -751,6 +751,8 @@ class CarlaEnv(gym.Env):
             keep = np.hypot(boxes[:, 0] - x, boxes[:, 1] - y) < near + 5.0
             b = boxes[keep]
             obs[2 + k] = raster.draw_boxes(wx, wy, b[:, :5], np.where(b[:, 5] > 0, 128, 255), min_extent=dist / n * 0.6)
+        if cfg.speed_bar:
+            draw_speed_bar(obs, self.tracker.prev.speed_kmh)
         if cfg.perception_effects:
             obs = perception.apply(obs, self._view_effects, self._view_rng)
         return obs
@@ -834,7 +836,7 @@ class CarlaEnv(gym.Env):
             self._record_frame()
             ev = self._events()
             rew, info = self.tracker.step(ev)
-            terminated = bool(ev.arrived or ev.collided or ev.off_road)
+            terminated = ev.ends_episode(self.cfg.terminate_off_road)
             truncated = bool(not terminated and self.t >= self.task.horizon)
             info.update(task=self.task.name, damage_by=dict(self._damage_by), off_lane_fraction=self._off_fraction)
             if self.cfg.carla_camera:

@@ -3,7 +3,9 @@
 :class:`MetaDriveEnv` keeps the contract of :mod:`adaptdrive.envs.base` on top of MetaDrive's
 ``TopDownMetaDrive`` env: headless (no window, no asset download, see
 :mod:`adaptdrive.envs.offline`), observation the top-down semantic raster (C = 2 + frame_stack,
-H = W = ``cfg.obs_size``, uint8, transposed to (C, H, W)), actions (steering, throttle/brake).
+H = W = ``cfg.obs_size``, uint8, transposed to (C, H, W), the ego's speed drawn in with
+``cfg.speed_bar``) or, with ``cfg.observation = 'state'``, MetaDrive's own 259-d lidar/state
+vector (plain ``MetaDriveEnv``), actions (steering, throttle/brake).
 
 **One engine per process.** MetaDrive keeps its engine in a process-wide singleton: only one
 :class:`MetaDriveEnv` may live in a process, and building a second raises :class:`RuntimeError`.
@@ -43,7 +45,8 @@ restores the rebuild path.
 :class:`~adaptdrive.envs.base.StepEvents` from the simulator each step (remaining route length,
 speed, a collision impulse proxy, sidewalk and opposite-lane proxies, arrival) go through
 :class:`~adaptdrive.envs.base.EpisodeTracker`. Episodes terminate at the target, on a collision or
-off road, and truncate at ``task.horizon`` (MetaDrive's own horizon is off).
+off road (``EnvConfig.terminate_off_road``), and truncate at ``task.horizon`` (MetaDrive's own
+horizon is off).
 
 **Seeds.** The map and traffic follow from the task; the ``reset`` seed seeds what randomness
 remains (the perception effects and the scripted expert). The same seed and actions give the same
@@ -65,10 +68,19 @@ import gymnasium as gym
 import numpy as np
 
 from adaptdrive.envs import offline, perception
-from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, observation_space
+from adaptdrive.envs.base import (
+    EnvConfig,
+    EpisodeTracker,
+    StepEvents,
+    action_space,
+    draw_speed_bar,
+    observation_space,
+)
 from adaptdrive.errors import ConfigError
 from adaptdrive.tasks import DrivingTask, MapSpec
 
+#: Entries of the 259-d state vector that are lidar rays (distance / range, 1: nothing hit).
+LIDAR_SLICE = slice(19, 259)
 #: Scenario seeds searched (from ``map.seed`` on) for a route of the requested kind.
 SEED_WINDOW = 32
 #: Blocks per map when a task gives neither ``blocks`` nor ``num_blocks`` (MetaDrive's default).
@@ -236,7 +248,10 @@ def route_matches(kind: str, heading_change_deg: float) -> bool:
 
 
 def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -> dict[str, Any]:
-    """The ``TopDownMetaDrive`` config for an engine-level spec (MetaDrive's reward/horizon unused).
+    """The MetaDrive env config for an engine-level spec (MetaDrive's reward/horizon unused).
+
+    ``TopDownMetaDrive`` for the top-down view; the plain ``MetaDriveEnv`` (its 259-d lidar/state
+    vector: 19 ego and navigation entries, 240 lidar rays of 50 m) for ``cfg.observation = 'state'``.
 
     Args:
         cfg: env config (observation size, frame stack, view distance).
@@ -248,9 +263,10 @@ def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -
     """
     from metadrive.component.pgblock.first_block import FirstPGBlock
 
+    view = (dict(norm_pixel=False, resolution_size=int(cfg.obs_size), frame_stack=int(cfg.frame_stack),
+                 distance=float(cfg.top_down_distance)) if cfg.observation == "topdown" else {})
     return dict(
-        use_render=False, log_level=logging.ERROR, norm_pixel=False,
-        resolution_size=int(cfg.obs_size), frame_stack=int(cfg.frame_stack), distance=float(cfg.top_down_distance),
+        use_render=False, log_level=logging.ERROR, **view,
         map_config=dict(type=sim.map_type, config=sim.map_config, lane_num=sim.lane_num, lane_width=sim.lane_width),
         start_seed=sim.start_seed, num_scenarios=SEED_WINDOW, store_map=False,
         horizon=None, truncate_as_terminate=False,
@@ -354,7 +370,7 @@ class MetaDriveEnv(gym.Env):
             raise RuntimeError("a MetaDrive engine is already running in this process; MetaDrive allows one "
                                "engine per process: run each MetaDriveEnv in its own worker process")
         _freeze_gc_once(self.FREEZE_GC and self.REBUILD)
-        self._md = _top_down_class()(metadrive_config(self.cfg, sim, self._plan.dynamics))
+        self._md = _md_class(self.cfg.observation)(metadrive_config(self.cfg, sim, self._plan.dynamics))
         self._built = sim
         self._builds += 1
 
@@ -494,7 +510,7 @@ class MetaDriveEnv(gym.Env):
         self._t += 1
         events = self._events(md_info)
         reward, info = self.tracker.step(events)
-        terminated = bool(events.arrived or events.collided or events.off_road)
+        terminated = events.ends_episode(self.cfg.terminate_off_road)
         truncated = bool(not terminated and self._t >= self.task.horizon)
         info["task"] = self.task.name
         return self._obs(md_obs), reward, terminated, truncated, info
@@ -515,9 +531,16 @@ class MetaDriveEnv(gym.Env):
 
     # ------------------------------------------------------------------ observations and events
     def _obs(self, md_obs: np.ndarray) -> np.ndarray:
+        if self.cfg.observation == "state":
+            vec = np.asarray(md_obs, dtype=np.float32).reshape(-1)
+            if vec.shape != self.cfg.obs_shape:
+                raise RuntimeError(f"MetaDrive returned a state of shape {vec.shape}, expected {self.cfg.obs_shape}")
+            return perception.apply_state(vec, self._plan.view, self._rng, LIDAR_SLICE)
         obs = np.ascontiguousarray(np.transpose(np.asarray(md_obs, dtype=np.uint8), (2, 0, 1)))
         if obs.shape != self.cfg.obs_shape:
             raise RuntimeError(f"MetaDrive returned a view of shape {obs.shape}, expected {self.cfg.obs_shape}")
+        if self.cfg.speed_bar:
+            draw_speed_bar(obs, float(self._md.agent.speed_km_h))
         return perception.apply(obs, self._plan.view, self._rng)
 
     def _events(self, md_info: dict[str, Any]) -> StepEvents:
@@ -612,26 +635,32 @@ class MetaDriveEnv(gym.Env):
         }
 
 
-_TOP_DOWN_CLASS: Any = None
+_MD_CLASSES: dict[str, Any] = {}
 
 
-def _top_down_class() -> Any:
-    """``TopDownMetaDrive`` that always registers the obstacle manager (so obstacles can be switched on later)."""
-    global _TOP_DOWN_CLASS
-    if _TOP_DOWN_CLASS is None:
+def _md_class(observation: str = "topdown") -> Any:
+    """The MetaDrive env class for an observation, registering the obstacle manager always.
+
+    ``TopDownMetaDrive`` (``topdown``) or ``MetaDriveEnv`` (``state``: lidar/state vector), each
+    with an obstacle manager even at ``accident_prob=0``, so obstacles can be switched on later.
+    """
+    if observation not in _MD_CLASSES:
+        from metadrive.envs.metadrive_env import MetaDriveEnv as MDEnv
         from metadrive.envs.top_down_env import TopDownMetaDrive
         from metadrive.manager.object_manager import TrafficObjectManager
 
-        class AdaptdriveTopDown(TopDownMetaDrive):
-            """``TopDownMetaDrive`` whose obstacle manager exists even at ``accident_prob=0``."""
+        base = TopDownMetaDrive if observation == "topdown" else MDEnv
+
+        class AdaptdriveMetaDrive(base):  # type: ignore[misc, valid-type]
+            """MetaDrive env whose obstacle manager exists even at ``accident_prob=0``."""
 
             def setup_engine(self) -> None:
                 super().setup_engine()
                 if not hasattr(self.engine, "object_manager"):
                     self.engine.register_manager("object_manager", TrafficObjectManager())
 
-        _TOP_DOWN_CLASS = AdaptdriveTopDown
-    return _TOP_DOWN_CLASS
+        _MD_CLASSES[observation] = AdaptdriveMetaDrive
+    return _MD_CLASSES[observation]
 
 
 def _freeze_gc_once(enabled: bool) -> None:

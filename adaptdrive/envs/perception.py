@@ -19,6 +19,12 @@ under those conditions. Every effect is an *approximation* (backends record the 
   0.6; wet asphalt keeps roughly 0.5-0.75 of the dry friction coefficient). Not a view effect: the
   MetaDrive backend multiplies the vehicle's tyre friction by it.
 
+On the ``state`` observation (a vector whose lidar rays read distance / range, 1 = nothing hit),
+:func:`apply_state` degrades the lidar the same way: fog cuts the range to the visibility radius
+(``visibility / sqrt(2)`` of the lidar's range: no fog the full range, fog 100 about 18 %), night
+adds Gaussian noise of standard deviation ``0.1 d`` to each ray, precipitation drops rays (read as
+"nothing hit") with the dropout probability.
+
 Everything is pure numpy on ``(C, H, W)`` uint8 arrays and deterministic under the
 :class:`numpy.random.Generator` passed in (backends seed it from the reset seed). Cloudiness has
 no effect here.
@@ -140,3 +146,34 @@ def apply(obs: np.ndarray, params: PerceptionParams, rng: np.random.Generator) -
         keep = rng.random((height, width)) >= params.dropout
         img *= keep[None]
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+#: Lidar noise standard deviation (fraction of the range) at full darkness.
+NIGHT_LIDAR_NOISE_STD = 0.1
+
+
+def apply_state(vec: np.ndarray, params: PerceptionParams, rng: np.random.Generator, lidar: slice) -> np.ndarray:
+    """Degrade the lidar part of a state vector: fog (range cut), night (noise), precipitation (dropout).
+
+    Args:
+        vec: (D,) float32 state, entries in [0, 1]; ``vec[lidar]`` are rays as distance / range.
+        params: what to apply (see :func:`params_from_weather`).
+        rng: the only source of randomness.
+        lidar: which entries are lidar rays (the cut is relative to the lidar's range).
+
+    Returns:
+        A new (D,) float32 vector (``vec`` itself when ``params`` is the identity).
+    """
+    if params.is_identity:
+        return vec
+    out = vec.astype(np.float32, copy=True)
+    rays = out[lidar]
+    if params.visibility < FULL_VISIBILITY:
+        cut = float(params.visibility) / FULL_VISIBILITY
+        rays[rays > cut] = 1.0  # beyond the visible range nothing is seen
+    if params.darkness > 0.0:
+        rays += rng.normal(0.0, NIGHT_LIDAR_NOISE_STD * params.darkness, size=rays.shape).astype(np.float32)
+    if params.dropout > 0.0:
+        rays[rng.random(rays.shape) < params.dropout] = 1.0
+    out[lidar] = np.clip(rays, 0.0, 1.0)
+    return out

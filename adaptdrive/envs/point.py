@@ -9,7 +9,9 @@ friction. Leaving the arena is "off road" (terminates, counts as a collision).
 
 It exists for tests, smoke runs and learning checks that must run in seconds; it is not a
 driving simulator. Observation: (2 + frame_stack, H, W) uint8 top-down raster: channel 0 the
-drivable arena, channel 1 the past positions, then the last ``frame_stack`` ego positions.
+drivable arena, channel 1 the past positions (and the speed bar), then the last ``frame_stack``
+ego positions; or with ``EnvConfig.observation = 'state'`` the vector (x, y) / arena scaled to
+[0, 1], (cos, sin) of the heading scaled to [0, 1], speed / max speed.
 """
 
 from __future__ import annotations
@@ -20,11 +22,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, observation_space
+from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, draw_speed_bar, observation_space
 from adaptdrive.tasks import DrivingTask
 
 ARENA = 30.0  # half side in metres
 DT = 0.1
+MAX_SPEED = 12.0  # m/s
 
 
 def _target(task: DrivingTask) -> np.ndarray:
@@ -51,7 +54,7 @@ class PointDriveEnv(gym.Env):
         self.task = DrivingTask(name="point-default")
         self._np_random = np.random.default_rng(worker_index)
         self._frames: list[tuple[int, int]] = []
-        self._trail = np.zeros(self.cfg.obs_shape[1:], np.uint8)
+        self._trail = np.zeros((self.cfg.obs_size, self.cfg.obs_size), np.uint8)
         self.pos = np.zeros(2)
         self.heading = 0.0
         self.speed = 0.0
@@ -93,7 +96,14 @@ class PointDriveEnv(gym.Env):
         y = int(np.clip((ARENA - self.pos[1]) / (2 * ARENA) * (n - 1), 0, n - 1))
         return y, x
 
+    def _state(self) -> np.ndarray:
+        p = np.clip(self.pos / ARENA, -1.0, 1.0)
+        h = np.array([math.cos(self.heading), math.sin(self.heading)])
+        return np.concatenate([(p + 1.0) / 2.0, (h + 1.0) / 2.0, [self.speed / MAX_SPEED]]).astype(np.float32)
+
     def _obs(self) -> np.ndarray:
+        if self.cfg.observation == "state":
+            return self._state()
         n = self.cfg.obs_size
         obs = np.zeros(self.cfg.obs_shape, np.uint8)
         obs[0, 1:-1, 1:-1] = 255
@@ -104,6 +114,8 @@ class PointDriveEnv(gym.Env):
             fog = self.task.weather.resolved()["fog_density"] / 100.0
             if fog > 0:
                 obs[0] = (obs[0] * (1 - 0.6 * fog)).astype(np.uint8)
+        if self.cfg.speed_bar:
+            draw_speed_bar(obs, self.speed * 3.6)
         return obs
 
     # ------------------------------------------------------------------ gym API
@@ -117,7 +129,7 @@ class PointDriveEnv(gym.Env):
         self.speed = 0.0
         self.t = 0
         self.start_dist = float(np.linalg.norm(self.target - self.pos))
-        self._trail = np.zeros(self.cfg.obs_shape[1:], np.uint8)
+        self._trail = np.zeros((self.cfg.obs_size, self.cfg.obs_size), np.uint8)
         self._frames = [self._px()]
         info = self.tracker.reset(self._events())
         info["task"] = self.task.name
@@ -127,7 +139,7 @@ class PointDriveEnv(gym.Env):
     def step(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(2), -1, 1)
         accel, steer, grip = self._params()
-        self.speed = float(np.clip(self.speed + DT * accel * a[1] - DT * 0.3 * self.speed, 0.0, 12.0))
+        self.speed = float(np.clip(self.speed + DT * accel * a[1] - DT * 0.3 * self.speed, 0.0, MAX_SPEED))
         self.heading += DT * self.speed * math.tan(steer * a[0]) / 2.5 * grip
         self.pos = self.pos + DT * self.speed * np.array([math.cos(self.heading), math.sin(self.heading)])
         self.t += 1
@@ -143,5 +155,5 @@ class PointDriveEnv(gym.Env):
         return self._obs(), r, terminated, truncated, info
 
     def render(self) -> np.ndarray:
-        obs = self._obs()
+        obs = self._obs() if self.cfg.observation == "topdown" else np.zeros((3, 8, 8), np.uint8)
         return np.stack([obs[0], obs[1], obs[2]], -1)

@@ -9,7 +9,13 @@ simulator's built-in reward), after the CARLA 0.8 "CoRL2017" reward the paper us
         - w_sidewalk * (sidewalk_t - sidewalk_{t-1})          # fraction of the car on the sidewalk
         - w_opposite * (opposite_t - opposite_{t-1})          # fraction in the opposite lane
 
-Terminal bonuses (``success``/``collision``) are optional and 0 by default, as in the paper.
+Terminal terms (``success`` bonus, ``collision`` and ``off_road`` penalties, each once per
+episode) are optional and 0 by default, as in the paper. The paper ends episodes only at the
+target or on a collision; adaptdrive also ends them off road by default
+(``EnvConfig.terminate_off_road``): MetaDrive has no drivable ground beyond the sidewalk, and with
+the paper's *change*-of-overlap terms a car that stays off road pays nothing more after the step it
+left the road, so a continuing off-road episode is only wasted samples. ``off_road`` prices that
+end where a user wants it priced (see README "Episode end and reward").
 """
 
 from __future__ import annotations
@@ -31,9 +37,10 @@ class RewardWeights:
     opposite: float = field(2.0, doc="weight of the increase of the opposite-lane-overlap fraction", ge=0)
     success: float = field(0.0, doc="bonus on reaching the target (0 in the paper)", ge=0)
     collision: float = field(0.0, doc="penalty on a collision, on top of damage (0 in the paper)", ge=0)
+    off_road: float = field(0.0, doc="penalty on leaving the road (0: not in the paper, whose episodes go on off road)", ge=0)
 
 
-TERMS = ("progress", "speed", "damage", "sidewalk", "opposite", "success", "collision")
+TERMS = ("progress", "speed", "damage", "sidewalk", "opposite", "success", "collision", "off_road")
 
 
 def reward_terms(prev: "StepEventsLike", cur: "StepEventsLike", w: RewardWeights) -> dict[str, float]:
@@ -47,6 +54,7 @@ def reward_terms(prev: "StepEventsLike", cur: "StepEventsLike", w: RewardWeights
         "opposite": -w.opposite * (cur.opposite_overlap - prev.opposite_overlap),
         "success": w.success * float(cur.arrived and not prev.arrived),
         "collision": -w.collision * float(cur.collided and not prev.collided),
+        "off_road": -w.off_road * float(cur.off_road and not prev.off_road),
     }
 
 
@@ -64,3 +72,4 @@ class StepEventsLike:  # pragma: no cover - typing aid only
     opposite_overlap: float
     arrived: bool
     collided: bool
+    off_road: bool

@@ -13,7 +13,7 @@ How a collection runs (:meth:`ProcessSampler.collect`):
   and no faults this is exactly the waves of :class:`~adaptdrive.sampling.inline.InlineSampler`).
 * Each step, ``act`` is called once in the learner process with the observations of all workers
   that wait for an action (rows in worker order; ``task_ids`` say which task each row belongs to).
-* Observations travel through shared memory (two uint8 slots per worker: the current observation
+* Observations travel through shared memory (two slots per worker, of the observation's dtype: the current observation
   and the true final observation of an episode that just ended); actions and scalars go through
   pipes; per-episode metrics only at episode ends.
 * Reset seeds follow :class:`~adaptdrive.sampling.inline.EnvSlot` exactly, so for the same
@@ -141,7 +141,7 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
     except BaseException as exc:  # noqa: BLE001 - reported to the learner, which raises
         conn.send(("fatal", _describe(exc)))
         return
-    view = np.frombuffer(buf, np.uint8).reshape((2, *env_cfg.obs_shape))
+    view = np.frombuffer(buf, env_cfg.obs_dtype).reshape((2, *env_cfg.obs_shape))
     task: DrivingTask | None = None
     fault: _Fault | None = None
     conn.send(("ready", os.getpid()))
@@ -224,14 +224,14 @@ class _Slot:
     episode ends at that step) and committed when the episode did end.
     """
 
-    def __init__(self, index: int, seed: int, buf: Any, obs_shape: tuple[int, int, int]) -> None:
+    def __init__(self, index: int, seed: int, buf: Any, obs_shape: tuple[int, ...], dtype: type = np.uint8) -> None:
         self.index = index
         self.seed = seed
         self.episodes = 0
         self.seeding: tuple[int, int, int] | None = None
         self.local_episodes = 0
         self.buf = buf
-        self.view = np.frombuffer(buf, np.uint8).reshape((2, *obs_shape))
+        self.view = np.frombuffer(buf, dtype).reshape((2, *obs_shape))
         self.proc: Any = None
         self.conn: Connection | None = None
         self.pid: int | None = None
@@ -302,8 +302,9 @@ class ProcessSampler:
         self.stats: dict[str, float] = {}
         self._closed = False
         self._ctx = mp.get_context(start_method)
-        size = 2 * int(np.prod(env_cfg.obs_shape))
-        self._slots = [_Slot(w, seed * 1000 + w, self._ctx.RawArray("B", size), env_cfg.obs_shape)
+        size = 2 * int(np.prod(env_cfg.obs_shape)) * np.dtype(env_cfg.obs_dtype).itemsize
+        self._slots = [_Slot(w, seed * 1000 + w, self._ctx.RawArray("B", size), env_cfg.obs_shape,
+                             env_cfg.obs_dtype)
                        for w in range(self.num_envs)]
         self._finalizer = weakref.finalize(self, _shutdown, self._slots)
         try:
