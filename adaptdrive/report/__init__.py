@@ -1,0 +1,105 @@
+"""Reports from a run directory: figures, tables, ``results.json`` and ``report.md``.
+
+The input is ``run_dir/metrics.jsonl`` (one JSON object per line) and, when present,
+``run_dir/run.json``. Two kinds of rows are used:
+
+* adaptation episodes (``kind == "episode"``, ``phase == "adapt"``): one row per finished episode of
+  test-time adaptation of one initialisation (``method``: meta, pre, rand) on one task of a group
+  (seen, unseen) for one seed;
+* training iterations (``kind == "iteration"``): meta-training and pretraining progress, used for the
+  training figure and the compute table.
+
+Every statistic is computed per (task, seed) pair first and then averaged over pairs, so a pair with
+many short episodes weighs as much as one with few long ones. Confidence intervals are two-sided 95%
+Student-t intervals over pairs (n = number of pairs; n = 1 gives no interval).
+
+The package, in the order the data flows:
+
+* ``load.py``: reading ``metrics.jsonl`` / ``run.json``, grouping adaptation episodes by pair;
+* ``stats.py``: t intervals, adaptation curves, AUC, few-shot cells, final success;
+* ``claims.py``: the paper's two claims and the seen - unseen gaps they rest on;
+* ``summary.py``: everything the report shows as one dict, and its ``results.json`` text;
+* ``figures.py``: Figure 1, Figure 2, few-shot and training figures (matplotlib);
+* ``markdown.py``: ``report.md``;
+* this file: :func:`build_report`, which runs them in that order, and the public names.
+
+Typical use::
+
+    from adaptdrive.report import build_report
+    out = build_report("runs/urban__all__0__2024-01-01")   # -> runs/.../report/report.md
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from adaptdrive.errors import UserError
+from adaptdrive.report.claims import claim1, claim2, generalization_gaps
+from adaptdrive.report.figures import color, make_figures
+from adaptdrive.report.load import (
+    GROUPS,
+    LABELS,
+    METHODS,
+    adapt_episodes,
+    label,
+    load_rows,
+    load_run_info,
+    ordered,
+    read_run,
+)
+from adaptdrive.report.markdown import render_markdown
+from adaptdrive.report.stats import (
+    AUC_STEPS,
+    DEFAULT_FEW_SHOT,
+    DEFAULT_STEPS_PER_UPDATE,
+    adaptation_curves,
+    area_under_curve,
+    few_shot,
+    make_grid,
+    mean_ci,
+    pair_curve,
+    t_critical,
+)
+from adaptdrive.report.summary import dumps_results, json_safe, run_settings, summarize
+
+__all__ = [
+    "AUC_STEPS", "DEFAULT_FEW_SHOT", "DEFAULT_STEPS_PER_UPDATE", "GROUPS", "LABELS", "METHODS",
+    "adapt_episodes", "adaptation_curves", "area_under_curve", "build_report", "claim1", "claim2", "color",
+    "dumps_results", "few_shot", "generalization_gaps", "json_safe", "label", "load_rows", "load_run_info",
+    "make_figures", "make_grid", "mean_ci", "ordered", "pair_curve", "render_markdown", "run_settings",
+    "summarize", "t_critical",
+]
+
+def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path:
+    """Write figures, results.json and report.md for a run directory.
+
+    Args:
+        run_dir: The run directory (holding metrics.jsonl, optionally run.json).
+        out_dir: Where to write (default ``run_dir/report``).
+
+    Returns:
+        Path of the report.md written.
+
+    Raises:
+        UserError: The directory has no metrics.jsonl or no adaptation episodes.
+    """
+    run_dir = Path(run_dir)
+    rows, notes = read_run(run_dir)
+    if not adapt_episodes(rows):
+        raise UserError(f"{run_dir}: metrics.jsonl has no adaptation episodes (rows with kind='episode', "
+                        "phase='adapt'); run the adaptation stage before asking for a report")
+    run_info, info_notes = load_run_info(run_dir)
+    notes = [*notes, *info_notes]
+    summary = summarize(rows, run_info)
+    summary["notes"] = notes
+    out = Path(out_dir) if out_dir is not None else run_dir / "report"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(f"cannot create report directory {out}: {err.strerror or err}") from None
+    figures = make_figures(rows, summary, out)
+    summary["figures"] = figures
+    (out / "results.json").write_text(dumps_results(summary))
+    report = out / "report.md"
+    report.write_text(render_markdown(summary, figures, run_dir, notes))
+    return report

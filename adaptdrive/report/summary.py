@@ -1,0 +1,191 @@
+"""The summary of a run (everything the report shows) and its ``results.json`` text."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import defaultdict
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from adaptdrive.errors import UserError
+from adaptdrive.report.claims import claim1, claim2, generalization_gaps
+from adaptdrive.report.load import GROUPS, METHODS, Pair, adapt_episodes, group_pairs, ordered
+from adaptdrive.report.stats import (
+    AUC_STEPS,
+    DEFAULT_FEW_SHOT,
+    DEFAULT_STEPS_PER_UPDATE,
+    aggregate_curves,
+    auc_of_pairs,
+    few_shot,
+    few_shot_cell,
+    final_success_rate,
+    make_grid,
+    pair_means,
+)
+
+SUCCESS_AFTER: tuple[int, ...] = (0, 1, 10, 100, 500)
+MAX_CURVE_POINTS = 2000  # figure curves
+MAX_JSON_POINTS = 200  # curves stored in results.json
+
+
+def _curve_json(curve: Mapping[str, Any], fields: Sequence[str] = ("grid", "mean", "lo", "hi", "n")
+                ) -> dict[str, list]:
+    """A curve thinned to at most MAX_JSON_POINTS points, as lists."""
+    grid = curve["grid"]
+    stride = max(1, math.ceil(len(grid) / MAX_JSON_POINTS))
+    idx = np.unique(np.append(np.arange(0, len(grid), stride), len(grid) - 1))
+    return {k: [float(x) for x in np.asarray(curve[k])[idx]] for k in fields}
+
+
+def _group_stats(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], cfg: Mapping[str, Any],
+                 curve_fields: Sequence[str] = ("grid", "mean", "lo", "hi", "n")) -> dict[str, Any]:
+    """Every statistic of one (method, group), optionally restricted to one seed."""
+    grid_step = cfg["json_grid_step"]
+    grid = make_grid(grid_step, cfg["adapt_steps"])
+    return {
+        "n_pairs": len(pairs),
+        "n_episodes": sum(len(eps) for eps in pairs.values()),
+        "tasks": sorted({t for t, _ in pairs}),
+        "seeds": sorted({s for _, s in pairs}),
+        "curve": _curve_json(aggregate_curves(pairs, "reward", grid, grid_step), curve_fields),
+        "success_curve": _curve_json(aggregate_curves(pairs, "success", grid, grid_step), curve_fields),
+        "auc": auc_of_pairs(pairs, cfg["auc_steps"], cfg["steps_per_update"]),
+        "success_after_updates": {k: (None if c is None else {"mean": c["success"], "lo": c["success_lo"],
+                                                              "hi": c["success_hi"], "n": c["n"]})
+                                  for k in SUCCESS_AFTER for c in [few_shot_cell(pairs, k)]},
+        "final_success": final_success_rate(pairs, cfg["adapt_steps"]),
+        "overall": {name: pair_means(pairs, metric) for name, metric in
+                    (("reward", "reward"), ("success_rate", "success"), ("collision_rate", "collision"),
+                     ("off_road_rate", "off_road"), ("route_completion", "route_completion"),
+                     ("mean_speed_kmh", "mean_speed_kmh"), ("length", "length"))},
+    }
+
+
+def run_settings(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any]) -> dict[str, Any]:
+    """Adaptation length, env steps per update, few-shot k values and AUC window of a run.
+
+    run.json values win (top level, then config.adapt); defaults otherwise: adapt_steps = the
+    largest adaptation env_steps seen, steps_per_update = 20, few-shot k = 0, 1, 2, 5, 10, 50, 500.
+    """
+    adapt_cfg = (run_info.get("config") or {}).get("adapt") or {}
+    seen_max = max((int(e["env_steps"]) for e in adapt_episodes(rows)), default=0)
+    adapt_steps = int(run_info.get("adapt_steps") or adapt_cfg.get("steps") or seen_max or AUC_STEPS)
+    sps = int(run_info.get("steps_per_update") or adapt_cfg.get("steps_per_update") or DEFAULT_STEPS_PER_UPDATE)
+    few = run_info.get("few_shot_updates") or adapt_cfg.get("few_shot_updates") or list(DEFAULT_FEW_SHOT)
+    auc_steps = min(AUC_STEPS, adapt_steps)
+    note = (f"first {AUC_STEPS:,} env steps" if auc_steps == AUC_STEPS
+            else f"first {auc_steps:,} env steps (the whole adaptation run, shorter than {AUC_STEPS:,})")
+    json_step = max(sps, sps * math.ceil(adapt_steps / MAX_JSON_POINTS / sps))
+    plot_step = max(sps, sps * math.ceil(adapt_steps / MAX_CURVE_POINTS / sps))
+    return {"adapt_steps": adapt_steps, "steps_per_update": sps, "few_shot_updates": [int(k) for k in few],
+            "auc_steps": auc_steps, "auc_window": note, "json_grid_step": json_step, "plot_grid_step": plot_step,
+            "max_env_steps_seen": seen_max}
+
+
+def _training(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per training phase and seed: iterations, final env steps / wall time and last stats."""
+    out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
+    by: dict[tuple[str, Any], list] = defaultdict(list)
+    for row in rows:
+        if row.get("kind") == "iteration" and row.get("phase"):
+            by[(row["phase"], row.get("seed", 0))].append(row)
+    for (phase, seed), its in sorted(by.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+        its.sort(key=lambda r: (r.get("iteration", 0), r.get("env_steps", 0)))
+        last = its[-1]
+        stats = {k: v for k, v in last.items() if "/" in k and isinstance(v, (int, float))}
+        out[phase][str(seed)] = {"iterations": len(its), "env_steps": last.get("env_steps"),
+                                 "wall_s": last.get("wall_s"), "last": stats}
+    return dict(out)
+
+
+def _compute(run_info: Mapping[str, Any], training: Mapping[str, Any],
+             episodes: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Compute per phase: run.json's record when present, else summed from the logged rows."""
+    recorded = run_info.get("compute") or {}
+    out = {}
+    for phase, seeds in training.items():
+        out[phase] = {"wall_s": _sum_or_none(s.get("wall_s") for s in seeds.values()),
+                      "env_steps": _sum_or_none(s.get("env_steps") for s in seeds.values()), "source": "metrics.jsonl"}
+    if episodes:
+        last: dict[tuple, float] = {}
+        for e in episodes:
+            key = (e["method"], e["group"], e["task"], e["seed"])
+            last[key] = max(last.get(key, 0), float(e["env_steps"]))
+        out["adapt"] = {"wall_s": None, "env_steps": sum(last.values()), "source": "metrics.jsonl (episode ends)"}
+    for phase, rec in recorded.items():
+        if isinstance(rec, Mapping):
+            out[phase] = {"wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps"), "source": "run.json"}
+    return out
+
+
+def _sum_or_none(values: Iterable[Any]) -> float | None:
+    vals = [float(v) for v in values if isinstance(v, (int, float))]
+    return sum(vals) if vals else None
+
+
+def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Everything the report shows, as a dict (NaN where undefined; see :func:`json_safe`).
+
+    Args:
+        rows: Rows from :func:`load_rows`.
+        run_info: Contents of run.json (optional, every field optional).
+
+    Returns:
+        ``{"run", "settings", "methods", "groups", "adaptation": {method: {group: {"pooled": stats,
+        "per_seed": {seed: stats}}}}, "generalization_gap", "few_shot", "training", "compute",
+        "claims"}``.
+
+    Raises:
+        UserError: There are no adaptation episodes.
+    """
+    run_info = dict(run_info or {})
+    episodes = adapt_episodes(rows)
+    if not episodes:
+        raise UserError("no adaptation episodes (rows with kind='episode', phase='adapt') in the metrics")
+    cfg = run_settings(rows, run_info)
+    grouped = group_pairs(episodes)
+    methods = ordered({m for m, _ in grouped}, METHODS)
+    groups = ordered({g for _, g in grouped}, GROUPS)
+    table: dict[str, dict[str, Any]] = {m: {} for m in methods}
+    for (method, group), pairs in grouped.items():
+        seeds = sorted({s for _, s in pairs})
+        table[method][group] = {
+            "pooled": _group_stats(pairs, cfg),
+            "per_seed": {s: _group_stats({p: e for p, e in pairs.items() if p[1] == s}, cfg, ("grid", "mean"))
+                         for s in seeds}}
+    gaps = generalization_gaps(table)
+    training = _training(rows)
+    claims = {k: v for k, v in (("claim1", claim1(table)), ("claim2", claim2(table, gaps))) if v is not None}
+    return {"run": {k: run_info.get(k) for k in ("command", "date", "machine", "git_commit", "seeds", "config")},
+            "settings": cfg, "methods": methods, "groups": groups,
+            "adaptation": {m: {g: table[m][g] for g in groups if g in table[m]} for m in methods},
+            "generalization_gap": gaps,
+            "few_shot": few_shot(rows, cfg["few_shot_updates"]),
+            "training": training, "compute": _compute(run_info, training, episodes), "claims": claims}
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with NaN/inf -> None, numpy scalars/arrays -> Python, tuple and int keys -> strings."""
+    if isinstance(obj, Mapping):
+        return {("|".join(map(str, k)) if isinstance(k, tuple) else str(k)): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+_NUMBER_LIST = re.compile(r"\[\s*((?:-?[\d.eE+-]+|null)(?:,\s*(?:-?[\d.eE+-]+|null))*)\s*\]")
+
+
+def dumps_results(summary: Mapping[str, Any]) -> str:
+    """Strict JSON text of a summary: indented, with lists of numbers kept on one line."""
+    text = json.dumps(json_safe(summary), indent=1, allow_nan=False)
+    return _NUMBER_LIST.sub(lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", text) + "\n"
