@@ -33,7 +33,7 @@ Importing this module does not import MetaDrive (it is imported when the first e
 * weather/lighting: none in MetaDrive; fog, night and rain are approximated on the view by
   :mod:`adaptdrive.envs.perception` when ``cfg.perception_effects`` (else refused).
 
-MetaDrive builds its engine once; REFERENCE-style close-and-rebuild on every task switch leaks
+MetaDrive builds its engine once (docs/metadrive.md); closing and rebuilding it on every task switch leaks
 about 160 MB per rebuild in 0.4.3, so a task switch reconfigures the live engine instead: map,
 lanes, traffic density and obstacle probability are read from the global config at each reset
 (``store_map=False``), and a new seed window renews MetaDrive's scenario-index bounds

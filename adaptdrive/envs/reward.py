@@ -27,7 +27,7 @@ from adaptdrive.schema import field
 
 @dataclass
 class RewardWeights:
-    """Weights of the reward terms (defaults: CoRL2017 / REFERENCE.md)."""
+    """Weights of the reward terms (defaults: the CoRL2017 reward of the module docstring)."""
 
     progress: float = field(1.0, doc="weight of metres travelled toward the target per step", ge=0)
     progress_clip: float = field(10.0, doc="clip of the per-step progress term in metres", gt=0)
