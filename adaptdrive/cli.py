@@ -86,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: RUN_DIR/report)")
     cmd("demo", "Small end-to-end compare on the embedded default (MetaDrive): meta-train, pretrain, adapt, report.", resume=True)
 
-    t = sub.add_parser("tasks", help="Task suites: list, show, validate, sample.")
+    t = sub.add_parser("tasks", help="Task suites: list, show, validate, sample, check.")
     tsub = t.add_subparsers(dest="tasks_command", metavar="ACTION", required=True)
     tsub.add_parser("list", help="built-in suites with their task counts")
     s = tsub.add_parser("show", help="print a suite or task file as YAML")
@@ -99,8 +99,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--unseen", type=int, default=None, help="override unseen.count (default: the spec's)")
     s.add_argument("--seed", type=int, default=None, help="override the spec's seed (default: the spec's)")
     s.add_argument("-o", "--out", default=None, help="write the task set here (default: print it)")
+    _add_check_parser(tsub)
     sub.add_parser("config", help="list every config key with its doc and default")
     return parser
+
+
+def _add_check_parser(tsub: Any) -> None:
+    s = tsub.add_parser(
+        "check", help="drive the IDM reference driver on every task: is each task feasible within its horizon?",
+        description="Drive MetaDrive's scripted IDM driver on every task of a suite (one engine per worker "
+                    "process) and print per task: success rate, route completion, how episodes ended "
+                    "(arrived / collision / off_road / truncated) and episode length against the horizon.")
+    s.add_argument("suite", help="suite name or task file (metadrive backend)")
+    s.add_argument("--episodes", type=int, default=5, help="episodes per task (default: 5)")
+    s.add_argument("--workers", type=int, default=0, help="worker processes (default: 0 = one per core)")
+    s.add_argument("--tasks", nargs="+", default=None, metavar="NAME", help="only these tasks (default: all)")
+    s.add_argument("--seed", type=int, default=0, help="reset seed of each task's first episode (default: 0)")
+    s.add_argument("--json", default=None, metavar="PATH", help="also write the per-task table here (default: none)")
 
 
 # ---------------------------------------------------------------------------- commands
@@ -247,6 +262,8 @@ def cmd_tasks(args: argparse.Namespace) -> int:
     elif args.tasks_command == "validate":
         ts = TaskSet.from_yaml(args.file)
         print(f"{args.file}: valid ({len(ts.seen)} seen, {len(ts.unseen)} unseen tasks)")
+    elif args.tasks_command == "check":
+        return _tasks_check(args)
     elif args.tasks_command == "sample":
         p = Path(args.spec)
         if not p.exists():
@@ -265,6 +282,44 @@ def cmd_tasks(args: argparse.Namespace) -> int:
             print(f"wrote {args.out}: {len(ts.seen)} seen, {len(ts.unseen)} unseen tasks")
         else:
             print(text, end="")
+    return 0
+
+
+def _tasks_check(args: argparse.Namespace) -> int:
+    import time
+
+    from adaptdrive import taskcheck
+    from adaptdrive.errors import ConfigError
+    from adaptdrive.sampling.workers import available_cpus
+    from adaptdrive.tasks import load_taskset
+
+    if args.episodes < 1:
+        raise UserError(f"--episodes = {args.episodes}: must be >= 1")
+    if args.workers < 0:
+        raise UserError(f"--workers = {args.workers}: must be >= 0 (0: one per core)")
+    try:
+        ts = load_taskset(args.suite)
+    except ConfigError as err:
+        if err.path != "tasks":
+            raise
+        raise ConfigError("suite", args.suite, err.allowed) from None
+    taskcheck.require_reference_driver(ts, args.suite)
+    tasks = taskcheck.select_tasks(ts, args.tasks)
+    workers = min(args.workers or available_cpus(), len(tasks) * args.episodes)
+
+    def progress(done: int, total: int, ti: int, ep: dict) -> None:
+        print(f"  [{done}/{total}] {tasks[ti][1].name}: {ep['end']} (route {ep['route_completion']:.2f}, "
+              f"{ep['length']} steps)", file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    rows = taskcheck.check_tasks(tasks, args.episodes, workers, seed=args.seed, progress=progress)
+    wall = time.perf_counter() - t0
+    print(taskcheck.format_table(rows))
+    print(f"{args.episodes} episode(s) per task, {workers} worker(s), {wall:.0f} s")
+    if args.json:
+        meta = {"episodes": args.episodes, "seed": args.seed, "workers": workers, "wall_s": round(wall, 1)}
+        taskcheck.write_json(args.json, ts.name, rows, meta)
+        print(f"wrote {args.json}")
     return 0
 
 
