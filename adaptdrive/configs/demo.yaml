@@ -1,6 +1,7 @@
 # `adaptdrive demo` / `make demo`: a small but real compare on the embedded default (MetaDrive,
 # urban suite): meta-trains, pretrains on the same env-step budget, adapts Meta-RL, Pre-RL and
-# Rand-RL on unseen and seen tasks, and writes the report. Sized for about 15 minutes on 2 cores.
+# Rand-RL on unseen and seen tasks, and writes the report. Measured 3 min 39 s on the 2-core machine
+# once the venv exists (README, 2026-12-14; 4 min 40 s while other work shared the cores).
 tasks: urban
 seeds: [0]
 env: {backend: metadrive, obs_size: 64}
