@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 # Index for the torch install only (empty: pip's configured indexes). CPU build on a machine that
 # reaches only the public indexes: `make test TORCH_INDEX=https://download.pytorch.org/whl/cpu`.
 TORCH_INDEX ?=
-EXTRAS ?= dev,ray,carla
+EXTRAS ?= dev,ray,carla,bench
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 

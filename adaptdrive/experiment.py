@@ -118,6 +118,8 @@ class Experiment:
         Resumes from this phase's checkpoint when there is one; a finished phase is loaded as is.
         """
         stage = f"{phase}/seed{seed}"
+        if phase == "meta-train" and not budget_steps:
+            budget_steps = self.cfg.meta.env_step_budget
         learner = self._learner(phase, seed)
         ckpt = self.run.load_checkpoint(phase, seed)
         it, env_steps, wall = 0, 0, 0.0

@@ -1,0 +1,262 @@
+"""Learning benchmark: do the agents drive? Success (mean action) against env steps, side by side.
+
+Methods, each on the `urban` suite's seen tasks with the same env, reward and env-step budget:
+
+* ``pre``: adaptdrive's Pre-RL on the state observation (``configs/learning.yaml``);
+* ``meta``: adaptdrive's Meta-RL (MAML, eq. 9) on the same observation, evaluated after one inner
+  step on each task (MAML's post-adaptation test) and before it;
+* ``sb3``: Stable-Baselines3 PPO (what a user would pick instead) on ``adaptdrive.make_gym_env``,
+  a task drawn per episode, 2 ``SubprocVecEnv`` workers, MLP 256x256;
+* ``pre-cnn``: Pre-RL on the 64 px top-down raster with the CNN (the paper's observation).
+
+Every method is evaluated by the same procedure (:func:`adaptdrive.learn.evaluate.evaluate_act`):
+one mean-action episode per seen task every ``--eval-every`` env steps. Each method's run lives
+in ``--root`` and is resumed where it stopped (kill it, start the same command again).
+
+    python benchmarks/learning.py                        # all methods, the default budget
+    python benchmarks/learning.py --methods pre sb3      # some of them
+    python benchmarks/learning.py --report-only          # rebuild JSON + figure from the runs so far
+    python benchmarks/learning.py --quick                # every part at toy scale (~3 min)
+
+Writes ``benchmarks/results/learning.json`` and ``learning.png`` (``learning_quick.*``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS, write_result  # noqa: E402
+
+METHODS = ("pre", "meta", "sb3", "pre-cnn")
+CONFIG = ROOT / "configs" / "learning.yaml"
+#: Per-method overrides of configs/learning.yaml.
+OVERRIDES: dict[str, list[str]] = {
+    "pre": [],
+    "meta": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
+             "inner.omega=0.05", "meta.beta=0.0003"],
+    "pre-cnn": ["env.observation=topdown", "sampler.learn_threads=0"],
+}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--budget", type=int, default=1_000_000, help="env steps per method")
+    ap.add_argument("--eval-every", type=int, default=25_600, help="env steps between evaluations")
+    ap.add_argument("--root", default=str(ROOT / "runs" / "learning"))
+    ap.add_argument("--quick", action="store_true", help="toy budget (4,096 steps), 2 tasks evaluated")
+    ap.add_argument("--report-only", action="store_true", help="no training: collect the runs' evaluations")
+    args = ap.parse_args()
+    if args.quick:
+        args.budget, args.eval_every, args.root = 4096, 2048, str(ROOT / "runs" / "learning-quick")
+    root = Path(args.root)
+    root.mkdir(parents=True, exist_ok=True)
+    walls: dict[str, float] = {}
+    if not args.report_only:
+        for m in args.methods:
+            t0 = time.time()
+            (run_sb3 if m == "sb3" else run_adaptdrive)(m, root, args)
+            walls[m] = round(time.time() - t0, 1)
+    return publish(root, args, walls)
+
+
+# ---------------------------------------------------------------------------------------- adaptdrive
+def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
+    """``adaptdrive pretrain`` / ``meta-train`` with evaluations, resumed when its run exists."""
+    phase = "meta-train" if method == "meta" else "pretrain"
+    run_dir = root / method
+    per_iter = 2 * (512 if phase == "pretrain" else 2 * 256)
+    sets = [f"pretrain.env_step_budget={args.budget}", f"meta.env_step_budget={args.budget}",
+            f"run.eval_every={max(1, args.eval_every // per_iter)}", f"run.root={root}", f"run.name={method}",
+            *OVERRIDES[method]]
+    if args.quick:
+        sets += ["run.eval_tasks=2"]
+    info = run_dir / "run.json"
+    if info.exists():
+        if _stage_done(run_dir, phase):
+            print(f"{method}: already finished in {run_dir}")
+            return
+        cmd = [sys.executable, "-m", "adaptdrive.cli", phase, "--resume", str(run_dir)]
+    else:
+        cmd = [sys.executable, "-m", "adaptdrive.cli", phase, "--config", str(CONFIG)] + [x for s in sets for x in ("--set", s)]
+    print("$", " ".join(cmd), flush=True)
+    subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def _stage_done(run_dir: Path, phase: str) -> bool:
+    prog = run_dir / "progress.json"
+    return prog.exists() and f"{phase}/seed0" in json.loads(prog.read_text())
+
+
+# ---------------------------------------------------------------------------------------- SB3 PPO
+def run_sb3(method: str, root: Path, args: argparse.Namespace) -> None:
+    """Stable-Baselines3 PPO on ``make_gym_env`` (state observation), evaluated like adaptdrive's learners."""
+    import numpy as np
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from adaptdrive import make_gym_env
+    from adaptdrive.config import load_config
+    from adaptdrive.learn.evaluate import evaluate_act, summarise
+    from adaptdrive.sampling.factory import make_sampler
+    from adaptdrive.tasks import load_taskset
+
+    torch.set_num_threads(1)
+    cfg = load_config(CONFIG)
+    run_dir = root / method
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model_path, log_path = run_dir / "model.zip", run_dir / "evals.jsonl"
+    env_data = {"observation": cfg.env.observation}
+    tasks = load_taskset(cfg.tasks).seen[: 2 if args.quick else None]
+    venv = SubprocVecEnv([lambda i=i: make_gym_env(cfg.tasks, env=env_data, seed=i, worker_index=i) for i in range(2)],
+                         start_method="forkserver")
+    eval_sampler = make_sampler(cfg.env, cfg.sampler, 0)
+    try:
+        if model_path.exists():
+            model = PPO.load(model_path, env=venv, device="cpu")
+        else:
+            model = PPO("MlpPolicy", venv, n_steps=512, batch_size=64, n_epochs=10, learning_rate=3e-4, gamma=0.99,
+                        gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=0, device="cpu", verbose=0,
+                        policy_kwargs={"net_arch": {"pi": [256, 256], "vf": [256, 256]}})
+
+        def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict]:
+            a, _ = model.predict(obs, deterministic=True)
+            return np.asarray(a, np.float32), {}
+
+        done_at: list[int] = []
+
+        def evaluate() -> None:
+            if done_at and done_at[-1] == int(model.num_timesteps):
+                return
+            done_at.append(int(model.num_timesteps))
+            t0 = time.time()
+            rows = evaluate_act(act, eval_sampler, tasks, seed=int(model.num_timesteps))
+            row = {"kind": "eval-summary", "env_steps": int(model.num_timesteps), "eval_s": round(time.time() - t0, 2),
+                   **summarise(rows), "tasks": rows}
+            with log_path.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+            model.save(model_path)
+            print(f"sb3 @ {model.num_timesteps}: mean-action success {row['success_rate']:.2f} "
+                  f"route {row['route_completion']:.2f}", flush=True)
+
+        class EvalEvery(BaseCallback):
+            def __init__(self) -> None:
+                super().__init__()
+                self.next = (model.num_timesteps // args.eval_every + 1) * args.eval_every
+
+            def _on_step(self) -> bool:
+                if self.num_timesteps >= self.next:
+                    evaluate()
+                    self.next += args.eval_every
+                return True
+
+        if model.num_timesteps == 0 and not log_path.exists():
+            evaluate()
+        left = args.budget - int(model.num_timesteps)
+        if left > 0:
+            t0 = time.time()
+            model.learn(total_timesteps=left, callback=EvalEvery(), reset_num_timesteps=False)
+            _add_wall(run_dir, time.time() - t0)
+            evaluate()
+    finally:
+        venv.close()
+        eval_sampler.close()
+
+
+def _add_wall(run_dir: Path, seconds: float) -> None:
+    p = run_dir / "wall.json"
+    total = json.loads(p.read_text())["train_s"] if p.exists() else 0.0
+    p.write_text(json.dumps({"train_s": total + seconds}))
+
+
+# ---------------------------------------------------------------------------------------- results
+def curves(root: Path, method: str) -> dict[str, Any]:
+    """The evaluation curve of one method's run: env steps, success, route completion (and Meta-RL's pre-step)."""
+    path = root / method / ("evals.jsonl" if method == "sb3" else "metrics.jsonl")
+    if not path.exists():
+        return {}
+    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    rows = [r for r in rows if r.get("kind") == "eval-summary"]
+    out: dict[str, Any] = {}
+    for label, keep in (("curve", lambda r: r.get("adapted", method == "meta") == (method == "meta")),
+                        ("curve_before_adaptation", lambda r: method == "meta" and not r.get("adapted"))):
+        sel = sorted((r for r in rows if keep(r)), key=lambda r: r["env_steps"])
+        if sel:
+            out[label] = {k: [r.get(k) for r in sel] for k in ("env_steps", "success_rate", "route_completion",
+                                                               "reward", "off_road_rate", "collision_rate",
+                                                               "mean_speed_kmh")}
+    wall = _wall(root, method)
+    if wall is not None:
+        out["train_wall_s"] = wall
+    return out
+
+
+def _wall(root: Path, method: str) -> float | None:
+    if method == "sb3":
+        p = root / method / "wall.json"
+        return json.loads(p.read_text())["train_s"] if p.exists() else None
+    p = root / method / "run.json"
+    if not p.exists():
+        return None
+    compute = json.loads(p.read_text()).get("compute", {})
+    phase = compute.get("meta-train" if method == "meta" else "pretrain", {})
+    return phase.get("wall_s")
+
+
+def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> int:
+    data = {"budget_env_steps": args.budget, "eval_every_env_steps": args.eval_every, "config": str(CONFIG.relative_to(ROOT)),
+            "overrides": OVERRIDES, "root": str(root), "this_invocation_wall_s": walls,
+            "methods": {m: curves(root, m) for m in METHODS}}
+    for c in data["methods"].values():
+        if c.get("curve"):
+            s = c["curve"]["success_rate"]
+            c["best_success"] = max(s)
+            c["final_success"] = s[-1]
+            c["final_env_steps"] = c["curve"]["env_steps"][-1]
+    name = "learning_quick" if args.quick else "learning"
+    path = write_result(name, data)
+    plot(data, RESULTS / f"{name}.png")
+    print(f"wrote {path}")
+    return 0
+
+
+def plot(data: dict[str, Any], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    labels = {"pre": "Pre-RL (state, MLP)", "meta": "Meta-RL after 1 inner step (state, MLP)",
+              "sb3": "SB3 PPO (state, MLP)", "pre-cnn": "Pre-RL (top-down 64 px, CNN)"}
+    for m, c in data["methods"].items():
+        for key, style, suffix in (("curve", "-", ""), ("curve_before_adaptation", ":", " before the step")):
+            cur = c.get(key)
+            if not cur:
+                continue
+            for ax, k in zip(axes, ("success_rate", "route_completion"), strict=True):
+                ax.plot(cur["env_steps"], cur[k], style, marker=".", label=labels[m] + suffix)
+    for ax, title in zip(axes, ("success rate (mean action, seen tasks)", "route completion"), strict=True):
+        ax.set_xlabel("env steps")
+        ax.set_title(title)
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

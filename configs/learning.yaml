@@ -1,0 +1,12 @@
+# The learning benchmark's regime (benchmarks/learning.py): state observation (MetaDrive's 259-d
+# lidar/state vector, MLP 256x256), urban seen tasks, 2 workers. Pre-RL is the n-step TD
+# actor-critic of the paper with the changes the benchmark measured (GAE(0.95) targets,
+# PPO-style reuse of each 1,024-step batch: 10 epochs x 16 minibatches, ratio clip 0.2).
+tasks: urban
+env: {backend: metadrive, observation: state}
+sampler: {kind: process, num_workers: 2, learn_threads: 1}
+model: {mlp_hidden: [256, 256]}
+inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.99}
+pretrain: {lr: 0.0003, critic_lr: 0.001, tasks_per_iteration: 2, segment_steps: 512, epochs: 10, minibatches: 16,
+           clip_ratio: 0.2, env_step_budget: 300000}
+run: {root: runs/learning, eval_every: 25, eval_episodes: 1, checkpoint_every: 5}
