@@ -2,6 +2,8 @@
 # As in the paper's split, unseen tasks differ from seen ones in map, traffic density, weather
 # and vehicle, and (so that adaptation matters) in ways the first observations do not reveal:
 # tyre friction, engine/brake force and mass, traffic behaviour, visibility.
+# Every task is feasible: MetaDrive's IDM reference driver completes it within its horizon
+# (`adaptdrive tasks check urban --episodes 10`); slow tasks have a longer horizon than the default.
 name: urban
 backend: metadrive
 description: >-
@@ -18,10 +20,20 @@ seen:
   - {name: seen-curve-wet,       map: {blocks: "CS", seed: 3}, route: {kind: any}, traffic: {vehicle_density: 0.05}, weather: {preset: wet}, vehicle: {tyre_friction: 0.8}}
   - {name: seen-t-clear,         map: {blocks: "ST", seed: 4}, route: {kind: any}, traffic: {vehicle_density: 0.1}, weather: {preset: clear}, vehicle: {engine_force: 900}}
   - {name: seen-random2-cloudy,  map: {num_blocks: 2, seed: 5}, route: {kind: any}, traffic: {vehicle_density: 0.05}, weather: {preset: cloudy}, vehicle: {brake_force: 150}}
-  - {name: seen-random2-dusk,    map: {num_blocks: 2, seed: 6}, route: {kind: any}, traffic: {vehicle_density: 0.1}, weather: {preset: dusk}}
+  # horizon 300 -> 450: the IDM reference driver needs 319 steps here (at 300 it was truncated at 89% route
+  # completion in 10 of 10 episodes); 450 = 1.4x the IDM's time, conditions unchanged.
+  - {name: seen-random2-dusk,    map: {num_blocks: 2, seed: 6}, route: {kind: any}, traffic: {vehicle_density: 0.1}, weather: {preset: dusk}, horizon: 450}
   - {name: seen-straight-wet,    map: {blocks: "SS", seed: 7}, route: {kind: straight}, traffic: {vehicle_density: 0.1, obstacles: 0.1}, weather: {preset: wet}, vehicle: {mass: 1300}}
 unseen:
-  - {name: unseen-ice-fog,       map: {blocks: "SC", seed: 11}, route: {kind: any}, traffic: {vehicle_density: 0.15}, weather: {preset: fog}, vehicle: {tyre_friction: 0.45}}
+  # horizon 300 -> 500: on ice the IDM driver needs 349 steps (at 300: truncated at 81% in 10 of 10
+  # episodes); 500 = 1.4x, ice, fog and traffic unchanged.
+  - {name: unseen-ice-fog,       map: {blocks: "SC", seed: 11}, route: {kind: any}, traffic: {vehicle_density: 0.15}, weather: {preset: fog}, vehicle: {tyre_friction: 0.45}, horizon: 500}
   - {name: unseen-heavy-night,   map: {blocks: "SX", seed: 12}, route: {kind: any}, traffic: {vehicle_density: 0.2, behaviour: aggressive}, weather: {preset: night}, vehicle: {engine_force: 500, mass: 1800}}
-  - {name: unseen-twitchy-rain,  map: {num_blocks: 3, seed: 13}, route: {kind: any}, traffic: {vehicle_density: 0.15}, weather: {preset: rain}, vehicle: {max_steering: 60, brake_force: 80}}
+  # map seed 13 -> 24, horizon 300 -> 550. Seed 13 (blocks XrS) was infeasible twice over: truncated at 76% at
+  # 300 steps, and with a longer horizon the IDM driver hits a car after changing lanes on the on-ramp block
+  # at step 322 (81%), also with the stock vehicle, 100 or 130 brake or a dry road (it got through only with
+  # 40 deg steering or another density: a near miss), so a horizon alone cannot fix it. Seed 24 (blocks CrT: curve, on-ramp,
+  # T-junction, 3 traffic cars) keeps the twitchy vehicle, rain and density: the IDM arrives in 380 steps,
+  # and also at densities 0.2/0.25 and with 50 deg steering or 100 brake; 550 = 1.4x its time.
+  - {name: unseen-twitchy-rain,  map: {num_blocks: 3, seed: 24}, route: {kind: any}, traffic: {vehicle_density: 0.15}, weather: {preset: rain}, vehicle: {max_steering: 60, brake_force: 80}, horizon: 550}
   - {name: unseen-dense-clear,   map: {blocks: "CT", seed: 14}, route: {kind: any}, traffic: {vehicle_density: 0.3, obstacles: 0.2}, weather: {preset: heavy_rain}, vehicle: {tyre_friction: 0.6}}
