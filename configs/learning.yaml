@@ -3,7 +3,10 @@
 # actor-critic of the paper with the changes the benchmark measured (GAE(0.95) targets,
 # PPO-style reuse of each 1,024-step batch: 10 epochs x 16 minibatches, ratio clip 0.2).
 tasks: urban
-env: {backend: metadrive, observation: state}
+# Reward: the paper's terms plus MetaDrive's own terminal values (+10 at the target, -5 for a
+# collision, -5 for leaving the road): with the paper's terms alone a collision costs about 0.3
+# (damage 2e-5 x impulse) and the agent learned to drive fast into traffic (benchmark notes).
+env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}
 sampler: {kind: process, num_workers: 2, learn_threads: 1}
 model: {mlp_hidden: [256, 256]}
 inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.99}
