@@ -151,6 +151,12 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace, base: dict | None = None, command: str = "compare") -> int:
+    _run_compare(args, base, command)
+    return 0
+
+
+def _run_compare(args: argparse.Namespace, base: dict | None, command: str) -> Path:
+    """Run the compare protocol, print where its outputs are; returns the run directory."""
     import time
 
     t0 = time.perf_counter()
@@ -165,15 +171,24 @@ def cmd_compare(args: argparse.Namespace, base: dict | None = None, command: str
     for png in sorted(folder.glob("*.png")):
         print(f"figure:        {png}")
     print(f"wall time:     {time.perf_counter() - t0:.0f} s")
-    return 0
+    return exp.run.path
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    import time
+
     import yaml
+
+    from adaptdrive.experiment import demo_episode_gif
 
     demo = Path(__file__).parent / "configs" / "demo.yaml"
     base = yaml.safe_load(demo.read_text())
-    return cmd_compare(args, base=base, command="demo")
+    t0 = time.perf_counter()
+    run_dir = _run_compare(args, base, "demo")
+    out = demo_episode_gif(run_dir)
+    print(f"episode:       {out} (one mean-action episode of the Pre-RL policy, also in report.md)")
+    print(f"total:         {time.perf_counter() - t0:.0f} s")
+    return 0
 
 
 def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, dict, str]:

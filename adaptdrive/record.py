@@ -2,7 +2,9 @@
 
 The episode runs in a fresh child process (MetaDrive allows one engine per process); frames are
 the observation channels composited to colour (road grey, past positions blue, traffic and ego
-frames red/yellow), upscaled, with the step's reward terms written on them.
+frames red/yellow), upscaled, with the step's reward terms written on them. With the ``state``
+observation there is no picture to composite: the frames are the backend's own top-down drawing
+(``env.render_frame()``; MetaDrive's top-down renderer, for the recording only).
 """
 
 from __future__ import annotations
@@ -32,20 +34,31 @@ def _run_episode(env_cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, m
         obs, _ = env.reset(seed=seed)
         nets = build_networks(env_cfg.obs_shape, model_cfg, device="cpu", seed=seed)
         act = make_act_fn(nets, [theta], deterministic=True)
+        picture = _picture_fn(env, env_cfg)
         frames = []
         for _ in range(max_steps):
             a, _ = act(obs[None], np.zeros(1, dtype=np.int64))
-            obs_next, r, term, trunc, info = env.step(np.clip(a[0], -1, 1))
+            pic = picture(obs)
+            obs, r, term, trunc, info = env.step(np.clip(a[0], -1, 1))
             terms = {k.split("/", 1)[1]: float(v) for k, v in info.items() if k.startswith("reward/")}
-            frames.append((obs, terms, float(r)))
-            obs = obs_next
+            frames.append((pic, terms, float(r)))
             if term or trunc:
-                frames.append((obs, {"success": float(info["success"]), "collision": float(info["collision"])},
-                               float(info["episode_reward"])))
+                frames.append((picture(obs), {"success": float(info["success"]), "collision": float(info["collision"]),
+                                              "off_road": float(info["off_road"])}, float(info["episode_reward"])))
                 break
         return frames
     finally:
         env.close()
+
+
+def _picture_fn(env: Any, env_cfg: Any) -> Any:
+    """Obs -> (H, W, 3) uint8 picture: the composited view, or the backend's drawing for state vectors."""
+    if env_cfg.observation == "topdown":
+        return colourise
+    if not hasattr(env, "render_frame"):
+        raise UserError(f"recording the state observation needs a backend that draws itself; {env_cfg.backend} "
+                        "does not: record with env.observation: topdown")
+    return lambda _obs: env.render_frame()
 
 
 def _child(conn: Any, args: tuple) -> None:
@@ -99,6 +112,8 @@ def _overlay(img: np.ndarray, lines: list[str]) -> np.ndarray:
 
     pil = Image.fromarray(img)
     draw = ImageDraw.Draw(pil)
+    if lines:
+        draw.rectangle((0, 0, 6 + 7 * max(len(ln) for ln in lines), 6 + 11 * len(lines)), fill=(0, 0, 0))
     for i, line in enumerate(lines):
         draw.text((4, 4 + 11 * i), line, fill=(255, 255, 255))
     return np.asarray(pil)
@@ -117,11 +132,11 @@ def record_episode(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out
     frames = _episode_in_child((cfg.env, model_cfg, theta_cpu, task, max_steps, seed), timeout=60 + max_steps)
     pictures = []
     total = 0.0
-    for t, (obs, terms, r) in enumerate(frames):
+    for t, (pic, terms, r) in enumerate(frames):
         total += r if t < len(frames) - 1 else 0.0
         lines = [f"{task.name}  t={t}", f"reward {r:+.2f}  total {total:+.1f}"]
         lines += [f"{k:9s}{v:+.3f}" for k, v in terms.items()]
-        pictures.append(_overlay(colourise(obs), lines))
+        pictures.append(_overlay(pic, lines))
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".gif":
         imageio.mimsave(out, pictures, duration=0.1, loop=0)

@@ -1,12 +1,16 @@
 # `adaptdrive demo` / `make demo`: a small but real compare on the embedded default (MetaDrive,
-# urban suite): meta-trains, pretrains on the same env-step budget, adapts Meta-RL, Pre-RL and
-# Rand-RL on unseen and seen tasks, and writes the report. Measured 3 min 39 s on the 2-core machine
-# once the venv exists (README, 2026-12-14; 4 min 40 s while other work shared the cores).
+# urban suite), in the regime where the agents learn to drive (configs/learning.yaml: the lidar/
+# state observation with MLPs, GAE targets, Pre-RL reusing each batch PPO-style, MetaDrive's
+# terminal reward values): meta-trains (50k env steps), pretrains on the same budget, adapts
+# Meta-RL, Pre-RL and Rand-RL on 2 unseen and 2 seen tasks, writes the report, and records one
+# mean-action episode of the Pre-RL policy on a seen task as a GIF into it. Wall time: see README.
 tasks: urban
 seeds: [0]
-env: {backend: metadrive, obs_size: 64}
-sampler: {kind: process, num_workers: 2}
-inner: {segment_steps: 100, n_step: 10}
-meta: {meta_batch: 2, iterations: 8}
-adapt: {steps: 1500, steps_per_update: 20, tasks_per_group: 2, groups: [unseen, seen]}
-run: {root: runs}
+env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}
+sampler: {kind: process, num_workers: 2, learn_threads: 1}
+inner: {advantage: gae, gae_lambda: 0.95, segment_steps: 256}
+meta: {meta_batch: 2, iterations: 100000, env_step_budget: 50000}
+pretrain: {tasks_per_iteration: 2, segment_steps: 512, epochs: 10, minibatches: 16, clip_ratio: 0.2}
+adapt: {steps: 1500, steps_per_update: 20, lr: 0.02, critic_lr: 0.01, max_kl: 0.01, tasks_per_group: 2,
+        groups: [unseen, seen]}
+run: {root: runs, eval_every: 25}

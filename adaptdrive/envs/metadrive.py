@@ -263,7 +263,10 @@ def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -
     """
     from metadrive.component.pgblock.first_block import FirstPGBlock
 
-    view = (dict(norm_pixel=False, resolution_size=int(cfg.obs_size), frame_stack=int(cfg.frame_stack),
+    # norm_pixel=True: MetaDrive doubles the road channel *after* its uint8 cast otherwise, so a
+    # gray above 127 would wrap modulo 256; in floats the doubled value is clipped at 1 instead
+    # and :func:`view_to_uint8` rounds it to 0..255.
+    view = (dict(norm_pixel=True, resolution_size=int(cfg.obs_size), frame_stack=int(cfg.frame_stack),
                  distance=float(cfg.top_down_distance)) if cfg.observation == "topdown" else {})
     return dict(
         use_render=False, log_level=logging.ERROR, **view,
@@ -280,6 +283,18 @@ def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -
                                              spawn_lane_index=(FirstPGBlock.NODE_1, FirstPGBlock.NODE_2, 0),
                                              **dynamics)},
     )
+
+
+def view_to_uint8(md_obs: np.ndarray) -> np.ndarray:
+    """MetaDrive's (H, W, C) top-down view as (C, H, W) uint8: floats in [0, 1] rounded to 0..255.
+
+    MetaDrive runs with ``norm_pixel=True`` (see :func:`metadrive_config`), so the road channel's
+    doubling saturates at 255 instead of wrapping; uint8 input is taken as it is.
+    """
+    arr = np.asarray(md_obs)
+    if arr.dtype != np.uint8:
+        arr = np.rint(np.clip(arr, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return np.ascontiguousarray(np.transpose(arr, (2, 0, 1)))
 
 
 def _default_task() -> DrivingTask:
@@ -536,7 +551,7 @@ class MetaDriveEnv(gym.Env):
             if vec.shape != self.cfg.obs_shape:
                 raise RuntimeError(f"MetaDrive returned a state of shape {vec.shape}, expected {self.cfg.obs_shape}")
             return perception.apply_state(vec, self._plan.view, self._rng, LIDAR_SLICE)
-        obs = np.ascontiguousarray(np.transpose(np.asarray(md_obs, dtype=np.uint8), (2, 0, 1)))
+        obs = view_to_uint8(md_obs)
         if obs.shape != self.cfg.obs_shape:
             raise RuntimeError(f"MetaDrive returned a view of shape {obs.shape}, expected {self.cfg.obs_shape}")
         if self.cfg.speed_bar:
@@ -598,6 +613,17 @@ class MetaDriveEnv(gym.Env):
 
             self._expert = IDMPolicy(self._md.agent, self._expert_seed)
         return np.clip(np.asarray(self._expert.act(), dtype=np.float32), -1.0, 1.0)
+
+    def render_frame(self, size: int = 256) -> np.ndarray:
+        """A (size, size, 3) uint8 top-down picture of the scene, for recordings (MetaDrive's top-down renderer).
+
+        Not the observation: the ``state`` observation has no picture, and a recording needs one.
+        """
+        if self._md is None or self._scenario_seed is None:
+            raise RuntimeError("MetaDriveEnv.render_frame() called before reset()")
+        img = self._md.render(mode="topdown", window=False, screen_size=(size, size), scaling=4,
+                              target_agent_heading_up=False)
+        return np.ascontiguousarray(np.asarray(img, dtype=np.uint8)[:, :, :3])
 
     def sim_state(self) -> dict[str, Any]:
         """What the simulator actually runs, read back from it (for tests and run records)."""
