@@ -376,7 +376,9 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[Experimen
 
 def _stream_summary(res: Any) -> dict[str, float]:
     """Updates, rejected updates and (with ``adapt.max_kl``) the trust region's work in one stream."""
-    out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected)}
+    out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected),
+           "no_step": float(res.no_step),
+           "rejected_fraction": float(res.rejected) / max(1.0, float(res.updates + res.rejected))}
     for key in ("kl", "step_scale", "grad_norm"):
         vals = np.array([u[key] for u in res.updates_log if key in u], dtype=float)
         if vals.size:

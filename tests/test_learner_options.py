@@ -183,3 +183,22 @@ def test_evaluate_policy_runs_one_mean_action_episode_per_task() -> None:
     s = summarise(rows)
     assert s["episodes"] == 4 and 0.0 <= s["success_rate"] <= 1.0
     sampler.close()
+
+
+def test_trust_region_steps_shrunk_to_nothing_count_as_rejected(monkeypatch) -> None:
+    from adaptdrive.config import AdaptConfig
+    from adaptdrive.learn import adapt, adapt_on_task
+
+    # the trust region's last resort: no shrunk step met the bound, the old policy is kept
+    monkeypatch.setattr(adapt, "trust_region_step", lambda nets, old, new, obs, max_kl: (dict(old), 0.0, 0.0))
+
+    cfg = EnvConfig(backend="point", observation="state")
+    sampler = InlineSampler(cfg, 1, seed=0)
+    nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
+    theta, phi = nets.init_params(0)
+    task = load_taskset("point").unseen[0]
+    res = adapt_on_task(nets, theta, phi, sampler, task, InnerConfig(),
+                        AdaptConfig(steps=60, steps_per_update=20, max_kl=0.01), seed=0)
+    assert res.updates == 0 and res.rejected == 3 and res.no_step == 3
+    assert all(torch.equal(res.theta[k], theta[k].detach()) for k in theta)  # the policy never moved
+    sampler.close()

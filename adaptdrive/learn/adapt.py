@@ -43,7 +43,8 @@ class AdaptResult:
     updates_log: list[dict[str, Any]] = field(default_factory=list)
     env_steps: int = 0
     updates: int = 0
-    rejected: int = 0
+    rejected: int = 0  # non-finite updates plus trust-region steps shrunk to nothing (``no_step``)
+    no_step: int = 0
     theta: Params = field(default_factory=dict)
     phi: Params = field(default_factory=dict)
 
@@ -232,15 +233,21 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
             res.env_steps += seg.steps
             info = upd.update(seg, scale=guards[i].backoff)
             rejected = info is None
+            no_step = not rejected and info.get("step_scale") == 0.0  # the trust region kept the old policy
             if rejected:
                 res.rejected += 1
                 guards[i].reject("the test-time update")
                 info = {}
+            elif no_step:
+                res.rejected += 1
+                res.no_step += 1
+                guards[i].accept()
             else:
                 guards[i].accept()
                 res.updates += 1
             row = {"task": tasks[i].name, "env_steps": res.env_steps, "updates": res.updates,
-                   "segment_reward": float(seg.rewards.sum()), "rejected": float(rejected), **info}
+                   "segment_reward": float(seg.rewards.sum()), "rejected": float(rejected or no_step),
+                   "no_step": float(no_step), **info}
             res.updates_log.append(row)
             if on_update is not None:
                 on_update(i, row)
