@@ -92,6 +92,9 @@ class EnvConfig:
     obs_size: Literal[64, 84] = field(64, doc="top-down observation side in pixels")
     frame_stack: int = field(3, doc="number of traffic frames stacked in the observation", ge=1, le=8)
     top_down_distance: float = field(30.0, doc="metres covered by the top-down view", gt=5, le=200)
+    raster: Literal["metadrive", "adaptdrive"] = field(
+        "metadrive", doc="which top-down renderer (MetaDrive backend): metadrive (its pygame TopDownMultiChannel) or "
+                         "adaptdrive (the same view with numpy + OpenCV, adaptdrive/envs/md_raster.py; faster)")
     reward: RewardWeights = field(doc="reward weights", factory=RewardWeights)
     perception_effects: bool = field(True, doc="approximate weather/lighting on the top-down view (fog, night, rain)")
     success_on_route_completion: float = field(0.95, doc="route completion at which an episode counts as arrived", gt=0, le=1)
