@@ -105,6 +105,9 @@ import numpy as np
 warnings.filterwarnings("ignore")
 from adaptdrive.envs.base import EnvConfig, INFO_KEYS, make_env
 from adaptdrive.tasks import DrivingTask
+import functools, os
+if os.environ.get("ADAPTDRIVE_TEST_RASTER"):  # the sim fixture runs every check on each top-down renderer
+    EnvConfig = functools.partial(EnvConfig, raster=os.environ["ADAPTDRIVE_TEST_RASTER"])
 def T(**d):
     return DrivingTask.from_dict({"name": "t", **d})
 def emit(obj):
@@ -242,9 +245,10 @@ emit(out)
 """
 
 
-@pytest.fixture(scope="module")
-def sim(isolated: Any) -> dict:
-    checks, det_a, det_b, urban = isolated(_CHECKS, _DETERMINISM, _DETERMINISM, _URBAN, timeout=180)
+@pytest.fixture(scope="module", params=["metadrive", "adaptdrive"], ids=["raster-metadrive", "raster-adaptdrive"])
+def sim(isolated: Any, request: pytest.FixtureRequest) -> dict:
+    checks, det_a, det_b, urban = isolated(_CHECKS, _DETERMINISM, _DETERMINISM, _URBAN, timeout=180,
+                                           env={"ADAPTDRIVE_TEST_RASTER": request.param})
     return {"checks": checks, "det": (det_a, det_b), "urban": urban}
 
 
