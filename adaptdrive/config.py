@@ -108,7 +108,9 @@ class AdaptConfig:
     max_kl: float = field(0.0, doc="trust region: largest mean KL(pi_old || pi_new) on the segment per test-time "
                                    "update, the policy step is shrunk to meet it (0: off)", ge=0)
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
-    groups: list[Literal["unseen", "seen"]] = field(doc="task groups to adapt on", factory=lambda: ["unseen", "seen"])
+    groups: list[Literal["unseen", "seen", "validation"]] = field(
+        doc="task groups to adapt on (validation: the task set's validation tasks, for choosing hyperparameters "
+            "on tasks of neither evaluated group)", factory=lambda: ["unseen", "seen"])
     tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)
     seen_tasks: int = field(0, doc="tasks of the seen group to adapt on (0: as tasks_per_group)", ge=0)
     few_shot_updates: list[int] = field(doc="updates at which the few-shot table reads reward/success",

@@ -228,11 +228,19 @@ class Experiment:
 
     # ------------------------------------------------------------------ adaptation
     def adapt_tasks(self) -> Iterator[tuple[str, DrivingTask]]:
+        """``(group, task)`` of every adaptation unit: ``adapt.groups`` in order, each cut to its task count.
+
+        Raises:
+            UserError: ``adapt.groups`` lists ``validation`` and the task set has no validation tasks.
+        """
         for group in self.cfg.adapt.groups:
             n = self.cfg.adapt.tasks_per_group
             if group == "seen" and self.cfg.adapt.seen_tasks:
                 n = self.cfg.adapt.seen_tasks
             tasks = self.taskset.group(group)
+            if not tasks:
+                raise UserError(f"adapt.groups lists {group!r} but task set {self.taskset.name!r} has no {group} "
+                                f"tasks; add a '{group}:' list to the task file or drop it from adapt.groups")
             for task in tasks[: n or len(tasks)]:
                 yield group, task
 

@@ -58,12 +58,12 @@ def require_reference_driver(taskset: TaskSet, argument: str) -> None:
 
 
 def select_tasks(taskset: TaskSet, names: Sequence[str] | None = None) -> list[tuple[str, DrivingTask]]:
-    """``(group, task)`` of every task, seen first, or of the named ones in the suite's order.
+    """``(group, task)`` of every task (seen, unseen, validation), or of the named ones in the suite's order.
 
     Raises:
         ConfigError: a name that is not a task of the set (the message lists the allowed names).
     """
-    everything = [("seen", t) for t in taskset.seen] + [("unseen", t) for t in taskset.unseen]
+    everything = taskset.all_tasks()
     if not names:
         return everything
     known = {t.name for _, t in everything}

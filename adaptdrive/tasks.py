@@ -1,12 +1,14 @@
-"""Driving tasks: the distribution p(T) of driving conditions, split into seen and unseen.
+"""Driving tasks: the distribution p(T) of driving conditions, split into seen, unseen and validation.
 
 A :class:`DrivingTask` is backend-neutral: it describes a map/town, a route, traffic, weather and
 lighting, vehicle characteristics and a horizon. A backend realises each field exactly,
 approximately or refuses it (and records which in ``info``; see ``envs/base.py``).
 
-A :class:`TaskSet` holds named tasks in two groups, ``seen`` (meta-training; Meta-World's
-``train_tasks``) and ``unseen`` (test-time adaptation; ``test_tasks``). Task sets load from and
-write back to YAML, and :func:`sample_tasks` draws random tasks from ranges under a seed.
+A :class:`TaskSet` holds named tasks in two evaluated groups, ``seen`` (meta-training; Meta-World's
+``train_tasks``) and ``unseen`` (test-time adaptation; ``test_tasks``), and an optional third,
+``validation``: tasks of neither evaluated group, for choosing hyperparameters (a test-time step
+size, a trust region) without looking at the tasks the claims are measured on. Task sets load from
+and write back to YAML, and :func:`sample_tasks` draws random tasks from ranges under a seed.
 
 Vocabulary: a *task* is one driving condition; an *episode* is one drive from start to target,
 collision or horizon under one task; conditions may change between episodes (``env.set_task``).
@@ -189,18 +191,26 @@ class DrivingTask:
         return from_dict(cls, data, path)
 
 
-Group = Literal["seen", "unseen"]
+Group = Literal["seen", "unseen", "validation"]
+#: The task groups of a task set, in file order; ``validation`` may be empty.
+GROUPS: tuple[str, ...] = ("seen", "unseen", "validation")
+_REQUIRED_GROUPS = ("seen", "unseen")
 
 
 @dataclass
 class TaskSet:
-    """Named tasks in two groups: ``seen`` (meta-training) and ``unseen`` (test-time adaptation)."""
+    """Named tasks in groups: ``seen``, ``unseen`` and the optional ``validation``.
+
+    ``seen`` tasks are for meta-training, ``unseen`` ones for test-time adaptation, and
+    ``validation`` ones (default: none) for choosing hyperparameters on tasks of neither group.
+    """
 
     name: str
     seen: list[DrivingTask]
     unseen: list[DrivingTask]
     description: str = ""
     backend: str = "metadrive"
+    validation: list[DrivingTask] = dataclasses.field(default_factory=list)
 
     @property
     def train_tasks(self) -> list[DrivingTask]:
@@ -213,41 +223,55 @@ class TaskSet:
         return self.unseen
 
     def group(self, group: str) -> list[DrivingTask]:
-        """The tasks of ``group`` ('seen' or 'unseen')."""
-        if group not in ("seen", "unseen"):
-            raise ConfigError("group", group, "must be one of 'seen', 'unseen'")
-        return self.seen if group == "seen" else self.unseen
+        """The tasks of ``group`` ('seen', 'unseen' or 'validation'; the last may be empty)."""
+        if group not in GROUPS:
+            raise ConfigError("group", group, "must be one of " + ", ".join(repr(g) for g in GROUPS))
+        return getattr(self, group)
+
+    def all_tasks(self) -> list[tuple[str, DrivingTask]]:
+        """``(group, task)`` of every task: seen, then unseen, then validation, each in file order."""
+        return [(grp, t) for grp in GROUPS for t in self.group(grp)]
 
     def get(self, name: str) -> tuple[DrivingTask, str]:
         """Task and group by name."""
-        for grp in ("seen", "unseen"):
-            for t in self.group(grp):
-                if t.name == name:
-                    return t, grp
-        raise ConfigError("task", name, "must be one of " + ", ".join(t.name for t in self.seen + self.unseen))
+        for grp, t in self.all_tasks():
+            if t.name == name:
+                return t, grp
+        raise ConfigError("task", name, "must be one of " + ", ".join(t.name for _, t in self.all_tasks()))
 
     def validate(self, file: str | None = None) -> None:
-        """Non-empty groups, unique names, no unseen task equal to a seen one."""
-        for grp in ("seen", "unseen"):
+        """Non-empty seen and unseen groups, unique names, every group's conditions distinct from the others'.
+
+        An unseen task may not be a seen condition; a validation task may be neither a seen nor an
+        unseen condition (choosing hyperparameters on it must not be choosing them on either).
+        """
+        for grp in _REQUIRED_GROUPS:
             if not self.group(grp):
                 raise ConfigError(grp, [], "must list at least one task", file=file)
         names: dict[str, str] = {}
-        for grp in ("seen", "unseen"):
+        for grp in GROUPS:
             for i, t in enumerate(self.group(grp)):
                 if t.name in names:
                     raise ConfigError(f"{grp}[{i}].name", t.name,
                                       f"duplicate task name (already in {names[t.name]})", file=file)
                 names[t.name] = grp
-        seen_keys = {t.condition_key(): t.name for t in self.seen}
-        for i, t in enumerate(self.unseen):
-            if t.condition_key() in seen_keys:
-                raise ConfigError(f"unseen[{i}]", t.name,
-                                  f"is the same condition as seen task {seen_keys[t.condition_key()]!r}; "
-                                  "unseen tasks must differ from seen ones", file=file)
+        earlier: dict[tuple, tuple[str, str]] = {}
+        for grp in GROUPS:
+            for i, t in enumerate(self.group(grp)):
+                other = earlier.get(t.condition_key())
+                if other is not None and other[0] != grp:
+                    raise ConfigError(f"{grp}[{i}]", t.name,
+                                      f"is the same condition as {other[0]} task {other[1]!r}; {grp} tasks must "
+                                      f"differ from {' and '.join(GROUPS[:GROUPS.index(grp)])} ones", file=file)
+            earlier.update({t.condition_key(): (grp, t.name) for t in self.group(grp)})
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "description": self.description, "backend": self.backend,
-                "seen": [t.to_dict() for t in self.seen], "unseen": [t.to_dict() for t in self.unseen]}
+        """Plain-data form; ``validation`` only when the set has validation tasks."""
+        out = {"name": self.name, "description": self.description, "backend": self.backend,
+               "seen": [t.to_dict() for t in self.seen], "unseen": [t.to_dict() for t in self.unseen]}
+        if self.validation:
+            out["validation"] = [t.to_dict() for t in self.validation]
+        return out
 
     def to_yaml(self, path: str | Path | None = None) -> str:
         """YAML text of this task set; written to ``path`` when given."""
@@ -261,8 +285,9 @@ class TaskSet:
         """Build and validate a task set; ``defaults`` are merged into every task."""
         try:
             if not isinstance(data, dict):
-                raise ConfigError("<root>", data, "a task file must be a mapping with keys name, seen, unseen")
-            allowed = {"name", "description", "backend", "defaults", "seen", "unseen"}
+                raise ConfigError("<root>", data, "a task file must be a mapping with keys name, seen, unseen "
+                                  "(and optionally validation)")
+            allowed = {"name", "description", "backend", "defaults", *GROUPS}
             for key in data:
                 if key not in allowed:
                     raise ConfigError(str(key), data[key], "unknown key; allowed keys: " + ", ".join(sorted(allowed)))
@@ -270,10 +295,14 @@ class TaskSet:
             if not isinstance(defaults, dict):
                 raise ConfigError("defaults", defaults, "must be a mapping of task fields")
             groups = {}
-            for grp in ("seen", "unseen"):
+            for grp in GROUPS:
+                required = grp in _REQUIRED_GROUPS
                 items = data.get(grp)
-                if not isinstance(items, list) or not items:
-                    raise ConfigError(grp, items, "must be a non-empty list of tasks")
+                if items is None and not required:
+                    items = []
+                if not isinstance(items, list) or (required and not items):
+                    raise ConfigError(grp, items, "must be a non-empty list of tasks" if required
+                                      else "must be a list of tasks (it may be empty)")
                 groups[grp] = [DrivingTask.from_dict(_merge(defaults, item, f"{grp}[{i}]"), f"{grp}[{i}]")
                                for i, item in enumerate(items)]
             name = data.get("name", Path(file).stem if file else "tasks")
@@ -282,7 +311,7 @@ class TaskSet:
                 raise ConfigError("name", name, "must be a string")
             if backend not in ("metadrive", "carla", "point"):
                 raise ConfigError("backend", backend, "must be one of 'metadrive', 'carla', 'point'")
-            ts = cls(name=name, seen=groups["seen"], unseen=groups["unseen"],
+            ts = cls(name=name, seen=groups["seen"], unseen=groups["unseen"], validation=groups["validation"],
                      description=str(data.get("description", "")), backend=backend)
             ts.validate()
         except ConfigError as err:
@@ -376,27 +405,29 @@ def sample_taskset(spec: dict[str, Any], file: str | None = None) -> TaskSet:
     """A task set from a sampling spec.
 
     ``spec`` keys: ``name``, ``seed``, ``base`` (task fields shared by all), ``seen`` and ``unseen``,
-    each ``{count: N, ranges: {dotted.field: range}}``.
+    each ``{count: N, ranges: {dotted.field: range}}``, and optionally ``validation`` of the same form.
     """
     try:
         if not isinstance(spec, dict):
             raise ConfigError("<root>", spec, "a sampling spec is a mapping with keys name, seed, base, seen, unseen")
-        allowed = {"name", "seed", "base", "seen", "unseen", "description", "backend"}
+        allowed = {"name", "seed", "base", "description", "backend", *GROUPS}
         for key in spec:
             if key not in allowed:
                 raise ConfigError(str(key), spec[key], "unknown key; allowed keys: " + ", ".join(sorted(allowed)))
         seed = spec.get("seed", 0)
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise ConfigError("seed", seed, "must be an integer")
-        groups = {}
-        for offset, grp in enumerate(("seen", "unseen")):
+        groups: dict[str, list[DrivingTask]] = {"validation": []}
+        for offset, grp in enumerate(GROUPS):
+            if grp not in _REQUIRED_GROUPS and grp not in spec:
+                continue
             g = spec.get(grp)
             if not isinstance(g, dict) or set(g) - {"count", "ranges", "base"}:
                 raise ConfigError(grp, g, "must be a mapping with keys count, ranges (and optionally base)")
             base = _merge(spec.get("base") or {}, g.get("base") or {}, grp)
             groups[grp] = sample_tasks(base, g.get("ranges") or {}, g.get("count", 1), seed * 1000 + offset, grp)
         ts = TaskSet(name=str(spec.get("name", "sampled")), seen=groups["seen"], unseen=groups["unseen"],
-                     description=str(spec.get("description", "")), backend=str(spec.get("backend", "metadrive")))
+                     validation=groups["validation"], description=str(spec.get("description", "")), backend=str(spec.get("backend", "metadrive")))
         ts.validate()
     except ConfigError as err:
         raise (err.with_file(file) if file and not err.file else err) from None

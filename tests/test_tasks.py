@@ -127,3 +127,84 @@ def test_weather_resolution():
     t = DrivingTask.from_dict({"name": "a", "weather": {"preset": "rain", "fog_density": 5}})
     w = t.weather.resolved()
     assert w["fog_density"] == 5.0 and w["precipitation"] == 60
+
+
+# ------------------------------------------------------------------------------------ validation group
+def test_urban_validation_group():
+    urban = load_taskset("urban")
+    val = urban.group("validation")
+    assert val is urban.validation and len(val) == 4
+    assert all(t.name.startswith("validation-") for t in val)
+    other_seeds = {t.map.seed for t in urban.seen + urban.unseen}
+    assert not {t.map.seed for t in val} & other_seeds and len({t.map.seed for t in val}) == 4
+    kinds = {t.map.blocks or f"random{t.map.num_blocks}" for t in val}
+    assert any("C" in k for k in kinds) and any(set(k) & {"X", "T"} for k in kinds)
+    assert kinds & {"random2", "random3"} and "SS" in kinds
+    assert all(0 < t.traffic.vehicle_density <= 0.15 for t in val)
+    assert sum(t.weather.preset in ("rain", "fog", "night", "heavy_rain", "night_rain") for t in val) == 1
+    assert sum(any(v is not None for v in t.vehicle.__dict__.values()) for t in val) == 1
+    task, grp = urban.get(val[0].name)
+    assert task is val[0] and grp == "validation"
+    assert [g for g, _ in urban.all_tasks()] == ["seen"] * 8 + ["unseen"] * 4 + ["validation"] * 4
+    assert "validation" in urban.to_dict()
+
+
+def test_task_file_without_validation_loads_with_an_empty_group(tmp_path):
+    ts = TaskSet.from_yaml(_write(tmp_path, GOOD))
+    assert ts.validation == [] and ts.group("validation") == []
+    assert "validation" not in ts.to_dict()  # written back as it was read
+    assert TaskSet.from_yaml(_write(tmp_path, {**GOOD, "validation": []})).validation == []
+    for suite in ("carla-corl", "point"):
+        assert load_taskset(suite).group("validation") == []
+
+
+def test_validation_round_trip_and_sampling(tmp_path):
+    data = {**GOOD, "defaults": {"horizon": 200}, "validation": [{"name": "v", "traffic": {"vehicle_density": 0.1}}]}
+    ts = TaskSet.from_yaml(_write(tmp_path, data))
+    assert ts.validation[0].horizon == 200  # defaults apply to validation tasks too
+    again = TaskSet.from_yaml(_write(tmp_path, ts.to_yaml()))
+    assert again.to_dict() == ts.to_dict()
+    spec = {**SPEC, "validation": {"count": 5, "ranges": {"map.seed": [2000, 2999]}}}
+    sampled = sample_taskset(spec)
+    assert len(sampled.validation) == 5 and all(2000 <= t.map.seed <= 2999 for t in sampled.validation)
+    assert sampled.seen == sample_taskset(SPEC).seen  # adding a validation group leaves the others alone
+    assert sample_taskset(SPEC).validation == []
+
+
+@pytest.mark.parametrize("validation, fragment", [
+    ([{"name": "a"}], "duplicate task name (already in seen)"),
+    ([{"name": "v"}], "validation[0] = 'v': is the same condition as seen task 'a'"),
+    ([{"name": "v", "traffic": {"vehicle_density": 0.3}}], "same condition as unseen task 'b'"),
+    ("many", "validation = 'many': must be a list of tasks"),
+    ([{"name": "v", "horizon": 1}], "validation[0].horizon = 1: must be >= 10"),
+])
+def test_bad_validation_groups(tmp_path, validation, fragment):
+    with pytest.raises(ConfigError) as info:
+        TaskSet.from_yaml(_write(tmp_path, {**GOOD, "validation": validation}))
+    assert fragment in str(info.value)
+
+
+def test_adapt_groups_may_list_validation():
+    from types import SimpleNamespace
+
+    from adaptdrive.config import load_config
+    from adaptdrive.errors import UserError
+    from adaptdrive.experiment import Experiment
+
+    cfg = load_config(overrides=["adapt.groups=[validation, unseen]", "adapt.tasks_per_group=2"])
+    urban = load_taskset("urban")
+    units = list(Experiment.adapt_tasks(SimpleNamespace(cfg=cfg, taskset=urban)))
+    assert units == [("validation", urban.validation[0]), ("validation", urban.validation[1]),
+                     ("unseen", urban.unseen[0]), ("unseen", urban.unseen[1])]
+    with pytest.raises(UserError, match="no validation tasks"):
+        list(Experiment.adapt_tasks(SimpleNamespace(cfg=cfg, taskset=load_taskset("point"))))
+    with pytest.raises(ConfigError, match="adapt.groups"):
+        load_config(overrides=["adapt.groups=[train]"])
+
+
+def test_taskcheck_selects_validation_tasks():
+    from adaptdrive.taskcheck import select_tasks
+
+    urban = load_taskset("urban")
+    assert [g for g, _ in select_tasks(urban)][-4:] == ["validation"] * 4
+    assert select_tasks(urban, [urban.validation[1].name]) == [("validation", urban.validation[1])]

@@ -37,3 +37,16 @@ unseen:
   # and also at densities 0.2/0.25 and with 50 deg steering or 100 brake; 550 = 1.4x its time.
   - {name: unseen-twitchy-rain,  map: {num_blocks: 3, seed: 24}, route: {kind: any}, traffic: {vehicle_density: 0.15}, weather: {preset: rain}, vehicle: {max_steering: 60, brake_force: 80}, horizon: 550}
   - {name: unseen-dense-clear,   map: {blocks: "CT", seed: 14}, route: {kind: any}, traffic: {vehicle_density: 0.3, obstacles: 0.2}, weather: {preset: heavy_rain}, vehicle: {tyre_friction: 0.6}}
+# Validation: for choosing hyperparameters (a test-time step size, a trust region) on tasks that belong to
+# neither evaluated group; never meta-trained on, never in the claims. The same kinds as above (a curve map,
+# a cross map, a random map, a straight), light-to-moderate traffic, one adverse weather (rain), one non-stock
+# vehicle, on map seeds no other task uses (31-34); `tasks check --episodes 1`: the IDM driver arrives on all 4.
+validation:
+  # horizon 300 -> 425: the IDM reference driver needs 303 steps here (at 300: truncated at 94% route completion);
+  # 425 = 1.4x its time.
+  - {name: validation-curve-cloudy,  map: {blocks: "CS", seed: 31}, route: {kind: any}, traffic: {vehicle_density: 0.1}, weather: {preset: cloudy}, horizon: 425}
+  - {name: validation-cross-rain,    map: {blocks: "SX", seed: 32}, route: {kind: any}, traffic: {vehicle_density: 0.1}, weather: {preset: rain}}
+  # horizon 300 -> 550: the heavy underpowered car needs 382 steps with the IDM driver (at 300: truncated at 73%);
+  # 550 = 1.4x its time.
+  - {name: validation-random2-heavy, map: {num_blocks: 2, seed: 33}, route: {kind: any}, traffic: {vehicle_density: 0.05}, weather: {preset: clear}, vehicle: {engine_force: 650, mass: 1500}, horizon: 550}
+  - {name: validation-straight-clear, map: {blocks: "SS", seed: 34}, route: {kind: straight}, traffic: {vehicle_density: 0.15}, weather: {preset: clear}}
