@@ -87,14 +87,20 @@ def test_report_files(full_run: tuple[Path, Path]) -> None:
         assert (out / name).stat().st_size > 0, name
     text = report.read_text()
     assert "adaptdrive all --seeds 3" in text and "2024-01-01" in text
-    assert "Claim 1" in text and "HOLDS" in text and "](fig1_reward.png)" in text
+    assert "Claim 1 (Meta-RL adapts faster on unseen tasks) **shown**" in text and "](fig1_reward.png)" in text
+    assert "HOLDS" not in text
     assert "Meta-RL" in text and "Pre-RL" in text and "Rand-RL" in text
+    assert "Success AUC" in text
     res = json.loads((out / "results.json").read_text())  # strict JSON: no NaN
-    assert res["claims"]["claim1"]["holds"] is True
-    assert res["claims"]["claim2"]["holds"] is True
+    assert res["claims"]["claim1"]["holds"] is True and res["claims"]["claim1"]["verdict"] == "shown"
+    assert res["claims"]["claim1"]["reward"]["vs"]["pre"]["n"] == 4
+    assert set(res["claims"]["claim1"]["success"]["vs"]) == {"pre", "rand"}
+    assert res["claims"]["claim2"]["holds"] in (True, False)  # decided on an interval over 2 seeds
+    assert res["claims"]["claim2"]["reward"]["difference"]["n"] == 2
     assert res["compute"]["meta-train"]["env_steps"] == 1_000_000
     assert res["compute"]["pretrain"]["env_steps"] == 5000  # derived from iteration rows
     assert res["adaptation"]["meta"]["unseen"]["per_seed"]["0"]["n_pairs"] == 2
+    assert 0.0 <= res["adaptation"]["meta"]["unseen"]["pooled"]["success_auc"]["mean"] <= 1.0
 
 
 def test_auc_ordering() -> None:
@@ -198,7 +204,7 @@ def test_run_info_config_fallback_and_short_window() -> None:
 def test_single_pair_claim_is_undecided() -> None:
     rows = synth_rows(groups=("unseen",), seeds=(0,), tasks=1, steps=1000)
     c1 = summarize(rows, {})["claims"]["claim1"]
-    assert c1["holds"] is None and "fewer than 2" in c1["reason"]
+    assert c1["holds"] is None and "fewer than 2" in c1["reason"] and c1["verdict"] == "not shown"
 
 
 def test_rates_clipped_and_duplicates_dropped(tmp_path: Path) -> None:

@@ -16,8 +16,10 @@ Student-t intervals over pairs (n = number of pairs; n = 1 gives no interval).
 The package, in the order the data flows:
 
 * ``load.py``: reading ``metrics.jsonl`` / ``run.json``, grouping adaptation episodes by pair;
-* ``stats.py``: t intervals, adaptation curves, AUC, few-shot cells, final success;
-* ``claims.py``: the paper's two claims and the seen - unseen gaps they rest on;
+* ``stats.py``: t intervals, adaptation curves, AUC (of reward and of success), paired differences,
+  few-shot cells, final success;
+* ``claims.py``: the paper's two claims, decided by one rule (the 95% interval of a paired difference
+  must exclude 0), and the seen - unseen gaps claim 2 rests on;
 * ``summary.py``: everything the report shows as one dict, and its ``results.json`` text;
 * ``figures.py``: Figure 1, Figure 2, few-shot and training figures (matplotlib);
 * ``markdown.py``: ``report.md``;
@@ -34,7 +36,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from adaptdrive.errors import UserError
-from adaptdrive.report.claims import claim1, claim2, generalization_gaps
+from adaptdrive.report.claims import claim1, claim2, decide, generalization_gaps
 from adaptdrive.report.figures import color, make_figures
 from adaptdrive.report.load import (
     GROUPS,
@@ -58,6 +60,7 @@ from adaptdrive.report.stats import (
     make_grid,
     mean_ci,
     pair_curve,
+    paired_difference,
     t_critical,
 )
 from adaptdrive.report.summary import dumps_results, json_safe, run_settings, summarize
@@ -65,9 +68,9 @@ from adaptdrive.report.summary import dumps_results, json_safe, run_settings, su
 __all__ = [
     "AUC_STEPS", "DEFAULT_FEW_SHOT", "DEFAULT_STEPS_PER_UPDATE", "GROUPS", "LABELS", "METHODS",
     "adapt_episodes", "adaptation_curves", "area_under_curve", "build_report", "claim1", "claim2", "color",
-    "dumps_results", "few_shot", "generalization_gaps", "json_safe", "label", "load_rows", "load_run_info",
-    "make_figures", "make_grid", "mean_ci", "ordered", "pair_curve", "render_markdown", "run_settings",
-    "summarize", "t_critical",
+    "decide", "dumps_results", "few_shot", "generalization_gaps", "json_safe", "label", "load_rows",
+    "load_run_info", "make_figures", "make_grid", "mean_ci", "ordered", "pair_curve", "paired_difference",
+    "render_markdown", "run_settings", "summarize", "t_critical",
 ]
 
 def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path:

@@ -1,60 +1,163 @@
-"""The paper's two claims, decided from the per-(method, group) statistics of a summary.
+"""The paper's two claims, decided by one rule from the per-(method, group) statistics of a summary.
 
-* Claim 1, Meta-RL adapts faster on unseen tasks: the lower end of Meta-RL's 95% interval of the
-  unseen-task AUC lies above the upper end of every baseline's (undecided without intervals).
-* Claim 2, Meta-RL generalises better than Pre-RL: its seen - unseen AUC gap is smaller.
+The rule, for both claims: a claim is **shown** only when the two-sided 95% Student-t interval of
+the *paired difference* it rests on excludes 0 in the claimed direction; otherwise it is **not
+shown** (an interval that lies wholly on the other side of 0 is still just "not shown" here; the
+report says where the interval lies). Point estimates never decide.
+
+* Claim 1, Meta-RL adapts faster on unseen tasks: Meta-RL's unseen-task AUC minus each baseline's
+  (Pre-RL, Rand-RL), paired by (task, seed) pair; shown only when shown against every baseline run.
+* Claim 2, Meta-RL generalises better than Pre-RL: Pre-RL's seen - unseen AUC gap minus Meta-RL's,
+  paired by seed; shown when its interval lies above 0.
+
+Each claim is decided on the AUC of reward and reported, by the same rule, on the AUC of success
+(the success rate over the same window). ``holds`` is True (shown), False (not shown: the interval
+reaches 0) or None (not shown: no interval, fewer than two units to pair); ``verdict`` is "shown"
+or "not shown".
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
-from adaptdrive.report.stats import mean_ci
+from adaptdrive.report.stats import mean_ci, paired_difference
+
+RULE = ("shown only when the 95% t interval of the paired difference excludes 0 in the claimed direction; "
+        "otherwise not shown")
+#: (name, statistic of a group's summary): the first decides a claim, the others are reported with it.
+CLAIM_METRICS: tuple[tuple[str, str], ...] = (("reward", "auc"), ("success", "success_auc"))
+
+
+def decide(diff: Mapping[str, Any]) -> bool | None:
+    """The rule on one difference (claimed direction: above 0).
+
+    Args:
+        diff: ``{"lo", ...}`` from :func:`adaptdrive.report.stats.paired_difference`.
+
+    Returns:
+        True when the interval's lower end is above 0, False when the interval reaches 0 or
+        below, None when there is no interval (fewer than two units).
+    """
+    lo = diff.get("lo")
+    if lo is None or not math.isfinite(lo):
+        return None
+    return bool(lo > 0)
+
+
+def combine(decisions: Sequence[bool | None]) -> bool | None:
+    """All of several decisions: True only if every one is True; False if any is False; else None."""
+    if decisions and all(d is True for d in decisions):
+        return True
+    if any(d is False for d in decisions):
+        return False
+    return None
+
+
+def verdict(holds: bool | None) -> str:
+    """"shown" or "not shown"."""
+    return "shown" if holds is True else "not shown"
+
+
+def _per_pair(auc: Mapping[str, Any] | None) -> dict[tuple[str, int], float]:
+    return {(p["task"], p["seed"]): p["auc"] for p in (auc or {}).get("per_pair", [])}
+
+
+def _band(stats: Mapping[str, Any]) -> list[float]:
+    return [stats["lo"], stats["mean"], stats["hi"]]
 
 
 def claim1(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
-    """Meta-RL adapts faster on unseen tasks: its AUC CI lies above the others' CIs."""
+    """Meta-RL adapts faster on unseen tasks: Meta-RL - baseline AUC, paired by (task, seed), above 0.
+
+    Args:
+        table: ``{method: {group: {"pooled": stats, ...}}}`` as built by :func:`summarize`.
+
+    Returns:
+        None without Meta-RL or any baseline on unseen tasks; else ``{"rule", "unit", "decided_on",
+        "compared_with", "missing", "meta_auc_unseen" and one [lo, mean, hi] band per baseline,
+        metric name ("reward", "success"): {"vs": {baseline: difference + "holds"}, "holds"},
+        "holds", "verdict"}`` and ``"reason"`` when ``holds`` is None.
+    """
     if "unseen" not in table.get("meta", {}):
         return None
     others = [m for m in ("pre", "rand") if "unseen" in table.get(m, {})]
     if not others:
         return None
-    band = {m: table[m]["unseen"]["pooled"]["auc"] for m in ["meta", *others]}
-    out: dict[str, Any] = {f"{m}_auc_unseen" if m == "meta" else m: [band[m]["lo"], band[m]["mean"], band[m]["hi"]]
-                           for m in band}
-    out["compared_with"] = others
-    out["missing"] = [m for m in ("pre", "rand") if m not in others]
-    bounds = [band["meta"]["lo"]] + [band[m]["hi"] for m in others]
-    if not all(math.isfinite(b) for b in bounds):
-        out.update(holds=None, margin=None, reason="no confidence interval (fewer than 2 task-seed pairs)")
-        return out
-    margin = band["meta"]["lo"] - max(band[m]["hi"] for m in others)
-    out.update(holds=bool(margin > 0), margin=margin)
+    unseen = {m: table[m]["unseen"]["pooled"] for m in ["meta", *others]}
+    out: dict[str, Any] = {"rule": RULE, "unit": "(task, seed) pair", "decided_on": "reward",
+                           "compared_with": others, "missing": [m for m in ("pre", "rand") if m not in others],
+                           "meta_auc_unseen": _band(unseen["meta"]["auc"])}
+    out.update({m: _band(unseen[m]["auc"]) for m in others})
+    for name, key in CLAIM_METRICS:
+        per = {m: _per_pair(unseen[m].get(key)) for m in unseen}
+        vs = {}
+        for m in others:
+            diff = paired_difference(per["meta"], per[m])
+            vs[m] = {**diff, "holds": decide(diff)}
+        out[name] = {"vs": vs, "holds": combine([v["holds"] for v in vs.values()])}
+    out["holds"] = out["reward"]["holds"]
+    out["verdict"] = verdict(out["holds"])
+    if out["holds"] is None:
+        out["reason"] = ("no confidence interval of the difference (fewer than 2 task-seed pairs that Meta-RL "
+                         "shares with a baseline)")
     return out
 
 
 def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any]) -> dict[str, Any] | None:
-    """Meta-RL generalises better: its seen - unseen AUC gap is smaller than Pre-RL's."""
+    """Meta-RL generalises better: Pre-RL's seen - unseen gap minus Meta-RL's, paired by seed, above 0.
+
+    Args:
+        table: The per-(method, group) statistics (unused beyond what ``gaps`` holds; kept for callers).
+        gaps: :func:`generalization_gaps` of the table.
+
+    Returns:
+        None unless both Meta-RL and Pre-RL ran on seen and unseen tasks; else ``{"rule", "unit",
+        "decided_on", "meta_gap", "pre_gap", "meta_gap_per_seed", "pre_gap_per_seed",
+        "meta_final_success_gap", "pre_final_success_gap", metric name: {"difference", "meta_gap",
+        "pre_gap", "holds"}, "holds", "verdict"}`` and ``"reason"`` when ``holds`` is None.
+    """
+    del table
     if "meta" not in gaps or "pre" not in gaps:
         return None
-    meta_gap, pre_gap = gaps["meta"]["auc"], gaps["pre"]["auc"]
-    return {"meta_gap": meta_gap, "pre_gap": pre_gap, "holds": bool(meta_gap < pre_gap),
-            "meta_gap_per_seed": gaps["meta"]["auc_per_seed"], "pre_gap_per_seed": gaps["pre"]["auc_per_seed"],
-            "meta_final_success_gap": gaps["meta"]["final_success"],
-            "pre_final_success_gap": gaps["pre"]["final_success"]}
+    meta, pre = gaps["meta"], gaps["pre"]
+    out: dict[str, Any] = {"rule": RULE, "unit": "seed", "decided_on": "reward",
+                           "meta_gap": meta["auc"], "pre_gap": pre["auc"],
+                           "meta_gap_per_seed": meta["auc_per_seed"], "pre_gap_per_seed": pre["auc_per_seed"],
+                           "meta_final_success_gap": meta["final_success"],
+                           "pre_final_success_gap": pre["final_success"]}
+    for name, key in CLAIM_METRICS:
+        diff = paired_difference(pre.get(f"{key}_by_seed", {}), meta.get(f"{key}_by_seed", {}))
+        out[name] = {"difference": diff, "meta_gap": meta.get(f"{key}_per_seed"),
+                     "pre_gap": pre.get(f"{key}_per_seed"), "holds": decide(diff)}
+    out["holds"] = out["reward"]["holds"]
+    out["verdict"] = verdict(out["holds"])
+    if out["holds"] is None:
+        out["reason"] = "no confidence interval of the difference (fewer than 2 seeds with both gaps)"
+    return out
 
 
 def generalization_gaps(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """Seen - unseen differences of AUC and final success, pooled and per seed (CI over seeds)."""
+    """Seen - unseen differences of reward AUC, success AUC and final success, pooled and per seed.
+
+    Returns:
+        ``{method: {"auc", "auc_by_seed": {seed: gap}, "auc_per_seed": mean and CI over seeds,
+        "success_auc", "success_auc_by_seed", "success_auc_per_seed", "final_success"}}`` for every
+        method run on both groups.
+    """
     out = {}
     for method, groups in table.items():
         if "seen" not in groups or "unseen" not in groups:
             continue
         s, u = groups["seen"], groups["unseen"]
         seeds = sorted(set(s["per_seed"]) & set(u["per_seed"]))
-        per_seed = [s["per_seed"][k]["auc"]["mean"] - u["per_seed"][k]["auc"]["mean"] for k in seeds]
-        out[method] = {"auc": s["pooled"]["auc"]["mean"] - u["pooled"]["auc"]["mean"],
-                       "auc_per_seed": mean_ci(per_seed),
-                       "final_success": s["pooled"]["final_success"]["mean"] - u["pooled"]["final_success"]["mean"]}
+        gap: dict[str, Any] = {}
+        for _, key in CLAIM_METRICS:
+            if key not in s["pooled"] or key not in u["pooled"]:
+                continue
+            by_seed = {k: s["per_seed"][k][key]["mean"] - u["per_seed"][k][key]["mean"] for k in seeds}
+            gap.update({key: s["pooled"][key]["mean"] - u["pooled"][key]["mean"], f"{key}_by_seed": by_seed,
+                        f"{key}_per_seed": mean_ci(by_seed.values())})
+        gap["final_success"] = s["pooled"]["final_success"]["mean"] - u["pooled"]["final_success"]["mean"]
+        out[method] = gap
     return out

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -69,48 +69,104 @@ def _md_header(summary: Mapping[str, Any], run_dir: Path, notes: Sequence[str]) 
     return lines + [""]
 
 
-def _claims_md(summary: Mapping[str, Any]) -> list[str]:
-    claims, window = summary["claims"], summary["settings"]["auc_window"]
-    lines = ["## Claims", ""]
-    c1 = claims.get("claim1")
-    if c1 is None:
-        lacking = [label(m) for m in METHODS if "unseen" not in summary["adaptation"].get(m, {})]
-        lines.append("- Claim 1 (Meta-RL adapts faster on unseen tasks): not checkable, no unseen-task adaptation "
-                     f"of {' / '.join(lacking)} in this run (needs Meta-RL and at least one baseline).")
+def _fmt_diff(diff: Mapping[str, Any], unit_name: str, scale: float = 1.0, unit: str = "") -> str:
+    """'+mean [lo, hi], n = N units' of a paired difference."""
+    n = diff.get("n", 0)
+    if not n:
+        return f"no {unit_name} to pair"
+    text = f"{diff['mean'] * scale:+,.2f}{unit}"
+    lo, hi = diff.get("lo"), diff.get("hi")
+    if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
+        text += f" [{lo * scale:+,.2f}, {hi * scale:+,.2f}]"
     else:
-        verdict = {True: "HOLDS", False: "DOES NOT HOLD", None: "UNDECIDED"}[c1["holds"]]
-        parts = [f"{label(m)} {_fmt_band(c1['meta_auc_unseen' if m == 'meta' else m])}"
+        text += " (no interval)"
+    return text + f", n = {n} {unit_name}"
+
+
+def _diff_verdict(diff: Mapping[str, Any], holds: bool | None) -> str:
+    """'shown' or 'not shown' with where the interval lies."""
+    if holds is True:
+        return "shown"
+    if holds is None:
+        return "not shown: no interval"
+    hi = diff.get("hi")
+    if hi is not None and math.isfinite(hi) and hi < 0:
+        return "not shown; the interval lies below 0"
+    return "not shown; the interval includes 0"
+
+
+# (metric name in a claim, what the report calls it, scale, unit)
+_CLAIM_METRICS = (("reward", "reward AUC", 1.0, ""), ("success", "success AUC", 100.0, " pts"))
+
+
+def _claim_md(title: str, claim: Mapping[str, Any] | None, unchecked: str,
+              per_metric: Callable[[str, str, float, str], str]) -> str:
+    """One claim's line: its verdict, then ``per_metric`` of each metric it was measured on."""
+    if claim is None:
+        return f"- {title}: not checkable, {unchecked}"
+    text = f"- {title} **{claim['verdict']}**."
+    for name, what, scale, unit in _CLAIM_METRICS:
+        if name in claim:
+            text += per_metric(name, what, scale, unit)
+    return text
+
+
+def _claim1_md(summary: Mapping[str, Any], c1: Mapping[str, Any] | None) -> str:
+    lacking = [label(m) for m in METHODS if "unseen" not in summary["adaptation"].get(m, {})]
+
+    def per_metric(name: str, what: str, scale: float, unit: str) -> str:
+        parts = [f"Meta-RL − {label(m)} {_fmt_diff(d, 'task-seed pairs', scale, unit)} "
+                 f"({_diff_verdict(d, d['holds'])})" for m, d in c1[name]["vs"].items()]
+        lead = (f" Decided on the reward AUC over the {summary['settings']['auc_window']}, paired by (task, seed): "
+                if name == "reward" else f" Reported on the {what} (success rate over the window, same rule): ")
+        return lead + "; ".join(parts) + "."
+
+    text = _claim_md("Claim 1 (Meta-RL adapts faster on unseen tasks)", c1,
+                     f"no unseen-task adaptation of {' / '.join(lacking)} in this run (needs Meta-RL and at least "
+                     "one baseline).", per_metric)
+    if c1 is not None:
+        bands = [f"{label(m)} {_fmt_band(c1['meta_auc_unseen' if m == 'meta' else m])}"
                  for m in ["meta", *c1["compared_with"]]]
-        text = (f"- Claim 1 (Meta-RL adapts faster on unseen tasks) **{verdict}**: mean reward over the "
-                f"{window} (AUC, mean [95% CI]): " + "; ".join(parts) + ".")
-        if c1["holds"] is None:
-            text += f" Cannot decide: {c1['reason']}."
-        else:
-            text += (f" Meta-RL's lower bound is {abs(c1['margin']):,.2f} {'above' if c1['margin'] > 0 else 'below'}"
-                     " the best baseline's upper bound.")
+        text += " Unseen reward AUC per method, mean [95% CI]: " + "; ".join(bands) + "."
         if c1["missing"]:
             text += f" Not run: {', '.join(label(m) for m in c1['missing'])}."
-        lines.append(text)
-    c2 = claims.get("claim2")
-    if c2 is None:
-        have = [f"{label(m)} on {', '.join(g)}" for m, g in summary["adaptation"].items() if m in ("meta", "pre")]
-        lines.append("- Claim 2 (Meta-RL generalises better than Pre-RL): not checkable, it needs Meta-RL and "
-                     f"Pre-RL on both seen and unseen tasks (this run has {'; '.join(have) or 'neither'}).")
-    else:
-        verdict = "HOLDS" if c2["holds"] else "DOES NOT HOLD"
-        lines.append(f"- Claim 2 (Meta-RL generalises better than Pre-RL) **{verdict}**: AUC gap seen − unseen "
-                     f"Meta-RL {c2['meta_gap']:,.2f} vs Pre-RL {c2['pre_gap']:,.2f} (smaller is better; "
-                     f"per-seed gap Meta-RL {_fmt_ci(c2['meta_gap_per_seed'])}, Pre-RL "
-                     f"{_fmt_ci(c2['pre_gap_per_seed'])}); final success-rate gap Meta-RL "
-                     f"{_fmt(c2['meta_final_success_gap'] * 100, 1)} pts vs Pre-RL "
-                     f"{_fmt(c2['pre_final_success_gap'] * 100, 1)} pts.")
-    return lines + [""]
+    return text
+
+
+def _claim2_md(summary: Mapping[str, Any], c2: Mapping[str, Any] | None) -> str:
+    have = [f"{label(m)} on {', '.join(g)}" for m, g in summary["adaptation"].items() if m in ("meta", "pre")]
+
+    def per_metric(name: str, what: str, scale: float, unit: str) -> str:
+        c = c2[name]
+        lead = (f" Decided on Pre-RL's seen − unseen {what} gap minus Meta-RL's, paired by seed: " if name == "reward"
+                else f" Reported on the {what} gap (same rule): ")
+        return (lead + f"{_fmt_diff(c['difference'], 'seeds', scale, unit)} "
+                f"({_diff_verdict(c['difference'], c['holds'])}); gap per seed Meta-RL "
+                f"{_fmt_ci(c['meta_gap'], scale, 2, unit)}, Pre-RL {_fmt_ci(c['pre_gap'], scale, 2, unit)}.")
+
+    text = _claim_md("Claim 2 (Meta-RL generalises better than Pre-RL)", c2,
+                     "it needs Meta-RL and Pre-RL on both seen and unseen tasks (this run has "
+                     f"{'; '.join(have) or 'neither'}).", per_metric)
+    if c2 is not None:
+        text += (f" Final success-rate gap Meta-RL {_fmt(c2['meta_final_success_gap'] * 100, 1)} pts vs Pre-RL "
+                 f"{_fmt(c2['pre_final_success_gap'] * 100, 1)} pts.")
+    return text
+
+
+def _claims_md(summary: Mapping[str, Any]) -> list[str]:
+    claims = summary["claims"]
+    return ["## Claims", "",
+            "One rule for both claims: a claim is **shown** only when the 95% Student-t interval of the paired "
+            "difference it rests on excludes 0 in the claimed direction (above 0), otherwise it is **not shown**; "
+            "a point estimate never decides. Each claim is decided on the reward AUC and reported on the "
+            "success AUC by the same rule.", "",
+            _claim1_md(summary, claims.get("claim1")), _claim2_md(summary, claims.get("claim2")), ""]
 
 
 def _results_md(summary: Mapping[str, Any]) -> list[str]:
     window = summary["settings"]["auc_window"]
     header = ["Method", "Group", "Pairs", "Episodes", "Reward", "Success rate", "Collision rate",
-              "Route completion", "Final success", "AUC"]
+              "Route completion", "Final success", "Reward AUC", "Success AUC"]
     body = []
     for m, groups in summary["adaptation"].items():
         for g, st in groups.items():
@@ -118,10 +174,10 @@ def _results_md(summary: Mapping[str, Any]) -> list[str]:
             body.append([label(m), g, str(s["n_pairs"]), f"{s['n_episodes']:,}", _fmt_ci(o["reward"]),
                          _fmt_ci(o["success_rate"], 100, 1, "%"), _fmt_ci(o["collision_rate"], 100, 1, "%"),
                          _fmt_ci(o["route_completion"], 100, 1, "%"), _fmt_ci(s["final_success"], 100, 1, "%"),
-                         _fmt_ci(s["auc"])])
+                         _fmt_ci(s["auc"]), _fmt_ci(s.get("success_auc"), 100, 1, "%")])
     lines = ["## Adaptation results", "", "Reward and rates are over all adaptation episodes; final success is over "
-             f"episodes ending in the last {FINAL_FRACTION:.0%} of the adaptation run; AUC is the mean reward curve "
-             f"over the {window}.", ""]
+             f"episodes ending in the last {FINAL_FRACTION:.0%} of the adaptation run; reward AUC is the mean reward "
+             f"curve and success AUC the mean success-rate curve over the {window}.", ""]
     lines += _table(header, body) + [""]
     partial = sum(st["pooled"]["auc"]["partial_pairs"] for gs in summary["adaptation"].values() for st in gs.values())
     if partial:
@@ -132,8 +188,10 @@ def _results_md(summary: Mapping[str, Any]) -> list[str]:
                                      for k in SUCCESS_AFTER]]
                      for m, gs in summary["adaptation"].items() for g, st in gs.items()]) + [""]
     lines += ["Per seed:", ""]
-    lines += _table(["Method", "Group", "Seed", "Tasks", "AUC", "Success rate", "Final success"],
+    lines += _table(["Method", "Group", "Seed", "Tasks", "Reward AUC", "Success AUC", "Success rate",
+                     "Final success"],
                     [[label(m), g, str(seed), str(ss["n_pairs"]), _fmt_ci(ss["auc"]),
+                      _fmt_ci(ss.get("success_auc"), 100, 1, "%"),
                       _fmt_ci(ss["overall"]["success_rate"], 100, 1, "%"), _fmt_ci(ss["final_success"], 100, 1, "%")]
                      for m, gs in summary["adaptation"].items() for g, st in gs.items()
                      for seed, ss in st["per_seed"].items()]) + [""]
@@ -147,12 +205,16 @@ def _gap_md(summary: Mapping[str, Any]) -> list[str]:
     body = []
     for m, gap in gaps.items():
         s, u = summary["adaptation"][m]["seen"]["pooled"], summary["adaptation"][m]["unseen"]["pooled"]
+        success_gap = gap.get("success_auc")
         body.append([label(m), _fmt_ci(s["auc"]), _fmt_ci(u["auc"]), _fmt(gap["auc"]),
+                     _fmt_ci(gap.get("auc_per_seed")),
+                     _fmt(None if success_gap is None else success_gap * 100, 1) + " pts",
                      _fmt_ci(s["final_success"], 100, 1, "%"), _fmt_ci(u["final_success"], 100, 1, "%"),
                      _fmt(gap["final_success"] * 100, 1) + " pts"])
-    return ["## Generalisation gap (seen − unseen)", ""] + _table(
-        ["Method", "AUC seen", "AUC unseen", "AUC gap", "Final success seen", "Final success unseen", "Gap"],
-        body) + [""]
+    return ["## Generalisation gap (seen − unseen)", "", "Gap per seed: mean and 95% interval over seeds of each "
+            "seed's seen − unseen reward AUC.", ""] + _table(
+        ["Method", "Reward AUC seen", "Reward AUC unseen", "Reward AUC gap", "Gap per seed", "Success AUC gap",
+         "Final success seen", "Final success unseen", "Final success gap"], body) + [""]
 
 
 def _few_shot_md(summary: Mapping[str, Any]) -> list[str]:

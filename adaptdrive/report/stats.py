@@ -1,4 +1,4 @@
-"""Statistics over (task, seed) pairs: t intervals, adaptation curves, AUC, few-shot cells.
+"""Statistics over (task, seed) pairs: t intervals, adaptation curves, AUC, paired differences, few-shot cells.
 
 Every statistic is computed per (task, seed) pair first and then averaged over pairs, so a pair with
 many short episodes weighs as much as one with few long ones. Confidence intervals are two-sided 95%
@@ -192,10 +192,11 @@ def adaptation_curves(rows: Iterable[Mapping[str, Any]], *, metric: str = "rewar
     return {k: aggregate_curves(pairs, metric, grid, grid_step) for k, pairs in group_pairs(eps, seeds).items()}
 
 
-def _pair_auc(eps: Sequence[Mapping[str, Any]], max_steps: int, grid_step: int) -> tuple[float, float]:
-    """(normalised area, covered fraction) of one pair's reward curve over (0, max_steps]."""
+def _pair_auc(eps: Sequence[Mapping[str, Any]], max_steps: int, grid_step: int,
+              metric: str = "reward") -> tuple[float, float]:
+    """(normalised area, covered fraction) of one pair's ``metric`` curve over (0, max_steps]."""
     grid = make_grid(grid_step, max_steps)
-    curve = pair_curve(eps, "reward", grid, grid_step)[1:]
+    curve = pair_curve(eps, metric, grid, grid_step)[1:]
     covered = np.isfinite(curve)
     if not covered.any():
         return math.nan, 0.0
@@ -203,40 +204,73 @@ def _pair_auc(eps: Sequence[Mapping[str, Any]], max_steps: int, grid_step: int) 
 
 
 def auc_of_pairs(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], max_steps: int,
-                  grid_step: int) -> dict[str, Any]:
+                 grid_step: int, metric: str = "reward") -> dict[str, Any]:
+    """AUC of ``metric`` per (task, seed) pair and its mean and 95% interval over pairs.
+
+    Args:
+        pairs: Episodes by (task, seed), each list sorted by env_steps.
+        max_steps: Window length in env steps.
+        grid_step: Resolution of the curve.
+        metric: Episode field ("reward"; "success" gives the mean success rate over the window).
+
+    Returns:
+        ``{"mean", "lo", "hi", "n", "metric", "max_steps", "per_pair": [{"task", "seed", "auc",
+        "covered"}], "partial_pairs"}`` (rates have their interval clipped to [0, 1]).
+    """
     per_pair = []
     for (task, seed), eps in sorted(pairs.items()):
-        auc, cov = _pair_auc(eps, max_steps, grid_step)
+        auc, cov = _pair_auc(eps, max_steps, grid_step, metric)
         if math.isfinite(auc):
             per_pair.append({"task": task, "seed": seed, "auc": auc, "covered": cov})
-    stats = mean_ci(p["auc"] for p in per_pair)
-    return {**stats, "max_steps": max_steps, "per_pair": per_pair,
+    stats = mean_ci((p["auc"] for p in per_pair), rate_bounds(metric))
+    return {**stats, "metric": metric, "max_steps": max_steps, "per_pair": per_pair,
             "partial_pairs": sum(1 for p in per_pair if p["covered"] < 1.0)}
 
 
 def area_under_curve(rows: Iterable[Mapping[str, Any]], method: str, group: str, max_steps: int = AUC_STEPS,
-                     *, grid_step: int = DEFAULT_STEPS_PER_UPDATE,
+                     *, grid_step: int = DEFAULT_STEPS_PER_UPDATE, metric: str = "reward",
                      seeds: Iterable[int] | None = None) -> dict[str, Any]:
-    """Normalised area under the reward curve over the first ``max_steps`` env steps.
+    """Normalised area under the reward (or another metric's) curve over the first ``max_steps`` env steps.
 
-    Per (task, seed) pair: the mean of its step-function reward curve (see :func:`pair_curve`) at
-    the grid points in (0, max_steps], i.e. the average episodic reward over the window. A pair
-    that stopped before the window ends is averaged over the part it covers (``covered`` < 1).
+    Per (task, seed) pair: the mean of its step-function curve (see :func:`pair_curve`) at the
+    grid points in (0, max_steps], i.e. the average episodic reward (or, with ``metric="success"``,
+    the success rate) over the window. A pair that stopped before the window ends is averaged over
+    the part it covers (``covered`` < 1).
 
     Args:
         rows: Rows from :func:`load_rows`.
         method: "meta", "pre" or "rand".
-        group: "seen" or "unseen".
+        group: "seen", "unseen" or "validation".
         max_steps: Window length in env steps.
         grid_step: Resolution of the curve (the env steps between updates is natural).
+        metric: Episode field ("reward" or "success", ...).
         seeds: Only these seeds (default: all).
 
     Returns:
-        ``{"mean", "lo", "hi", "n", "max_steps", "per_pair": [{"task", "seed", "auc", "covered"}],
-        "partial_pairs"}``; mean is NaN when the method/group has no episodes.
+        ``{"mean", "lo", "hi", "n", "metric", "max_steps", "per_pair": [{"task", "seed", "auc",
+        "covered"}], "partial_pairs"}``; mean is NaN when the method/group has no episodes.
     """
     pairs = group_pairs(adapt_episodes(rows), seeds).get((method, group), {})
-    return auc_of_pairs(pairs, max_steps, grid_step)
+    return auc_of_pairs(pairs, max_steps, grid_step, metric)
+
+
+def paired_difference(a: Mapping[Any, float], b: Mapping[Any, float]) -> dict[str, Any]:
+    """Mean and 95% t interval of ``a[k] - b[k]`` over the keys both have with finite values.
+
+    The unit of pairing is the key: a (task, seed) pair for AUCs of two methods, a seed for two
+    methods' seen - unseen gaps. Pairing removes what both share (the task's difficulty, the
+    seed's luck), so the interval of the difference is what decides whether one is above the other.
+
+    Args:
+        a: Value per key of the first quantity.
+        b: Value per key of the second.
+
+    Returns:
+        ``{"mean", "lo", "hi", "n", "keys"}``: lo/hi NaN for n < 2; ``keys`` lists the keys used, sorted.
+    """
+    keys = sorted(k for k in set(a) & set(b)
+                  if a[k] is not None and b[k] is not None and math.isfinite(a[k]) and math.isfinite(b[k]))
+    return {**mean_ci(float(a[k]) - float(b[k]) for k in keys), "keys": keys}
 
 
 def few_shot_cell(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], k: int) -> dict[str, Any] | None:

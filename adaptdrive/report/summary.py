@@ -53,6 +53,7 @@ def _group_stats(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], cfg: Mapping
         "curve": _curve_json(aggregate_curves(pairs, "reward", grid, grid_step), curve_fields),
         "success_curve": _curve_json(aggregate_curves(pairs, "success", grid, grid_step), curve_fields),
         "auc": auc_of_pairs(pairs, cfg["auc_steps"], cfg["steps_per_update"]),
+        "success_auc": auc_of_pairs(pairs, cfg["auc_steps"], cfg["steps_per_update"], "success"),
         "success_after_updates": {k: (None if c is None else {"mean": c["success"], "lo": c["success_lo"],
                                                               "hi": c["success_hi"], "n": c["n"]})
                                   for k in SUCCESS_AFTER for c in [few_shot_cell(pairs, k)]},
