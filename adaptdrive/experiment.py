@@ -383,10 +383,16 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[Experimen
 
 
 def _stream_summary(res: Any) -> dict[str, float]:
-    """Updates, rejected updates and (with ``adapt.max_kl``) the trust region's work in one stream."""
+    """Updates, rejected updates and (with ``adapt.max_kl``) the trust region's work in one stream.
+
+    ``rejected_fraction`` and ``no_step_fraction`` are over the update attempts (accepted +
+    rejected); ``shrunk_fraction`` is over the trust-region updates (step scale < 1, no-step ones
+    included). The report's test-time updates table averages them over streams.
+    """
+    attempts = max(1.0, float(res.updates + res.rejected))
     out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected),
-           "no_step": float(res.no_step),
-           "rejected_fraction": float(res.rejected) / max(1.0, float(res.updates + res.rejected))}
+           "no_step": float(res.no_step), "rejected_fraction": float(res.rejected) / attempts,
+           "no_step_fraction": float(res.no_step) / attempts}
     for key in ("kl", "step_scale", "grad_norm"):
         vals = np.array([u[key] for u in res.updates_log if key in u], dtype=float)
         if vals.size:

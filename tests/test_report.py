@@ -90,7 +90,7 @@ def test_report_files(full_run: tuple[Path, Path]) -> None:
     assert "Claim 1 (Meta-RL adapts faster on unseen tasks) **shown**" in text and "](fig1_reward.png)" in text
     assert "HOLDS" not in text
     assert "Meta-RL" in text and "Pre-RL" in text and "Rand-RL" in text
-    assert "Success AUC" in text
+    assert "Success AUC" in text and "## Test-time updates" in text and "Steps/s" in text
     res = json.loads((out / "results.json").read_text())  # strict JSON: no NaN
     assert res["claims"]["claim1"]["holds"] is True and res["claims"]["claim1"]["verdict"] == "shown"
     assert res["claims"]["claim1"]["reward"]["vs"]["pre"]["n"] == 4
@@ -98,9 +98,11 @@ def test_report_files(full_run: tuple[Path, Path]) -> None:
     assert res["claims"]["claim2"]["holds"] in (True, False)  # decided on an interval over 2 seeds
     assert res["claims"]["claim2"]["reward"]["difference"]["n"] == 2
     assert res["compute"]["meta-train"]["env_steps"] == 1_000_000
+    assert res["compute"]["meta-train"]["steps_per_s"] == pytest.approx(1_000_000 / 7200)
     assert res["compute"]["pretrain"]["env_steps"] == 5000  # derived from iteration rows
     assert res["adaptation"]["meta"]["unseen"]["per_seed"]["0"]["n_pairs"] == 2
     assert 0.0 <= res["adaptation"]["meta"]["unseen"]["pooled"]["success_auc"]["mean"] <= 1.0
+    assert res["updates"] == {}  # no adapt-stream rows in this synthetic run
 
 
 def test_auc_ordering() -> None:

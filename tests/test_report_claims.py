@@ -1,4 +1,4 @@
-"""The report's one rule for both claims, and success AUC beside reward AUC.
+"""The report's one rule for both claims, success AUC, test-time update counts and compute per phase.
 
 Runs are synthetic: every (task, seed) pair's episodes have one constant reward, so its AUC is
 that reward exactly and the paired differences are known in advance.
@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Mapping
 
 import pytest
 from test_report import episode, write_run
 
+from adaptdrive.experiment import _stream_summary
 from adaptdrive.report import (
     area_under_curve,
     build_report,
@@ -22,7 +24,9 @@ from adaptdrive.report import (
     render_markdown,
     summarize,
     t_critical,
+    update_counts,
 )
+from adaptdrive.report.summary import stream_counts
 
 STEPS = 1000
 
@@ -164,3 +168,67 @@ def test_success_auc_beside_reward_auc_and_claims_reported_on_it(tmp_path: Path)
     assert res["groups"] == ["unseen", "validation"] and res["claims"]["claim1"]["compared_with"] == ["pre"]
     text = (run / "report" / "report.md").read_text()
     assert "Reported on the success AUC" in text and "+100.00 pts" in text and "| Success AUC |" in text
+
+
+# ------------------------------------------------------------------------------------ update counts
+def stream_row(method: str, task: str, **fields: float) -> dict[str, Any]:
+    return {"kind": "adapt-stream", "phase": "adapt", "method": method, "seed": 0, "group": "unseen",
+            "task": task, "env_steps": 2000.0, **fields}
+
+
+def test_stream_summary_fractions() -> None:
+    res = SimpleNamespace(env_steps=2000, updates=90, rejected=10, no_step=4,
+                          updates_log=[{"step_scale": 1.0, "kl": 0.01}, {"step_scale": 0.5, "kl": 0.01},
+                                       {"step_scale": 0.0, "kl": 0.0}, {"rejected": 1.0}])
+    out = _stream_summary(res)
+    assert out["rejected_fraction"] == pytest.approx(0.1) and out["no_step_fraction"] == pytest.approx(0.04)
+    assert out["shrunk_fraction"] == pytest.approx(2 / 3)
+    assert stream_counts(out)["no_step_fraction"] == pytest.approx(0.04)
+
+
+def test_update_counts_per_method_and_group(tmp_path: Path) -> None:
+    streams = [stream_row("meta", "a", updates=1.0, rejected=0.0),  # replaced below (a resumed stream)
+               stream_row("meta", "a", updates=90.0, rejected=10.0, no_step=4.0, rejected_fraction=0.1,
+                          no_step_fraction=0.04, shrunk_fraction=0.5),
+               stream_row("meta", "b", updates=100.0, rejected=0.0, no_step=0.0, rejected_fraction=0.0,
+                          shrunk_fraction=0.3),  # no no_step_fraction: derived
+               stream_row("pre", "a", updates=50.0, rejected=50.0)]  # an older row: counts only, no trust region
+    direct = update_counts(streams[1:])
+    meta = direct["meta"]["unseen"]
+    assert meta["streams"] == 2 and meta["updates"] == pytest.approx(95.0)
+    assert meta["rejected_fraction"] == pytest.approx(0.05) and meta["no_step_fraction"] == pytest.approx(0.02)
+    assert meta["shrunk_fraction"] == pytest.approx(0.4) and meta["trust_region_streams"] == 2
+    pre = direct["pre"]["unseen"]
+    assert pre["rejected_fraction"] == pytest.approx(0.5) and pre["no_step_fraction"] is None
+    assert pre["shrunk_fraction"] is None and pre["trust_region_streams"] == 0
+
+    rows = unseen_rows({"meta": [1.0, 2.0], "pre": [1.0, 2.0]}) + streams
+    run = write_run(tmp_path / "streams", rows)
+    res = json.loads((build_report(run).parent / "results.json").read_text())
+    assert res["updates"]["meta"]["unseen"] == pytest.approx(meta)  # the duplicate stream kept its last row
+    text = (run / "report" / "report.md").read_text()
+    assert "| Method | Group | Streams | Updates | Rejected | No step | Shrunk |" in text
+    assert "| Meta-RL | unseen | 2 | 95.0 | 5.0% | 2.0% | 40.0% |" in text
+    assert "| Pre-RL | unseen | 1 | 50.0 | 50.0% | – | – |" in text
+
+
+def test_no_stream_rows_says_so() -> None:
+    res = summarize(unseen_rows({"meta": [1.0]}), {})
+    assert res["updates"] == {}
+    assert "No `adapt-stream` rows" in render_markdown(res, {}, Path("run"))
+
+
+# ------------------------------------------------------------------------------------ compute
+def test_compute_table_per_phase() -> None:
+    info = {"compute": {"meta-train": {"wall_s": 100.0, "env_steps": 50_000},
+                        "pretrain": {"wall_s": 7200.0, "env_steps": 3_600_000},
+                        "adapt": {"wall_s": 0.0, "env_steps": 10}}}
+    res = summarize(unseen_rows({"meta": [1.0, 2.0]}), info)
+    comp = res["compute"]
+    assert comp["meta-train"] == {"wall_s": 100.0, "env_steps": 50_000, "source": "run.json", "steps_per_s": 500.0}
+    assert comp["pretrain"]["steps_per_s"] == 500.0 and comp["adapt"]["steps_per_s"] is None
+    text = render_markdown(res, {}, Path("run"))
+    assert "| Phase | Wall time | Env steps | Steps/s | Source |" in text
+    assert "| meta-train | 100.0 s | 50,000 | 500.0 | run.json |" in text
+    assert "| pretrain | 2.00 h | 3,600,000 | 500.0 | run.json |" in text
+    assert "| adapt | 0.0 s | 10 | – | run.json |" in text

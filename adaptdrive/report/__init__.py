@@ -5,9 +5,11 @@ The input is ``run_dir/metrics.jsonl`` (one JSON object per line) and, when pres
 
 * adaptation episodes (``kind == "episode"``, ``phase == "adapt"``): one row per finished episode of
   test-time adaptation of one initialisation (``method``: meta, pre, rand) on one task of a group
-  (seen, unseen) for one seed;
+  (seen, unseen, validation) for one seed;
+* adaptation streams (``kind == "adapt-stream"``): one row per (method, group, task, seed) when its
+  adaptation ends, with its update counts (the test-time updates table);
 * training iterations (``kind == "iteration"``): meta-training and pretraining progress, used for the
-  training figure and the compute table.
+  training figure and the compute table (run.json's ``compute`` record wins where present).
 
 Every statistic is computed per (task, seed) pair first and then averaged over pairs, so a pair with
 many short episodes weighs as much as one with few long ones. Confidence intervals are two-sided 95%
@@ -63,14 +65,14 @@ from adaptdrive.report.stats import (
     paired_difference,
     t_critical,
 )
-from adaptdrive.report.summary import dumps_results, json_safe, run_settings, summarize
+from adaptdrive.report.summary import dumps_results, json_safe, run_settings, summarize, update_counts
 
 __all__ = [
     "AUC_STEPS", "DEFAULT_FEW_SHOT", "DEFAULT_STEPS_PER_UPDATE", "GROUPS", "LABELS", "METHODS",
     "adapt_episodes", "adaptation_curves", "area_under_curve", "build_report", "claim1", "claim2", "color",
     "decide", "dumps_results", "few_shot", "generalization_gaps", "json_safe", "label", "load_rows",
     "load_run_info", "make_figures", "make_grid", "mean_ci", "ordered", "pair_curve", "paired_difference",
-    "render_markdown", "run_settings", "summarize", "t_critical",
+    "render_markdown", "run_settings", "summarize", "t_critical", "update_counts",
 ]
 
 def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path:

@@ -47,7 +47,7 @@ def _read_jsonl(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
 
 
 def _dedupe(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Keep the last of rows logged twice (an episode or iteration replayed after a resume)."""
+    """Keep the last of rows logged twice (an episode, iteration or stream replayed after a resume)."""
     keyed: dict[tuple, dict[str, Any]] = {}
     order: list[tuple] = []
     for i, row in enumerate(rows):
@@ -56,6 +56,8 @@ def _dedupe(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                    row.get("seed"), row.get("env_steps"))
         elif row.get("kind") == "iteration":
             key = ("i", row.get("phase"), row.get("seed"), row.get("iteration"))
+        elif row.get("kind") == "adapt-stream":
+            key = ("s", row.get("method"), row.get("group"), row.get("task"), row.get("seed"))
         else:
             key = ("o", i)
         if key not in keyed:

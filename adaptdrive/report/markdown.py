@@ -1,4 +1,4 @@
-"""``report.md``: the claims, result tables, generalisation gap, few-shot table, compute and figures."""
+"""``report.md``: the claims, result tables, generalisation gap, few-shot table, update counts, compute, figures."""
 
 from __future__ import annotations
 
@@ -248,9 +248,30 @@ def _compute_md(summary: Mapping[str, Any]) -> list[str]:
     if not comp:
         return ["## Compute", "", "No compute record (no run.json compute, no iteration rows).", ""]
     body = [[phase, _fmt_duration(c["wall_s"]),
-             _fmt(None if c["env_steps"] is None else int(c["env_steps"])), c["source"]]
+             _fmt(None if c["env_steps"] is None else int(c["env_steps"])), _fmt(c.get("steps_per_s"), 1),
+             c["source"]]
             for phase, c in comp.items()]
-    return ["## Compute", ""] + _table(["Phase", "Wall time", "Env steps", "Source"], body) + [""]
+    return ["## Compute", ""] + _table(["Phase", "Wall time", "Env steps", "Steps/s", "Source"], body) + [""]
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{x * 100:,.1f}%"
+
+
+def _updates_md(summary: Mapping[str, Any]) -> list[str]:
+    counts = summary.get("updates") or {}
+    lines = ["## Test-time updates", ""]
+    if not counts:
+        return lines + ["No `adapt-stream` rows in metrics.jsonl (the run ended no adaptation stream, or predates "
+                        "them): no update counts.", ""]
+    lines += ["Mean over adaptation streams (one per task and seed): updates accepted; of all update attempts, the "
+              "fraction rejected (non-finite, or shrunk to nothing by the trust region) and the fraction shrunk to "
+              "nothing (no step); of the trust-region updates, the fraction whose step was shrunk at all (no-step "
+              "ones included; – without `adapt.max_kl`).", ""]
+    body = [[label(m), g, str(c["streams"]), _fmt(c["updates"], 1), _pct(c["rejected_fraction"]),
+             _pct(c["no_step_fraction"]), _pct(c["shrunk_fraction"])]
+            for m, groups in counts.items() for g, c in groups.items()]
+    return lines + _table(["Method", "Group", "Streams", "Updates", "Rejected", "No step", "Shrunk"], body) + [""]
 
 
 def _figures_md(figures: Mapping[str, str], summary: Mapping[str, Any]) -> list[str]:
@@ -268,5 +289,5 @@ def render_markdown(summary: Mapping[str, Any], figures: Mapping[str, str], run_
                     notes: Sequence[str] = ()) -> str:
     """report.md text from a :func:`summarize` result and the figures written."""
     parts = [_md_header(summary, run_dir, notes), _claims_md(summary), _results_md(summary), _gap_md(summary),
-             _few_shot_md(summary), _compute_md(summary), _figures_md(figures, summary)]
+             _few_shot_md(summary), _updates_md(summary), _compute_md(summary), _figures_md(figures, summary)]
     return "\n".join(line for part in parts for line in part)

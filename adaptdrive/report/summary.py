@@ -29,6 +29,8 @@ from adaptdrive.report.stats import (
 SUCCESS_AFTER: tuple[int, ...] = (0, 1, 10, 100, 500)
 MAX_CURVE_POINTS = 2000  # figure curves
 MAX_JSON_POINTS = 200  # curves stored in results.json
+#: Fields of an ``adapt-stream`` row the update-count table averages over streams.
+STREAM_FIELDS = ("updates", "rejected", "no_step", "rejected_fraction", "no_step_fraction", "shrunk_fraction")
 
 
 def _curve_json(curve: Mapping[str, Any], fields: Sequence[str] = ("grid", "mean", "lo", "hi", "n")
@@ -104,7 +106,11 @@ def _training(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str
 
 def _compute(run_info: Mapping[str, Any], training: Mapping[str, Any],
              episodes: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Compute per phase: run.json's record when present, else summed from the logged rows."""
+    """Compute per phase: run.json's record when present, else summed from the logged rows.
+
+    Returns:
+        ``{phase: {"wall_s", "env_steps", "steps_per_s", "source"}}`` (None where unknown).
+    """
     recorded = run_info.get("compute") or {}
     out = {}
     for phase, seeds in training.items():
@@ -119,6 +125,67 @@ def _compute(run_info: Mapping[str, Any], training: Mapping[str, Any],
     for phase, rec in recorded.items():
         if isinstance(rec, Mapping):
             out[phase] = {"wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps"), "source": "run.json"}
+    for phase in out.values():
+        phase["steps_per_s"] = _steps_per_s(phase)
+    return out
+
+
+def _steps_per_s(phase: Mapping[str, Any]) -> float | None:
+    wall, steps = phase.get("wall_s"), phase.get("env_steps")
+    if not isinstance(wall, (int, float)) or not isinstance(steps, (int, float)) or wall <= 0:
+        return None
+    return float(steps) / float(wall)
+
+
+def _number(row: Mapping[str, Any], key: str) -> float | None:
+    v = row.get(key)
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def stream_counts(row: Mapping[str, Any]) -> dict[str, float | None]:
+    """Update counts of one ``adapt-stream`` row, fractions derived where an older row lacks them.
+
+    Fractions of the update attempts (accepted + rejected): ``rejected_fraction`` (non-finite
+    updates plus trust-region steps shrunk to nothing) and ``no_step_fraction`` (those shrunk to
+    nothing); ``shrunk_fraction`` is the share of trust-region updates whose step was shrunk at all
+    (step scale < 1, the no-step ones included; None without ``adapt.max_kl``).
+    """
+    out = {k: _number(row, k) for k in STREAM_FIELDS}
+    upd, rej = out["updates"], out["rejected"]
+    attempts = upd + rej if upd is not None and rej is not None else None
+    for frac, count in (("rejected_fraction", "rejected"), ("no_step_fraction", "no_step")):
+        if out[frac] is None and attempts is not None and out[count] is not None:
+            out[frac] = out[count] / max(1.0, attempts)
+    return out
+
+
+def update_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Test-time update counts per method and group: the mean over streams of :func:`stream_counts`.
+
+    Args:
+        rows: Rows from :func:`load_rows`; the ``adapt-stream`` rows (one per method, group, task
+            and seed, logged when a stream ends) are used.
+
+    Returns:
+        ``{method: {group: {"streams", "updates", "rejected", "no_step", "rejected_fraction",
+        "no_step_fraction", "shrunk_fraction", "trust_region_streams"}}}``: each field the mean over
+        the streams that have it (None when none has), ``trust_region_streams`` the number of streams
+        with a ``shrunk_fraction``.
+    """
+    by: dict[tuple[str, str], list[dict[str, float | None]]] = defaultdict(list)
+    for row in rows:
+        if row.get("kind") == "adapt-stream" and row.get("method") is not None and row.get("group") is not None:
+            by[(str(row["method"]), str(row["group"]))].append(stream_counts(row))
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for m in ordered({m for m, _ in by}, METHODS):
+        for g in ordered({g for mm, g in by if mm == m}, GROUPS):
+            streams = by[(m, g)]
+            cell: dict[str, Any] = {"streams": len(streams)}
+            for key in STREAM_FIELDS:
+                vals = [s[key] for s in streams if s[key] is not None]
+                cell[key] = float(np.mean(vals)) if vals else None
+            cell["trust_region_streams"] = sum(1 for s in streams if s["shrunk_fraction"] is not None)
+            out.setdefault(m, {})[g] = cell
     return out
 
 
@@ -165,7 +232,8 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
             "adaptation": {m: {g: table[m][g] for g in groups if g in table[m]} for m in methods},
             "generalization_gap": gaps,
             "few_shot": few_shot(rows, cfg["few_shot_updates"]),
-            "training": training, "compute": _compute(run_info, training, episodes), "claims": claims}
+            "training": training, "compute": _compute(run_info, training, episodes),
+            "updates": update_counts(rows), "claims": claims}
 
 
 def json_safe(obj: Any) -> Any:
