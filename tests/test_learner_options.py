@@ -136,7 +136,7 @@ def test_make_gym_env_draws_tasks_per_episode_and_refuses_bad_input() -> None:
     seen = [t.name for t in load_taskset("point").seen]
     assert names == [seen[i % len(seen)] for i in range(3)]
     with pytest.raises(ConfigError, match="group"):
-        make_gym_env("point", group="validation")
+        make_gym_env("point", group="training")
     with pytest.raises(ConfigError, match="schedule"):
         make_gym_env("point", schedule="sometimes")
 

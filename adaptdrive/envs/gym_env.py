@@ -67,7 +67,7 @@ def make_gym_env(tasks: str | Sequence[DrivingTask] = "urban", *, group: str = "
 
     Args:
         tasks: a suite name (``urban``, ``point``, ...), a task YAML path, or a list of tasks.
-        group: with a suite or file: which group's tasks to draw (``seen`` or ``unseen``).
+        group: with a suite or file: which group's tasks to draw (``seen``, ``unseen`` or ``validation``).
         env: the env config (an :class:`~adaptdrive.envs.base.EnvConfig` or a dict of its keys,
             e.g. ``{"observation": "state"}``); its backend defaults to the suite's.
         seed: seeds the task draws (resets are seeded by the caller, as usual in gymnasium).
@@ -81,9 +81,11 @@ def make_gym_env(tasks: str | Sequence[DrivingTask] = "urban", *, group: str = "
 
     if isinstance(tasks, str):
         taskset = load_taskset(tasks)
-        if group not in ("seen", "unseen"):
-            raise ConfigError("group", group, "must be 'seen' or 'unseen'")
+        if group not in ("seen", "unseen", "validation"):
+            raise ConfigError("group", group, "must be 'seen', 'unseen' or 'validation'")
         task_list = taskset.group(group)
+        if not task_list:
+            raise ConfigError("group", group, f"task set {taskset.name!r} has no {group} tasks")
         backend = taskset.backend
     else:
         task_list, backend = list(tasks), None
