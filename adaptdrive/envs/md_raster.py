@@ -14,10 +14,13 @@ step. This module makes the same (H, W, C) view without pygame on the step path:
   does (its polygon fill, :class:`PolygonRows`, and its fixed-point bilinear rotozoom, only
   around each box); then the past ego positions and the stacked traffic frames.
 
-Measured against MetaDrive's renderer (``tests/test_md_raster.py``,
-``benchmarks/raster_parity.py``): past positions and traffic frames are identical, the road's
-drawn pixels agree to IoU 0.98-1.0, and its blended pixels differ by 1-2 gray levels (OpenCV's
-bilinear rounds where pygame's floors).
+Measured against MetaDrive's renderer on the urban tasks (``tests/test_md_raster.py``,
+``benchmarks/raster_parity.py``): past positions identical; traffic frames light the same pixels
+(identical values in 93-100 % of frames, else a pixel or two off by under one gray level); the
+road's drawn pixels agree to IoU 0.98-1.0 per frame, its blended pixels differing by 1-2 gray
+levels (OpenCV's bilinear rounds where pygame's floors). Cost per step, same process, SCX map,
+traffic 0.1, 64 px, loaded 2-core machine: 0.5-0.8 ms here (plus 0.1 ms to list the vehicles)
+against 2.7-3.8 ms for MetaDrive's ``observe``.
 
 Channels, as MetaDrive makes them (uint8 with ``norm_pixel=False``: the road's gray cast to uint8
 and *then* doubled, route 126, lane lines 70; float32 in [0, 1] with ``norm_pixel=True``: gray /
@@ -419,7 +422,7 @@ class TopDownRaster:
         self._fresh = True
 
     def render(self, ego_xy: Any, heading: float, boxes: np.ndarray) -> np.ndarray:
-        """The (H, W, C) uint8 view around the ego (MetaDrive's layout, before any transpose).
+        """The (H, W, C) view around the ego (MetaDrive's layout and values, before any transpose).
 
         Args:
             ego_xy: the ego's world position (m).
