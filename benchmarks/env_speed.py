@@ -1,14 +1,18 @@
 """Steps per second of one MetaDrive env in its own worker process.
 
-Each configuration (observation size x traffic density) runs in a fresh ``spawn`` worker process,
-one at a time, so the numbers are for a single env with the machine otherwise as it is. Episodes
-use the task's horizon and are reset when they end; env step time (``steps_per_s``), reset time
-and the time to compute actions (IDM expert or random) are reported apart.
+Each configuration (observation size x traffic density x top-down renderer) runs in a fresh
+``spawn`` worker process, one at a time, so the numbers are for a single env with the machine
+otherwise as it is. Episodes use the task's horizon and are reset when they end; env step time
+(``steps_per_s``), reset time and the time to compute actions (IDM expert or random) are reported
+apart. With several ``--rasters`` the renderers alternate, ``--rounds`` times, so that a change in
+the machine's load hits both; ``summary`` gives each one's median steps/s and the ratio to the first.
 
 Usage::
 
     python benchmarks/env_speed.py                      # 64/84 px x density 0.05/0.1, IDM, 400 steps
     python benchmarks/env_speed.py --policy random --steps 300 --out benchmarks/results/env_speed.json
+    python benchmarks/env_speed.py --sizes 64 --densities 0.1 --rasters metadrive adaptdrive --rounds 3 \\
+        --out benchmarks/results/raster_speed.json      # adaptdrive's raster vs MetaDrive's, side by side
 """
 
 from __future__ import annotations
@@ -17,13 +21,19 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import platform
+import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-def _worker(obs_size: int, density: float, steps: int, horizon: int, policy: str, blocks: str, seed: int) -> dict[str, Any]:
+from _common import write_result  # noqa: E402
+
+
+def _worker(obs_size: int, density: float, steps: int, horizon: int, policy: str, blocks: str, seed: int,
+            raster: str = "metadrive") -> dict[str, Any]:
     import warnings
 
     import numpy as np
@@ -33,7 +43,7 @@ def _worker(obs_size: int, density: float, steps: int, horizon: int, policy: str
     from adaptdrive.tasks import DrivingTask
 
     t0 = time.perf_counter()
-    env = make_env(EnvConfig(backend="metadrive", obs_size=obs_size))  # type: ignore[arg-type]
+    env = make_env(EnvConfig(backend="metadrive", obs_size=obs_size, raster=raster))  # type: ignore[arg-type]
     env.set_task(DrivingTask.from_dict({"name": "bench", "map": {"blocks": blocks, "seed": seed},
                                         "traffic": {"vehicle_density": density}, "horizon": horizon}))
     env.reset(seed=0)
@@ -59,7 +69,7 @@ def _worker(obs_size: int, density: float, steps: int, horizon: int, policy: str
             reset_time += time.perf_counter() - t
             resets += 1
     env.close()
-    return {"obs_size": obs_size, "traffic_density": density, "policy": policy, "blocks": blocks, "horizon": horizon,
+    return {"raster": raster, "obs_size": obs_size, "traffic_density": density, "policy": policy, "blocks": blocks, "horizon": horizon,
             "steps": steps, "step_seconds": round(step_time, 3), "steps_per_s": round(steps / step_time, 1),
             "steps_per_s_with_resets": round(steps / (step_time + reset_time), 1),
             "steps_per_s_with_policy_and_resets": round(steps / (step_time + reset_time + policy_time), 1),
@@ -90,11 +100,29 @@ def _spawned(args: tuple[Any, ...], timeout: float) -> dict[str, Any]:
             proc.kill()
 
 
+def summarize(results: list[dict[str, Any]], rasters: list[str]) -> list[dict[str, Any]]:
+    """Median steps/s per (size, density, raster) and each raster's ratio to the first one."""
+    rows = []
+    for key in sorted({(r["obs_size"], r["traffic_density"]) for r in results if "error" not in r}):
+        runs = {ras: [r["steps_per_s"] for r in results if "error" not in r and (r["obs_size"], r["traffic_density"]) == key
+                      and r["raster"] == ras] for ras in rasters}
+        med = {ras: statistics.median(v) for ras, v in runs.items() if v}
+        row: dict[str, Any] = {"obs_size": key[0], "traffic_density": key[1], "steps_per_s_runs": runs,
+                               "steps_per_s_median": med}
+        if rasters[0] in med:
+            row[f"ratio_to_{rasters[0]}"] = {ras: round(v / med[rasters[0]], 3) for ras, v in med.items()}
+        rows.append(row)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the benchmark; print (and with ``--out`` write) the JSON result."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[64, 84], help="observation sizes")
     p.add_argument("--densities", type=float, nargs="+", default=[0.05, 0.1], help="traffic densities")
+    p.add_argument("--rasters", nargs="+", default=["metadrive"], choices=["metadrive", "adaptdrive"],
+                   help="top-down renderers (env.raster), run alternately")
+    p.add_argument("--rounds", type=int, default=1, help="runs of each renderer per configuration")
     p.add_argument("--steps", type=int, default=400, help="env steps per configuration")
     p.add_argument("--horizon", type=int, default=300, help="task horizon (episodes reset when they end)")
     p.add_argument("--policy", choices=["idm", "random"], default="idm", help="IDM expert or uniform random actions")
@@ -103,20 +131,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--timeout", type=float, default=300.0, help="seconds one configuration may take")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = p.parse_args(argv)
+    load_start = [round(x, 2) for x in os.getloadavg()]
     results = []
     for size in args.sizes:
         for density in args.densities:
-            results.append(_spawned((size, density, args.steps, args.horizon, args.policy, args.blocks, args.seed),
-                                    timeout=args.timeout))
-    out = {"benchmark": "env_speed", "backend": "metadrive", "results": results,
-           "machine": {"cpus": os.cpu_count(), "load_avg_1m_at_end": round(os.getloadavg()[0], 2),
-                       "python": platform.python_version(), "platform": platform.platform()},
+            for _ in range(args.rounds):
+                for raster in args.rasters:
+                    results.append(_spawned((size, density, args.steps, args.horizon, args.policy, args.blocks,
+                                             args.seed, raster), timeout=args.timeout))
+    out = {"backend": "metadrive", "summary": summarize(results, args.rasters), "results": results,
+           "uname": " ".join(os.uname()), "nproc": os.cpu_count(), "loadavg_1_5_15_at_start": load_start,
            "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}}
-    text = json.dumps(out, indent=2)
-    print(text)
+    print(json.dumps(out, indent=2))
     if args.out is not None:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+        print(f"wrote {write_result('env_speed', out, str(args.out))}")
     return out
 
 

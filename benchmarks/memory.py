@@ -11,6 +11,7 @@ Usage::
     python benchmarks/memory.py                 # point backend, 1,000 episodes
     python benchmarks/memory.py --quick         # 200 episodes
     python benchmarks/memory.py --backend metadrive --episodes 60
+    python benchmarks/memory.py --backend metadrive --raster adaptdrive --episodes 1000 --horizon 20
 """
 
 from __future__ import annotations
@@ -73,7 +74,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     episodes, collects, peak, samples = 0, 0, (0.0, 0.0, 0.0), []
     at_10: dict[str, float] | None = None
     t0 = time.perf_counter()
-    with ProcessSampler(EnvConfig(backend=args.backend), num_workers=args.workers, seed=0, step_timeout=120) as s:
+    cfg = EnvConfig(backend=args.backend, raster=args.raster)
+    with ProcessSampler(cfg, num_workers=args.workers, seed=0, step_timeout=120) as s:
         while episodes < args.episodes:
             batch: list[DrivingTask] = [next(tasks) for _ in range(args.workers)]
             segs = s.collect(act, batch, args.horizon, envs_per_task=1, seed=collects)
@@ -90,7 +92,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     end = {"episodes": episodes, "peak_total_mb": peak[0], "learner_mb": peak[1], "children_mb": peak[2]}
     if at_10 is None:
         raise RuntimeError("fewer than 10 episodes collected; raise --episodes")
-    return {"settings": {"backend": args.backend, "workers": args.workers, "horizon": args.horizon,
+    return {"settings": {"backend": args.backend, "raster": args.raster, "workers": args.workers, "horizon": args.horizon,
                          "episodes": args.episodes, "task_switch": "every collection",
                          "distinct_maps": "new map seed per task" if args.maps == 0 else args.maps},
             "after_10": at_10, "after_all": end, "growth_mb": end["peak_total_mb"] - at_10["peak_total_mb"],
@@ -101,6 +103,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--backend", choices=("point", "metadrive"), default="point", help="env backend")
+    p.add_argument("--raster", choices=("metadrive", "adaptdrive"), default="metadrive",
+                   help="MetaDrive top-down renderer (env.raster)")
     p.add_argument("--workers", type=int, default=2, help="worker processes")
     p.add_argument("--episodes", type=int, default=None, help="episodes in all (default point 1000, metadrive 100)")
     p.add_argument("--horizon", type=int, default=None, help="episode horizon = steps per collection (point 20, metadrive 60)")
@@ -119,7 +123,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     res = run(args)
-    path = write_result("memory" if args.backend == "point" else f"memory_{args.backend}", res, args.out)
+    name = "memory" if args.backend == "point" else f"memory_{args.backend}"
+    path = write_result(name if args.raster == "metadrive" else f"{name}_raster_{args.raster}", res, args.out)
     a, b = res["after_10"], res["after_all"]
     print(f"peak RSS after {a['episodes']} episodes: {a['peak_total_mb']:.1f} MB "
           f"(learner {a['learner_mb']:.1f}, children {a['children_mb']:.1f}); after {b['episodes']}: "
