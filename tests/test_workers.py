@@ -205,12 +205,6 @@ def test_factory_kinds(monkeypatch: pytest.MonkeyPatch) -> None:
         make_sampler(POINT, SamplerConfig(kind="ray", num_workers=1), seed=0)
 
 
-def blind_act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Actions that do not look at the observation (throttle 0.5, steering by task)."""
-    a = np.stack([0.1 * np.sin(task_ids), np.full(len(obs), 0.5)], 1).astype(np.float32)
-    return a, {}
-
-
 @pytest.fixture(scope="module")
 def metadrive_collections() -> dict[str, tuple[list, list]]:
     """Per actor function, two seeded collections of MetaDrive in the same two worker processes.
@@ -220,8 +214,7 @@ def metadrive_collections() -> dict[str, tuple[list, list]]:
     task = dataclasses.replace(load_taskset("urban").train_tasks[0], horizon=50)
     out = {}
     with ProcessSampler(EnvConfig(backend="metadrive"), num_workers=2, seed=0, step_timeout=120) as s:
-        for name, fn in (("act", act), ("blind", blind_act)):
-            out[name] = (s.collect(fn, [task, task], 20, seed=0), s.collect(fn, [task, task], 20, seed=0))
+        out["act"] = (s.collect(act, [task, task], 20, seed=0), s.collect(act, [task, task], 20, seed=0))
         assert s.restarts == 0
     return out
 
@@ -236,25 +229,6 @@ def test_metadrive_two_workers_collect(metadrive_collections: dict[str, tuple[li
 
 
 @pytest.mark.metadrive
-def test_metadrive_collection_replays_in_the_same_workers_but_the_first_trail(
-        metadrive_collections: dict[str, tuple[list, list]]) -> None:
-    """With actions blind to the view, a seeded collection replays exactly, but for one channel of one frame.
-
-    That frame is the first observation after a reset, whose past-positions channel (1) still
-    shows the previous episode's last positions in MetaDrive 0.4.3 (docs/metadrive.md).
-    """
-    first, again = metadrive_collections["blind"]
-    for x, y in zip(first, again, strict=True):
-        for name in ("actions", "rewards", "terminated", "truncated", "last_obs"):
-            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
-        np.testing.assert_array_equal(x.obs[1:], y.obs[1:])
-        np.testing.assert_array_equal(np.delete(x.obs[0], 1, axis=1), np.delete(y.obs[0], 1, axis=1))
-        assert x.episodes == y.episodes
-
-
-@pytest.mark.metadrive
-@pytest.mark.xfail(strict=True, reason="MetaDrive 0.4.3 draws the previous episode's last positions into the "
-                   "past-positions channel of the first observation after a reset (docs/metadrive.md)")
 def test_metadrive_collection_replays_in_the_same_workers(metadrive_collections: dict[str, tuple[list, list]]) -> None:
     first, again = metadrive_collections["act"]
     assert_same(again, first)

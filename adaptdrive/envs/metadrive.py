@@ -385,10 +385,7 @@ class MetaDriveEnv(gym.Env):
             raise RuntimeError("a MetaDrive engine is already running in this process; MetaDrive allows one "
                                "engine per process: run each MetaDriveEnv in its own worker process")
         _freeze_gc_once(self.FREEZE_GC and self.REBUILD)
-        from adaptdrive.envs import md_raster  # cfg.raster picks the top-down renderer
-
-        env_class = md_raster.env_class(_md_class(self.cfg.observation), self.cfg)
-        self._md = env_class(metadrive_config(self.cfg, sim, self._plan.dynamics))
+        self._md = _md_class(self.cfg.observation)(metadrive_config(self.cfg, sim, self._plan.dynamics))
         self._built = sim
         self._builds += 1
 
@@ -488,6 +485,7 @@ class MetaDriveEnv(gym.Env):
                 self._reconfigure(plan.sim)
             self._md.config["agent_configs"]["default_agent"].update(plan.dynamics)
         scenario = self._route_seed()
+        self._forget_past_positions()
         md_obs, md_info = self._md.reset(seed=scenario)
         self._scenario_seed = scenario
         self._apply_behaviour()
@@ -503,6 +501,18 @@ class MetaDriveEnv(gym.Env):
         info = self.tracker.reset(self._events(md_info))
         info.update(task=self.task.name, task_fields=dict(self._fields), metadrive_seed=scenario)
         return self._obs(md_obs), info
+
+    def _forget_past_positions(self) -> None:
+        """Empty MetaDrive's past-position stack before a reset draws the first view.
+
+        MetaDrive 0.4.3 renders the first view of an episode before it clears that stack, so the
+        previous episode's last positions showed in channel 1 and a collection did not replay
+        in the same workers (tests/test_workers.py).
+        """
+        for obs in getattr(self._md, "observations", {}).values():
+            stack = getattr(obs, "stack_past_pos", None)
+            if stack is not None:
+                stack.clear()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Advance 0.1 s (5 physics steps of 0.02 s).
