@@ -135,7 +135,7 @@ def record_episode(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out
     for t, (pic, terms, r) in enumerate(frames):
         total += r if t < len(frames) - 1 else 0.0
         lines = [f"{task.name}  t={t}", f"reward {r:+.2f}  total {total:+.1f}"]
-        lines += [f"{k:9s}{v:+.3f}" for k, v in terms.items()]
+        lines += [f"{k:9s}{v:+.3f}" for k, v in terms.items() if abs(v) > 1e-6 and k != "progress"]
         pictures.append(_overlay(pic, lines))
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".gif":
