@@ -385,7 +385,10 @@ class MetaDriveEnv(gym.Env):
             raise RuntimeError("a MetaDrive engine is already running in this process; MetaDrive allows one "
                                "engine per process: run each MetaDriveEnv in its own worker process")
         _freeze_gc_once(self.FREEZE_GC and self.REBUILD)
-        self._md = _md_class(self.cfg.observation)(metadrive_config(self.cfg, sim, self._plan.dynamics))
+        from adaptdrive.envs import md_raster  # cfg.raster picks the top-down renderer
+
+        env_class = md_raster.env_class(_md_class(self.cfg.observation), self.cfg)
+        self._md = env_class(metadrive_config(self.cfg, sim, self._plan.dynamics))
         self._built = sim
         self._builds += 1
 
