@@ -21,6 +21,8 @@ def machine_info() -> dict[str, Any]:
     """CPU, cores (and those this process may use), memory, load, Python and library versions."""
     info: dict[str, Any] = {"platform": platform.platform(), "python": platform.python_version(),
                             "cpu": _cpu_model(), "cpu_count": os.cpu_count()}
+    if hasattr(os, "uname"):
+        info["uname"] = " ".join(os.uname())  # as `uname -a` prints it
     if hasattr(os, "sched_getaffinity"):
         info["cpus_usable"] = len(os.sched_getaffinity(0))
     if hasattr(os, "getloadavg"):
