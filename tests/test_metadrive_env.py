@@ -16,6 +16,7 @@ import pytest
 from adaptdrive.envs import offline
 from adaptdrive.envs.base import EnvConfig
 from adaptdrive.envs.metadrive import NOMINAL_DYNAMICS, plan_task, route_matches
+from adaptdrive.envs.reward import TERMS
 from adaptdrive.errors import ConfigError
 from adaptdrive.tasks import DrivingTask
 
@@ -274,7 +275,7 @@ def test_idm_expert_reaches_the_target_and_terms_add_up(sim: dict) -> None:
     idm = sim["checks"]["idm"]
     assert idm["success"] and idm["terminated"] and not idm["truncated"], idm
     assert idm["route_completion"] >= 0.95 and idm["episode_reward"] > 100
-    assert idm["n_terms"] == 7 and idm["worst_term_gap"] < 1e-9
+    assert idm["n_terms"] == len(TERMS) and idm["worst_term_gap"] < 1e-9
     assert idm["missing_keys"] == []
 
 
