@@ -91,7 +91,8 @@ class EnvConfig:
                                                "target or on a collision; see README 'Episode end and reward')")
     obs_size: Literal[64, 84] = field(64, doc="top-down observation side in pixels")
     frame_stack: int = field(3, doc="number of traffic frames stacked in the observation", ge=1, le=8)
-    top_down_distance: float = field(30.0, doc="metres covered by the top-down view", gt=5, le=200)
+    top_down_distance: float = field(30.0, doc="top-down view: metres from the ego to the view's edge (MetaDrive's 'distance' is a radius: "
+                                                      "30 m gives a view about 60 m across)", gt=5, le=200)
     raster: Literal["metadrive", "adaptdrive"] = field(
         "metadrive", doc="which top-down renderer (MetaDrive backend): metadrive (its pygame TopDownMultiChannel) or "
                          "adaptdrive (the same view with numpy + OpenCV, adaptdrive/envs/md_raster.py; faster)")
