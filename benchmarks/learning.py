@@ -7,7 +7,8 @@ Methods, each on the `urban` suite's seen tasks with the same env, reward and en
   step on each task (MAML's post-adaptation test) and before it;
 * ``sb3``: Stable-Baselines3 PPO (what a user would pick instead) on ``adaptdrive.make_gym_env``,
   a task drawn per episode, 2 ``SubprocVecEnv`` workers, MLP 256x256;
-* ``pre-cnn``: Pre-RL on the 64 px top-down raster with the CNN (the paper's observation).
+* ``pre-cnn``: Pre-RL on the 64 px top-down view with the CNN (the paper's observation), drawn by
+  adaptdrive's raster (``env.raster: adaptdrive``: the same frames as MetaDrive's, 2x the env steps/s).
 
 Every method is evaluated by the same procedure (:func:`adaptdrive.learn.evaluate.evaluate_act`):
 one mean-action episode per seen task every ``--eval-every`` env steps. Each method's run lives
@@ -43,7 +44,7 @@ OVERRIDES: dict[str, list[str]] = {
     "pre": [],
     "meta": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
              "inner.omega=0.05", "meta.beta=0.0003"],
-    "pre-cnn": ["env.observation=topdown", "sampler.learn_threads=0"],
+    "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "sampler.learn_threads=0"],
 }
 
 
