@@ -44,7 +44,7 @@ OVERRIDES: dict[str, list[str]] = {
     "pre": [],
     "meta": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
              "inner.omega=0.05", "meta.beta=0.0003"],
-    "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "sampler.learn_threads=0"],
+    "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive"],
 }
 
 
