@@ -137,7 +137,7 @@ class RawPool:
 
 def make_policy(obs_shape: tuple[int, int, int], num_workers: int, kind: str = "cnn",
                 threads: int = 0) -> tuple[Any, dict[str, float]]:
-    """The project's CNN policy as an ActFn (a same-shaped stand-in if it is not there), timed.
+    """The project's policy as an ActFn (CNN for the view, MLP for the state; a stand-in CNN if absent), timed.
 
     ``kind="random"`` gives uniform random actions instead (no inference cost): the ratio then
     measures the sampler's own machinery (IPC, lockstep waits) alone.
@@ -215,7 +215,7 @@ def build_samplers(args: argparse.Namespace, env_cfg: EnvConfig) -> dict[str, An
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    env_cfg = EnvConfig(backend=args.backend, obs_size=args.obs_size)
+    env_cfg = EnvConfig(backend=args.backend, obs_size=args.obs_size, observation=args.observation, raster=args.raster)
     task = bench_task(args.backend, args.traffic)
     n, steps = args.workers, args.steps
     t0 = time.perf_counter()
@@ -263,7 +263,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return {"settings": {"backend": args.backend, "workers": n, "obs_size": args.obs_size, "traffic": args.traffic,
                          "sampler": args.sampler, "steps_per_worker_per_round": steps, "rounds": args.rounds,
                          "policy": timing["source"], "torch_threads": _threads(), "modes": args.modes,
-                         "raw_actions": args.raw_actions},
+                         "raw_actions": args.raw_actions, "observation": args.observation, "raster": args.raster},
             "startup_s": round(startup, 2), "steps_per_s": rates, "median_steps_per_s": med,
             "ratio_to_raw": {m: med[m] / med["raw"] for m in samplers},
             # sampler / raw of the same round (neighbours in time share the load), median over rounds
@@ -291,6 +291,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--backend", choices=("point", "metadrive"), default="metadrive", help="env backend")
     p.add_argument("--workers", type=int, default=2, help="worker processes N (raw children and sampler workers)")
     p.add_argument("--obs-size", type=int, choices=(64, 84), default=64, help="top-down observation side")
+    p.add_argument("--observation", choices=("topdown", "state"), default="topdown",
+                   help="topdown (CNN policy) or state (the 259-d vector, MLP policy)")
+    p.add_argument("--raster", choices=("metadrive", "adaptdrive"), default="metadrive", help="top-down renderer")
     p.add_argument("--traffic", type=float, default=0.1, help="MetaDrive traffic density")
     p.add_argument("--sampler", choices=("local", "ray"), default="local", help="ProcessSampler or RaySampler")
     p.add_argument("--modes", default=None,
