@@ -90,3 +90,34 @@ def episode_record(info: dict[str, Any], task: DrivingTask) -> dict[str, Any]:
     rec["task"] = task.name
     rec["terms"] = info.get("episode_terms", {})
     return rec
+
+
+def assemble(task: DrivingTask, obs: list, acts: list, rews: list, terms: list, truncs: list,
+             extras: list[dict[str, np.ndarray]], last_obs: np.ndarray,
+             finals: dict[tuple[int, int], np.ndarray], episodes: list[dict]) -> Segment:
+    """Stack per-step lists (each row: (E, ...)) into a time-major :class:`Segment`."""
+    keys = extras[0].keys() if extras else []
+    return Segment(task=task, obs=np.stack(obs), actions=np.stack(acts).astype(np.float32),
+                   rewards=np.asarray(rews, np.float32), terminated=np.asarray(terms, bool),
+                   truncated=np.asarray(truncs, bool), last_obs=last_obs, final_obs=finals,
+                   extras={k: np.stack([e[k] for e in extras]) for k in keys}, episodes=episodes)
+
+
+def merge_envs(segs: list[Segment]) -> Segment:
+    """Concatenate segments of one task along the env axis."""
+    if len(segs) == 1:
+        return segs[0]
+    finals: dict[tuple[int, int], np.ndarray] = {}
+    offset = 0
+    for s in segs:
+        for (t, e), v in s.final_obs.items():
+            finals[(t, e + offset)] = v
+        offset += s.obs.shape[1]
+    return Segment(task=segs[0].task, obs=np.concatenate([s.obs for s in segs], 1),
+                   actions=np.concatenate([s.actions for s in segs], 1),
+                   rewards=np.concatenate([s.rewards for s in segs], 1),
+                   terminated=np.concatenate([s.terminated for s in segs], 1),
+                   truncated=np.concatenate([s.truncated for s in segs], 1),
+                   last_obs=np.concatenate([s.last_obs for s in segs], 0), final_obs=finals,
+                   extras={k: np.concatenate([s.extras[k] for s in segs], 1) for k in segs[0].extras},
+                   episodes=[ep for s in segs for ep in s.episodes])

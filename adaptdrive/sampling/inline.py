@@ -12,7 +12,7 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import ConfigError
-from adaptdrive.sampling.base import ActFn, Segment, episode_record, reset_seed
+from adaptdrive.sampling.base import ActFn, Segment, assemble, episode_record, merge_envs, reset_seed
 from adaptdrive.tasks import DrivingTask
 
 
@@ -61,17 +61,6 @@ class EnvSlot:
             obs, _ = self.env.reset(seed=self.next_seed())
         self.obs = obs
         return obs, float(r), bool(term), bool(trunc), info, final
-
-
-def assemble(task: DrivingTask, obs: list, acts: list, rews: list, terms: list, truncs: list,
-             extras: list[dict[str, np.ndarray]], last_obs: np.ndarray,
-             finals: dict[tuple[int, int], np.ndarray], episodes: list[dict]) -> Segment:
-    """Stack per-step lists (each row: (E, ...)) into a time-major :class:`Segment`."""
-    keys = extras[0].keys() if extras else []
-    return Segment(task=task, obs=np.stack(obs), actions=np.stack(acts).astype(np.float32),
-                   rewards=np.asarray(rews, np.float32), terminated=np.asarray(terms, bool),
-                   truncated=np.asarray(truncs, bool), last_obs=last_obs, final_obs=finals,
-                   extras={k: np.stack([e[k] for e in extras]) for k in keys}, episodes=episodes)
 
 
 class InlineSampler:
@@ -135,23 +124,3 @@ class InlineSampler:
         for s in self.slots:
             s.env.close()
         self.slots = []
-
-
-def merge_envs(segs: list[Segment]) -> Segment:
-    """Concatenate segments of one task along the env axis."""
-    if len(segs) == 1:
-        return segs[0]
-    finals: dict[tuple[int, int], np.ndarray] = {}
-    offset = 0
-    for s in segs:
-        for (t, e), v in s.final_obs.items():
-            finals[(t, e + offset)] = v
-        offset += s.obs.shape[1]
-    return Segment(task=segs[0].task, obs=np.concatenate([s.obs for s in segs], 1),
-                   actions=np.concatenate([s.actions for s in segs], 1),
-                   rewards=np.concatenate([s.rewards for s in segs], 1),
-                   terminated=np.concatenate([s.terminated for s in segs], 1),
-                   truncated=np.concatenate([s.truncated for s in segs], 1),
-                   last_obs=np.concatenate([s.last_obs for s in segs], 0), final_obs=finals,
-                   extras={k: np.concatenate([s.extras[k] for s in segs], 1) for k in segs[0].extras},
-                   episodes=[ep for s in segs for ep in s.episodes])

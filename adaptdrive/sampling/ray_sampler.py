@@ -47,8 +47,8 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import AdaptdriveError, BackendUnavailable, ConfigError, WorkerError
-from adaptdrive.sampling.base import ActFn, Segment, episode_record
-from adaptdrive.sampling.inline import EnvSlot, assemble, merge_envs
+from adaptdrive.sampling.base import ActFn, Segment, assemble, episode_record, merge_envs
+from adaptdrive.sampling.inline import EnvSlot
 from adaptdrive.tasks import DrivingTask
 
 log = logging.getLogger(__name__)

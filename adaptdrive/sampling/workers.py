@@ -60,8 +60,7 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import ConfigError, UserError, WorkerError
-from adaptdrive.sampling.base import ActFn, Segment, episode_record, reset_seed
-from adaptdrive.sampling.inline import assemble, merge_envs
+from adaptdrive.sampling.base import ActFn, Segment, assemble, episode_record, merge_envs, reset_seed
 from adaptdrive.tasks import DrivingTask
 
 log = logging.getLogger(__name__)
