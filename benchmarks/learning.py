@@ -225,11 +225,24 @@ def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> in
             c["best_success"] = max(s)
             c["final_success"] = s[-1]
             c["final_env_steps"] = c["curve"]["env_steps"][-1]
+            c["mean_success_last_4_evals"] = sum(s[-4:]) / len(s[-4:])  # one episode per task: evals flicker
+            c["success_at"] = success_at(c["curve"])
     name = "learning_quick" if args.quick else "learning"
     path = write_result(name, data)
     plot(data, RESULTS / f"{name}.png")
     print(f"wrote {path}")
     return 0
+
+
+def success_at(curve: dict[str, list], marks: tuple[int, ...] = (102_400, 204_800, 256_000, 512_000, 1_000_000)
+               ) -> dict[str, float]:
+    """Mean success of the evaluations up to each mark (within the last 4 of them), for equal-steps comparisons."""
+    out = {}
+    for m in marks:
+        s = [v for x, v in zip(curve["env_steps"], curve["success_rate"], strict=True) if x <= m]
+        if s and curve["env_steps"][-1] >= m:
+            out[str(m)] = sum(s[-4:]) / len(s[-4:])
+    return out
 
 
 def plot(data: dict[str, Any], out: Path) -> None:
