@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from test_td import flags as _flags  # noqa: E402
 
 from adaptdrive import make_gym_env
 from adaptdrive.config import InnerConfig, ModelConfig, PretrainConfig
@@ -22,13 +23,6 @@ from adaptdrive.sampling.inline import InlineSampler
 from adaptdrive.tasks import load_taskset
 
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def _flags(T: int, *idx: int) -> torch.Tensor:
-    f = torch.zeros(T, 1, dtype=torch.bool)
-    for i in idx:
-        f[i] = True
-    return f
 
 
 def _gae_reference(r, v, boot, term, trunc, gamma, lam):

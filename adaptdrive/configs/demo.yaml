@@ -3,7 +3,8 @@
 # state observation with MLPs, GAE targets, Pre-RL reusing each batch PPO-style, MetaDrive's
 # terminal reward values): meta-trains (50k env steps), pretrains on the same budget, adapts
 # Meta-RL, Pre-RL and Rand-RL on 2 unseen and 2 seen tasks, writes the report, and records one
-# mean-action episode of the Pre-RL policy on a seen task as a GIF into it. Wall time: see README.
+# mean-action episode of the Pre-RL policy on a seen task as a GIF into it. Measured 6 min 5 s on
+# the 2-core machine (2026-12-16, quiet, venv present; README).
 tasks: urban
 seeds: [0]
 env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}
