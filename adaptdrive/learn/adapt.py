@@ -27,7 +27,7 @@ import torch
 
 from adaptdrive.config import AdaptConfig, InnerConfig
 from adaptdrive.errors import ConfigError
-from adaptdrive.learn.common import UpdateGuard, derive_seeds, global_norm, params_finite, set_lr
+from adaptdrive.learn.common import UpdateGuard, derive_seeds, global_norm, leaf_copies, params_finite, set_lr
 from adaptdrive.learn.inner import actor_critic_losses, inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, gaussian_kl_of, make_act_fn, policy_mean_log_std
 from adaptdrive.sampling.base import Sampler, Segment
@@ -49,16 +49,12 @@ class AdaptResult:
     phi: Params = field(default_factory=dict)
 
 
-def _leaves(params: Params) -> Params:
-    return {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
-
-
 class _Updater:
     """One test-time update per segment: the inner SGD rule, or Adam."""
 
     def __init__(self, nets: Networks, theta: Params, phi: Params, inner: InnerConfig, adapt: AdaptConfig) -> None:
         self.nets, self.inner, self.adapt = nets, inner, adapt
-        self.theta, self.phi = _leaves(theta), _leaves(phi)
+        self.theta, self.phi = leaf_copies(theta), leaf_copies(phi)
         self.lr = adapt.lr if adapt.lr > 0 else inner.alpha
         self.critic_lr = adapt.critic_lr if adapt.critic_lr > 0 else inner.omega
         self.rule = dataclasses.replace(inner, alpha=self.lr, omega=self.critic_lr)
@@ -86,7 +82,7 @@ class _Updater:
             if self.adapt.max_kl > 0:
                 new_t, info["kl"], info["step_scale"] = trust_region_step(
                     self.nets, {k: v.detach() for k, v in self.theta.items()}, new_t, b.obs, self.adapt.max_kl)
-            self.theta, self.phi = _leaves(new_t), _leaves(new_p)
+            self.theta, self.phi = leaf_copies(new_t), leaf_copies(new_p)
             return info
         opt_t, opt_p = self.opts
         set_lr(opt_t, self.lr * scale)
@@ -273,7 +269,7 @@ def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sample
     seeds = derive_seeds(seed, (steps + 1) * (eval_segments + 1) + 1)
     gen = torch.Generator(device=nets.device)
     gen.manual_seed(seeds[-1])
-    cur = [(_leaves(theta), _leaves(phi)) for _ in tasks]
+    cur = [(leaf_copies(theta), leaf_copies(phi)) for _ in tasks]
     out: list[float] = []
     c = 0
     for j in range(steps + 1):
@@ -292,6 +288,6 @@ def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sample
         nxt = []
         for (th, ph), s in zip(cur, segs, strict=False):
             res = inner_step(nets, th, ph, segment_tensors(s, nets), inner)
-            nxt.append((_leaves(res.theta), _leaves(res.phi)))
+            nxt.append((leaf_copies(res.theta), leaf_copies(res.phi)))
         cur = nxt
     return out

@@ -52,6 +52,11 @@ def params_finite(params: Params) -> bool:
     return all(bool(torch.isfinite(v).all()) for v in params.values())
 
 
+def leaf_copies(params: Params) -> Params:
+    """Detached copies of a parameter dict as new autograd leaves (the start of an adaptation)."""
+    return {k: v.detach().clone().requires_grad_(True) for k, v in params.items()}
+
+
 def set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
     """Set the learning rate of every parameter group."""
     for g in opt.param_groups:

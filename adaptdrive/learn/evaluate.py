@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from adaptdrive.config import InnerConfig
-from adaptdrive.learn.common import derive_seeds
+from adaptdrive.learn.common import derive_seeds, leaf_copies
 from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.sampling.base import ActFn, Sampler
@@ -84,9 +84,7 @@ def evaluate_adapted(nets: Networks, theta: Params, phi: Params, sampler: Sample
         segs = sampler.collect(act, list(tasks), inner.segment_steps, envs_per_task=1, seed=seeds[step])
         nxt = []
         for (th, ph), s in zip(cur, segs, strict=True):
-            th = {k: v.detach().requires_grad_(True) for k, v in th.items()}
-            ph = {k: v.detach().requires_grad_(True) for k, v in ph.items()}
-            res = inner_step(nets, th, ph, segment_tensors(s, nets), inner)
+            res = inner_step(nets, leaf_copies(th), leaf_copies(ph), segment_tensors(s, nets), inner)
             nxt.append(({k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}))
         cur = nxt
     rows = evaluate_policy(nets, [th for th, _ in cur], sampler, tasks, seed=seeds[inner.steps], episodes=episodes)
