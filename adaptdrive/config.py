@@ -95,6 +95,8 @@ class PretrainConfig:
     epochs: int = field(1, doc="passes over each iteration's batch (1: the paper's single actor-critic step)", ge=1, le=100)
     minibatches: int = field(1, doc="minibatches per pass (each one Adam step)", ge=1, le=1024)
     clip_ratio: float = field(0.2, doc="PPO ratio clip when epochs or minibatches > 1 (0: unclipped)", ge=0, le=10)
+    lr_schedule: Literal["constant", "linear"] = field(
+        "constant", doc="step sizes over the env-step budget: constant, or linear (decayed to 0 at the budget)")
 
 
 @dataclass

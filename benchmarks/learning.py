@@ -37,14 +37,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_result  # noqa: E402
 
-METHODS = ("pre", "meta", "sb3", "pre-cnn")
+METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
     "pre": [],
+    # the first Pre-RL regime: 2 of the 8 seen tasks per 1,024-step update, constant step sizes
+    "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant"],
     "meta": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
              "inner.omega=0.05", "meta.beta=0.0003"],
-    "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive"],
+    "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "pretrain.tasks_per_iteration=2",
+                "pretrain.lr_schedule=constant"],
 }
 
 
@@ -75,7 +78,8 @@ def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
     """``adaptdrive pretrain`` / ``meta-train`` with evaluations, resumed when its run exists."""
     phase = "meta-train" if method == "meta" else "pretrain"
     run_dir = root / method
-    per_iter = 2 * (512 if phase == "pretrain" else 2 * 256)
+    tasks = 2 if "pretrain.tasks_per_iteration=2" in OVERRIDES[method] else _tasks_per_iteration()
+    per_iter = tasks * 512 if phase == "pretrain" else 2 * 2 * 256
     sets = [f"pretrain.env_step_budget={args.budget}", f"meta.env_step_budget={args.budget}",
             f"run.eval_every={max(1, args.eval_every // per_iter)}", f"run.root={root}", f"run.name={method}",
             *OVERRIDES[method]]
@@ -91,6 +95,12 @@ def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
         cmd = [sys.executable, "-m", "adaptdrive.cli", phase, "--config", str(CONFIG)] + [x for s in sets for x in ("--set", s)]
     print("$", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def _tasks_per_iteration() -> int:
+    from adaptdrive.config import load_config
+
+    return load_config(CONFIG).pretrain.tasks_per_iteration
 
 
 def _stage_done(run_dir: Path, phase: str) -> bool:
@@ -252,7 +262,7 @@ def plot(data: dict[str, Any], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    labels = {"pre": "Pre-RL (state, MLP)", "meta": "Meta-RL after 1 inner step (state, MLP)",
+    labels = {"pre": "Pre-RL (state, MLP)", "pre-v1": "Pre-RL v1 (2 tasks per update, constant lr)", "meta": "Meta-RL after 1 inner step (state, MLP)",
               "sb3": "SB3 PPO (state, MLP)", "pre-cnn": "Pre-RL (top-down 64 px, CNN)"}
     for m, c in data["methods"].items():
         for key, style, suffix in (("curve", "-", ""), ("curve_before_adaptation", ":", " before the step")):

@@ -1,7 +1,8 @@
 # The learning benchmark's regime (benchmarks/learning.py): state observation (MetaDrive's 259-d
 # lidar/state vector, MLP 256x256), urban seen tasks, 2 workers. Pre-RL is the n-step TD
 # actor-critic of the paper with the changes the benchmark measured (GAE(0.95) targets,
-# PPO-style reuse of each 1,024-step batch: 10 epochs x 16 minibatches, ratio clip 0.2).
+# PPO-style reuse of each batch: 10 epochs x 16 minibatches, ratio clip 0.2; every seen task in each
+# 4,096-step update; step sizes decayed linearly to 0 over the budget).
 tasks: urban
 # Reward: the paper's terms plus MetaDrive's own terminal values (+10 at the target, -5 for a
 # collision, -5 for leaving the road): with the paper's terms alone a collision costs about 0.3
@@ -10,6 +11,6 @@ env: {backend: metadrive, observation: state, reward: {success: 10.0, collision:
 sampler: {kind: process, num_workers: 2, learn_threads: 1}
 model: {mlp_hidden: [256, 256]}
 inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.99}
-pretrain: {lr: 0.0003, critic_lr: 0.001, tasks_per_iteration: 2, segment_steps: 512, epochs: 10, minibatches: 16,
-           clip_ratio: 0.2, env_step_budget: 300000}
+pretrain: {lr: 0.0003, critic_lr: 0.001, tasks_per_iteration: 8, segment_steps: 512, epochs: 10, minibatches: 16,
+           clip_ratio: 0.2, lr_schedule: linear, env_step_budget: 300000}
 run: {root: runs/learning, eval_every: 25, eval_episodes: 1, checkpoint_every: 5}

@@ -162,6 +162,25 @@ def test_pretrain_epochs_learn_and_log_ppo_diagnostics() -> None:
     sampler.close()
 
 
+def test_linear_lr_schedule_decays_both_step_sizes_with_the_budget() -> None:
+    cfg = EnvConfig(backend="point", observation="state")
+    ts = load_taskset("point")
+    sampler = InlineSampler(cfg, 2, seed=0)
+    nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
+    inner = InnerConfig(advantage="gae", segment_steps=16)
+    for schedule, want in (("constant", 1.0), ("linear", 0.25)):
+        pl = PretrainLearner(nets, inner, PretrainConfig(tasks_per_iteration=2, epochs=2, minibatches=2,
+                                                         lr_schedule=schedule), seed=0)
+        pl.set_progress(0.75)
+        d = pl.iteration(sampler, ts.seen[:2], seed=0).as_dict()
+        assert d["train/lr_scale"] == pytest.approx(want)
+        assert pl.opt_theta.param_groups[0]["lr"] == pytest.approx(3e-4 * want)
+        assert pl.opt_phi.param_groups[0]["lr"] == pytest.approx(1e-3 * want)
+    pl.set_progress(1.5)
+    assert pl.lr_scale() == 0.0
+    sampler.close()
+
+
 def test_evaluate_policy_runs_one_mean_action_episode_per_task() -> None:
     cfg = EnvConfig(backend="point")
     tasks = load_taskset("point").seen[:2]

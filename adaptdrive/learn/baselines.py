@@ -6,6 +6,11 @@ takes one Adam step on the critic loss (eq. 5-6 against the fixed targets) and t
 policy objective (eq. 7-8 at its first step; :func:`~adaptdrive.learn.inner.policy_objective`).
 With 1 and 1 (the default) it is the plain n-step TD actor-critic step below.
 
+``PretrainConfig.lr_schedule: linear`` decays both Adam step sizes linearly to 0 over the
+env-step budget (the trainer reports the fraction done with :meth:`PretrainLearner.set_progress`
+before each iteration): measured in ``benchmarks/learning.py``, a constant step size left the
+policy oscillating between checkpoints (success 0.62 at 768k steps, 0.31-0.38 around it).
+
 
 Pre-RL uses the same networks and the same n-step TD actor-critic update as the inner loop
 (eq. 5-8: critic loss mean delta^2 / 2, policy objective mean log pi(a|s) delta with delta
@@ -112,6 +117,15 @@ class PretrainLearner(LearnerState):
         self.generator.manual_seed(seed)
         self.outer = UpdateGuard(max_rejections)
         self.iterations = 0
+        self.progress = 0.0
+
+    def set_progress(self, fraction: float) -> None:
+        """The fraction of the env-step budget done (0..1); scales the step sizes under ``lr_schedule: linear``."""
+        self.progress = min(1.0, max(0.0, float(fraction)))
+
+    def lr_scale(self) -> float:
+        """The step-size multiplier of the schedule now: 1 (constant) or 1 - progress (linear)."""
+        return 1.0 - self.progress if self.pretrain.lr_schedule == "linear" else 1.0
 
     def state_dict(self) -> dict[str, Any]:
         """theta, phi, both Adam states, the generator, backoff and the iteration count."""
@@ -212,7 +226,9 @@ class PretrainLearner(LearnerState):
             self.outer.reject("the Pre-RL loss or gradient")
             out["train/lr_backoff"] = self.outer.backoff
             return out
-        self._apply_step(pol, val, self.inner.max_grad_norm, self.pretrain.lr, self.pretrain.critic_lr)
+        scale = self.lr_scale()
+        self._apply_step(pol, val, self.inner.max_grad_norm, self.pretrain.lr * scale, self.pretrain.critic_lr * scale)
         out["train/rejected"] = 0.0
         out["train/lr_backoff"] = self.outer.backoff
+        out["train/lr_scale"] = scale
         return out
