@@ -33,6 +33,9 @@ class SamplerConfig:
     ray_address: str | None = field(None, doc="Ray cluster address ('auto' or HOST:PORT); None starts a local Ray instance")
     lockstep: bool = field(True, doc="process sampler: one policy call per step for all workers (reproducible); "
                                      "false: act as soon as any worker waits (faster, batch order timing-dependent)")
+    inference: Literal["learner", "worker"] = field(
+        "learner", doc="process sampler: where the policy acts -- learner (one batched forward per step for all "
+                       "workers) or worker (each worker runs it itself, no round trip per step; noise drawn there)")
     torch_threads: int = field(0, doc="torch threads of the learner while collecting (0: cores minus busy workers, at least 1)", ge=0, le=256)
     learn_threads: int = field(0, doc="torch threads of the learner between collections, for the updates (0: all cores)", ge=0, le=256)
 

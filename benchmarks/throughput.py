@@ -8,7 +8,8 @@ Two measurements with the same N, observation size, traffic and task, interleave
 * **sampler**: :class:`~adaptdrive.sampling.workers.ProcessSampler` (``--sampler local``, in
   ``lockstep`` and/or ``async`` mode) or :class:`~adaptdrive.sampling.ray_sampler.RaySampler`
   (``--sampler ray``) with the CNN policy of :mod:`adaptdrive.learn.policy` batched in this
-  process (one env per worker, one task, segments continued with ``reset=False``).
+  process (one env per worker, one task, segments continued with ``reset=False``); mode
+  ``worker`` runs the same policy inside each worker instead (``sampler.inference: worker``).
 
 The ratio sampler / raw (medians over rounds) is the sampler's efficiency; the target is >= 0.9.
 
@@ -162,6 +163,8 @@ def make_policy(obs_shape: tuple[int, int, int], num_workers: int, kind: str = "
         timing["act_calls"] += 1
         return out
 
+    # the same policy for workers that act themselves (mode "worker"); their forward passes are not in act_s
+    act.worker_policy = getattr(inner, "worker_policy", None)  # type: ignore[attr-defined]
     timing["source"] = source  # type: ignore[assignment]
     return act, timing
 
@@ -210,7 +213,8 @@ def build_samplers(args: argparse.Namespace, env_cfg: EnvConfig) -> dict[str, An
         return {"ray": RaySampler(env_cfg, num_workers=args.workers, seed=0, step_timeout=120)}
     from adaptdrive.sampling.workers import ProcessSampler
 
-    return {m: ProcessSampler(env_cfg, num_workers=args.workers, seed=0, step_timeout=120, lockstep=(m == "lockstep"))
+    return {m: ProcessSampler(env_cfg, num_workers=args.workers, seed=0, step_timeout=120, lockstep=(m == "lockstep"),
+                              inference="worker" if m == "worker" else "learner")
             for m in args.modes.split(",")}
 
 
@@ -297,7 +301,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--traffic", type=float, default=0.1, help="MetaDrive traffic density")
     p.add_argument("--sampler", choices=("local", "ray"), default="local", help="ProcessSampler or RaySampler")
     p.add_argument("--modes", default=None,
-                   help="local sampler modes to measure, comma-separated (default lockstep,async; --quick: lockstep)")
+                   help="local sampler modes to measure, comma-separated: lockstep, async, worker (the policy "
+                        "runs in each worker) (default lockstep,async; --quick: lockstep)")
     p.add_argument("--policy", choices=("cnn", "random"), default="cnn",
                    help="cnn: the project's CNN policy in the loop; random: no inference (sampler overhead only)")
     p.add_argument("--raw-actions", choices=("uniform", "gaussian"), default="uniform",
@@ -316,9 +321,9 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         args.modes = "ray"
     elif args.modes is None:
         args.modes = "lockstep" if args.quick else "lockstep,async"
-    bad = set(args.modes.split(",")) - {"lockstep", "async", "ray"}
+    bad = set(args.modes.split(",")) - {"lockstep", "async", "worker", "ray"}
     if bad:
-        p.error(f"--modes: unknown {sorted(bad)}; use lockstep and/or async")
+        p.error(f"--modes: unknown {sorted(bad)}; use lockstep, async and/or worker")
     return args
 
 

@@ -327,6 +327,7 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], *, deterministic: bool
             frozen.append(inference_policy(nets, th))
         group_of.append(seen[id(th)])
     group_arr = np.asarray(group_of, dtype=np.int64)
+    worker = WorkerPolicy(nets, [frozen[g].state_dict() for g in range(len(frozen))], group_of, deterministic)
 
     def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         ids = group_arr[np.asarray(task_ids, dtype=np.int64)]
@@ -350,4 +351,61 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], *, deterministic: bool
                 logp[rows] = (-0.5 * eps * eps - log_std - _HALF_LOG_2PI).sum(-1).cpu().numpy()
         return actions, {"logp": logp, "mean": means}
 
+    act.worker_policy = worker  # type: ignore[attr-defined]  # what a sampler's workers need to act themselves
     return act
+
+
+class WorkerPolicy:
+    """pi_theta for a worker process that acts itself (``sampler.inference: worker``); picklable.
+
+    Holds what :func:`make_act_fn` acts with -- the architecture and one parameter set per distinct
+    theta, as CPU tensors -- and builds, in the worker, a one-row actor with the same outputs
+    (action, ``logp``, ``mean``) as ``make_act_fn``'s batched one. The action noise comes from the
+    worker's generator (seeded per (task, env) pair by the sampler), not from the learner's.
+    """
+
+    def __init__(self, nets: Networks, states: Sequence[dict[str, Tensor]], group_of: Sequence[int],
+                 deterministic: bool) -> None:
+        self.obs_shape, self.model, self.action_dim = nets.obs_shape, nets.model, nets.action_dim
+        self.states = [{k: v.detach().to("cpu").clone() for k, v in st.items()} for st in states]
+        self.group_of = [int(g) for g in group_of]
+        self.deterministic = bool(deterministic)
+
+    def group(self, task_index: int) -> int:
+        """Which parameter set acts for the collection's task ``task_index``."""
+        return self.group_of[task_index]
+
+    def actor(self, group: int) -> "OneRowActor":
+        """The actor of one parameter set (on CPU; the worker runs it on one torch thread)."""
+        module = PolicyNet(self.obs_shape, self.model, self.action_dim)
+        module.load_state_dict(self.states[group], strict=True)
+        module.requires_grad_(False)
+        return OneRowActor(module, self.model.min_log_std, self.deterministic)
+
+
+class OneRowActor:
+    """Acts on one observation at a time in a worker, the noise of a whole chunk drawn at once.
+
+    The log standard deviation is a state-independent parameter, so the standard deviation, the
+    noise ``eps`` of the chunk and the log-densities ``log N(mu + std * eps; mu, std)`` need no
+    forward pass; per step only the mean is computed.
+    """
+
+    def __init__(self, module: nn.Module, min_log_std: float, deterministic: bool) -> None:
+        self.module, self.deterministic = module, deterministic
+        self.log_std = torch.clamp(module.log_std.detach(), min=float(min_log_std)).numpy().astype(np.float32)
+        self.std = np.exp(self.log_std)
+
+    def noise(self, n: int, generator: torch.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+        """``eps`` (n, A) for the next n steps (zeros for the mean action) and their log-densities (n,)."""
+        shape = (n, self.log_std.shape[0])
+        eps = np.zeros(shape, np.float32) if self.deterministic else \
+            torch.randn(shape, generator=generator).numpy()
+        return eps, (-0.5 * eps * eps - self.log_std - _HALF_LOG_2PI).sum(-1).astype(np.float32)
+
+    def mean(self, obs: np.ndarray) -> np.ndarray:
+        """The mean action (A,) at one observation."""
+        x = torch.as_tensor(obs[None])
+        x = x.to(torch.float32) / 255.0 if x.dtype == torch.uint8 else x.to(torch.float32)
+        with torch.inference_mode():
+            return self.module(x)[0][0].numpy()

@@ -42,7 +42,7 @@ def make_sampler(env_cfg: EnvConfig, sampler_cfg: SamplerConfig, seed: int) -> S
 
         return ProcessSampler(env_cfg, num_workers=sampler_cfg.num_workers, seed=seed,
                               step_timeout=sampler_cfg.step_timeout, max_restarts=sampler_cfg.max_restarts,
-                              lockstep=sampler_cfg.lockstep)
+                              lockstep=sampler_cfg.lockstep, inference=sampler_cfg.inference)
     if kind == "ray":
         return _ray_sampler(env_cfg, sampler_cfg, seed)
     raise ConfigError("sampler.kind", kind, "must be one of inline, process, ray")

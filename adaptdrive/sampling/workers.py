@@ -13,6 +13,13 @@ How a collection runs (:meth:`ProcessSampler.collect`):
   and no faults this is exactly the waves of :class:`~adaptdrive.sampling.inline.InlineSampler`).
 * Each step, ``act`` is called once in the learner process with the observations of all workers
   that wait for an action (rows in worker order; ``task_ids`` say which task each row belongs to).
+* With ``inference="worker"`` and an ``act`` made by :func:`~adaptdrive.learn.policy.make_act_fn`
+  (which carries a picklable :class:`~adaptdrive.learn.policy.WorkerPolicy`), each worker acts
+  itself instead: it gets the policy once per collection and steps ``rollout_chunk`` steps per
+  message, so no pipe round trip and no learner-side forward pass sits between two simulator
+  steps. The action noise is then drawn in the worker from a generator seeded by the collection's
+  ``seed`` and the (task, env) pair, so seeded collections are reproducible (whatever the timing),
+  but they differ from the learner-side ones. Any other ``act`` runs in the learner as below.
 * Observations travel through shared memory (two slots per worker, of the observation's dtype: the current observation
   and the true final observation of an episode that just ended); actions and scalars go through
   pipes; per-episode metrics only at episode ends.
@@ -66,6 +73,7 @@ from adaptdrive.tasks import DrivingTask
 log = logging.getLogger(__name__)
 
 START_METHODS = ("forkserver", "spawn")
+INFERENCE = ("learner", "worker")
 
 
 def available_cpus() -> int:
@@ -143,6 +151,7 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
     view = np.frombuffer(buf, env_cfg.obs_dtype).reshape((2, *env_cfg.obs_shape))
     task: DrivingTask | None = None
     fault: _Fault | None = None
+    acting = _Acting()
     conn.send(("ready", os.getpid()))
     try:
         while True:
@@ -164,6 +173,8 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
                     obs, _ = env.reset(seed=msg[3])
                 view[0] = obs
                 conn.send(("ok", (float(r), bool(term), bool(trunc), record, time.perf_counter() - t0)))
+            elif cmd == "rollout":
+                conn.send(("ok", acting.rollout(env, task, view, fault, *msg[1:])))
             elif cmd == "reset":
                 if msg[1] is not None:
                     task = msg[1]
@@ -186,6 +197,66 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
             env.close()
         except Exception:  # noqa: BLE001 - closing a broken env must not mask the real error
             pass
+
+
+class _Acting:
+    """A worker's own policy (``inference="worker"``): the last policy sent, its actors, the noise RNG."""
+
+    def __init__(self) -> None:
+        self.policy: Any = None
+        self.actors: dict[int, Any] = {}
+        self.generator: Any = None
+
+    def rollout(self, env: Any, task: DrivingTask | None, view: np.ndarray, fault: _Fault | None, n: int,
+                policy: Any, group: int, noise_seed: int | None, seeds: tuple[int, int, int, int]) -> tuple:
+        """Step the env ``n`` times with the worker's policy; the reply of a ``rollout`` command.
+
+        ``policy`` is a :class:`~adaptdrive.learn.policy.WorkerPolicy` (None: the one sent before),
+        ``noise_seed`` reseeds the action noise (None: go on with the generator), and the j-th
+        episode that ends here resets with ``reset_seed(*seeds[:3], seeds[3] + j)`` -- the seeds
+        the learner-side loop would have sent along with those steps.
+        """
+        import torch  # only workers that act import torch
+
+        if policy is not None:
+            torch.set_num_threads(1)  # this process is one simulator core
+            self.policy, self.actors = policy, {}
+        if group not in self.actors:
+            self.actors[group] = self.policy.actor(group)
+        actor = self.actors[group]
+        if noise_seed is not None:
+            self.generator = torch.Generator()
+            self.generator.manual_seed(int(noise_seed))
+        obs_rows, act_rows, mean_rows = [], [], []
+        eps, logp = actor.noise(n, self.generator)
+        rews = np.zeros(n, np.float32)
+        terms, truncs = np.zeros(n, bool), np.zeros(n, bool)
+        finals: dict[int, np.ndarray] = {}
+        records: list[tuple[int, dict]] = []
+        ends, busy = 0, 0.0
+        obs = view[0].copy()
+        for j in range(n):
+            if fault is not None:
+                fault.tick()
+            mu = actor.mean(obs)
+            a = mu + actor.std * eps[j]
+            obs_rows.append(obs)
+            act_rows.append(a)
+            mean_rows.append(mu)
+            t0 = time.perf_counter()
+            nxt, r, term, trunc, info = env.step(np.clip(a, -1.0, 1.0))
+            rews[j], terms[j], truncs[j] = r, term, trunc
+            if term or trunc:
+                finals[j] = np.array(nxt, dtype=view.dtype)
+                records.append((j, episode_record(info, task) if task is not None else dict(info)))
+                nxt, _ = env.reset(seed=reset_seed(*seeds[:3], seeds[3] + ends))
+                ends += 1
+            busy += time.perf_counter() - t0
+            obs = np.array(nxt, dtype=view.dtype)
+        view[0] = obs
+        return (np.stack(obs_rows), np.stack(act_rows).astype(np.float32),
+                {"logp": logp, "mean": np.stack(mean_rows).astype(np.float32)},
+                rews, terms, truncs, finals, records, ends, busy)
 
 
 # ---------------------------------------------------------------------------------------- parent
@@ -240,6 +311,7 @@ class _Slot:
         self.cmd: str | None = None  # outstanding command: start, reset, step, debug
         self.deadline = 0.0
         self.sent_seed = 0
+        self.policy_id = -1  # the collection whose WorkerPolicy this worker holds (-1: none)
 
     # seeds (EnvSlot.next_seed, split in peek + commit)
     def peek_seed(self) -> int:
@@ -277,6 +349,10 @@ class ProcessSampler:
         lockstep: ``True`` (default) waits for every busy worker before each ``act`` call, so
             batches are formed the same way every run; ``False`` calls ``act`` as soon as any
             worker waits (workers never idle behind a slow reset; batches depend on timing).
+        inference: ``learner`` (default: one batched ``act`` call per step in this process) or
+            ``worker`` (each worker runs the policy itself; see the module docstring).
+        rollout_chunk: with ``inference="worker"``, steps per message; a chunk must finish within
+            ``step_timeout``.
 
     Raises:
         ConfigError: on a bad setting, or when the env cannot be built (the child's error).
@@ -285,8 +361,16 @@ class ProcessSampler:
 
     def __init__(self, env_cfg: EnvConfig, num_workers: int = 0, seed: int = 0, step_timeout: float = 60.0,
                  max_restarts: int = 5, start_method: str = "forkserver", *, start_timeout: float = 120.0,
-                 lockstep: bool = True, recycle_rss_mb: float = 2048.0) -> None:
+                 lockstep: bool = True, recycle_rss_mb: float = 2048.0, inference: str = "learner",
+                 rollout_chunk: int = 64) -> None:
         _check_settings(num_workers, step_timeout, max_restarts, start_method, start_timeout)
+        if inference not in INFERENCE:
+            raise ConfigError("sampler.inference", inference, f"must be one of {', '.join(INFERENCE)}")
+        if rollout_chunk < 1:
+            raise ConfigError("rollout_chunk", rollout_chunk, "must be >= 1")
+        self.inference, self.rollout_chunk = inference, int(rollout_chunk)
+        self._worker_policy: Any = None
+        self._collections = 0
         self.env_cfg = env_cfg
         self.num_envs = num_workers or available_cpus()
         self.step_timeout = float(step_timeout)
@@ -333,6 +417,8 @@ class ProcessSampler:
         _check_collect(tasks, steps, envs_per_task)
         pairs = [_Pair(ti, k) for ti in range(len(tasks)) for k in range(envs_per_task)]
         self.stats = {"wall_s": 0.0, "act_s": 0.0, "env_s": 0.0, "env_steps": 0}
+        self._collections += 1
+        self._worker_policy = getattr(act, "worker_policy", None) if self.inference == "worker" else None
         start = time.perf_counter()
         try:
             self._replace_dead()
@@ -403,11 +489,14 @@ class ProcessSampler:
                 if slot.cmd is None and slot.job is None and pending:
                     self._assign(slot, pending.popleft())
             ready = [s for s in self._slots if s.cmd is None and s.job is not None]
-            if ready:
+            if ready and self._worker_policy is not None:
+                for slot in ready:
+                    self._rollout(slot)
+            elif ready:
                 self._step(act, tasks, ready)
             elif not any(s.cmd for s in self._slots):
                 return
-            self._gather(wait_all=self.lockstep)
+            self._gather(wait_all=self.lockstep and self._worker_policy is None)
 
     def _assign(self, slot: _Slot, pair: _Pair) -> None:
         """Give ``pair`` to ``slot``: like ``EnvSlot.begin`` + ``EnvSlot.ensure``."""
@@ -449,6 +538,47 @@ class ProcessSampler:
             slot.sent_seed = slot.peek_seed()
             row = np.ascontiguousarray(actions[i])
             self._send(slot, "step", ("step", row.tobytes(), row.dtype.str, slot.sent_seed))
+
+    def _rollout(self, slot: _Slot) -> None:
+        """``inference="worker"``: the worker steps its pair ``rollout_chunk`` steps with its own policy."""
+        pair = slot.job
+        assert pair is not None  # internal invariant, not user input
+        policy = None
+        if slot.policy_id != self._collections:
+            policy, slot.policy_id = self._worker_policy, self._collections
+        noise_seed = None
+        if pair.t == 0:  # a fresh (or restarted) pair: its noise follows from the collection's arguments
+            entropy = ([self._seed, pair.ti, pair.k] if self._seed is not None
+                       else [slot.seed, slot.episodes, self._collections, pair.ti, pair.k])
+            noise_seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
+        seeds = (*slot.seeding, slot.local_episodes) if slot.seeding is not None else (slot.seed, 0, 0, slot.episodes)
+        n = min(self.rollout_chunk, self._steps - pair.t)
+        self._send(slot, "rollout", ("rollout", n, policy, self._worker_policy.group(pair.ti), noise_seed, seeds))
+
+    def _record_rollout(self, slot: _Slot, payload: tuple) -> None:
+        obs, acts, extras, rews, terms, truncs, finals, records, ends, busy = payload
+        n = len(rews)
+        self.stats["env_s"] += busy
+        self.stats["env_steps"] += n
+        for _ in range(ends):
+            slot.commit_seed()  # the worker reset with the seeds it was given
+        slot.obs = slot.view[0].copy()
+        pair = slot.job
+        if pair is None:
+            return
+        for j in range(n):
+            pair.obs.append(obs[j: j + 1])
+            pair.acts.append(acts[j: j + 1])
+            pair.extras.append({k: v[j: j + 1] for k, v in extras.items()})
+            pair.rews.append([float(rews[j])])
+            pair.terms.append([bool(terms[j])])
+            pair.truncs.append([bool(truncs[j])])
+        for j, o in finals.items():
+            pair.finals[(pair.t + j, 0)] = o
+        for _, rec in records:
+            rec["task"] = self._tasks[pair.ti].name
+            pair.episodes.append(rec)
+        pair.t += n
 
     def _finish(self, slot: _Slot) -> None:
         p = slot.job
@@ -507,6 +637,8 @@ class ProcessSampler:
             slot.obs = slot.view[0].copy()
         elif cmd == "step":
             self._record_step(slot, payload)
+        elif cmd == "rollout":
+            self._record_rollout(slot, payload)
 
     def _record_step(self, slot: _Slot, payload: tuple[float, bool, bool, dict | None, float]) -> None:
         r, term, trunc, record, busy = payload
@@ -585,7 +717,7 @@ class ProcessSampler:
         proc.start()
         child.close()
         slot.proc, slot.conn, slot.pid = proc, parent, None
-        slot.task, slot.obs = None, None
+        slot.task, slot.obs, slot.policy_id = None, None, -1
         slot.cmd, slot.deadline = "start", time.monotonic() + self.start_timeout
 
     def _send(self, slot: _Slot, cmd: str, msg: tuple) -> None:

@@ -1,0 +1,112 @@
+"""``sampler.inference: worker``: each worker process runs the policy itself (point backend, state obs)."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from helpers import assert_same_segments
+
+from adaptdrive.config import ModelConfig, SamplerConfig
+from adaptdrive.envs.base import EnvConfig
+from adaptdrive.errors import ConfigError
+from adaptdrive.learn.policy import build_networks, make_act_fn, policy_mean_log_std
+from adaptdrive.sampling.factory import make_sampler
+from adaptdrive.sampling.workers import ProcessSampler
+from adaptdrive.tasks import DrivingTask, load_taskset
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+STATE = EnvConfig(backend="point", observation="state")
+
+
+def _tasks(n: int = 3, horizon: int = 25) -> list[DrivingTask]:
+    return [dataclasses.replace(t, horizon=horizon) for t in load_taskset("point").train_tasks[:n]]
+
+
+def _nets():
+    nets = build_networks(STATE.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
+    theta, _ = nets.init_params(0)
+    with torch.no_grad():  # a policy whose mean moves the car, so episodes differ by observation
+        theta["mu.weight"].normal_(0.0, 0.5, generator=torch.Generator().manual_seed(1))
+    return nets, theta
+
+
+def _close(a, b) -> None:
+    """The same data up to float rounding of a one-row vs a batched forward pass."""
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert x.task == y.task and x.steps == y.steps
+        for name in ("obs", "actions", "rewards", "last_obs"):
+            np.testing.assert_allclose(getattr(x, name), getattr(y, name), atol=1e-4, err_msg=name)
+        for name in ("terminated", "truncated"):
+            np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
+        assert x.final_obs.keys() == y.final_obs.keys()
+        for key in ("logp", "mean"):
+            np.testing.assert_allclose(x.extras[key], y.extras[key], atol=1e-4, err_msg=key)
+        assert [e["task"] for e in x.episodes] == [e["task"] for e in y.episodes]
+
+
+def test_mean_action_collections_equal_the_learner_side_ones() -> None:
+    nets, theta = _nets()
+    act = make_act_fn(nets, [theta] * 3, deterministic=True)
+    with ProcessSampler(STATE, num_workers=2, seed=3) as learner_side, \
+            ProcessSampler(STATE, num_workers=2, seed=3, inference="worker", rollout_chunk=7) as worker_side:
+        want = learner_side.collect(act, _tasks(3), 40, envs_per_task=2, seed=11)
+        got = worker_side.collect(act, _tasks(3), 40, envs_per_task=2, seed=11)
+        _close(got, want)
+        assert sum(len(s.episodes) for s in got) >= 6  # episodes ended and restarted inside chunks
+        # unseeded, which worker takes which pair depends on timing (as with lockstep=False)
+        assert [s.steps for s in worker_side.collect(act, _tasks(3), 40, envs_per_task=2)] == [80] * 3
+        # reset=False goes on with the same episodes, as on the learner side
+        want = learner_side.collect(act, _tasks(1, 200), 15, reset=False, seed=2)
+        got = worker_side.collect(act, _tasks(1, 200), 15, reset=False, seed=2)
+        _close(got, want)
+        assert worker_side.stats["act_s"] == 0.0 and worker_side.stats["env_steps"] == 15
+
+
+def test_sampled_collections_are_reproducible_and_log_their_own_density() -> None:
+    nets, theta = _nets()
+    theta2 = {k: v.detach().clone() for k, v in theta.items()}
+    with torch.no_grad():
+        theta2["mu.bias"].fill_(0.5)
+    act = make_act_fn(nets, [theta, theta2], generator=torch.Generator().manual_seed(0))
+    with ProcessSampler(STATE, num_workers=2, seed=0, inference="worker", rollout_chunk=16) as s:
+        a = s.collect(act, _tasks(2), 30, envs_per_task=2, seed=5)
+        b = s.collect(act, _tasks(2), 30, envs_per_task=2, seed=5)
+        c = s.collect(act, _tasks(2), 30, envs_per_task=2, seed=6)
+    assert_same_segments(a, b)
+    assert not np.array_equal(a[0].actions, c[0].actions)
+    for seg, th in zip(a, (theta, theta2), strict=True):  # each task acted with its own theta
+        obs = torch.as_tensor(seg.obs.reshape(-1, *STATE.obs_shape))
+        mu, log_std = policy_mean_log_std(nets, th, obs)
+        acts = torch.as_tensor(seg.actions.reshape(-1, 2))
+        want = torch.distributions.Normal(mu, log_std.exp()).log_prob(acts).sum(-1)
+        np.testing.assert_allclose(seg.extras["logp"].reshape(-1), want.detach().numpy(), atol=1e-4)
+        np.testing.assert_allclose(seg.extras["mean"].reshape(-1, 2), mu.detach().numpy(), atol=1e-5)
+
+
+def test_a_worker_fault_mid_rollout_gives_the_clean_data() -> None:
+    nets, theta = _nets()
+    act = make_act_fn(nets, [theta] * 2, generator=torch.Generator().manual_seed(0))
+    with ProcessSampler(STATE, num_workers=2, seed=0, inference="worker", rollout_chunk=8) as s:
+        clean = s.collect(act, _tasks(2), 30, seed=4)
+        s._debug(1, "raise", after_steps=13)  # inside the worker's second chunk
+        assert_same_segments(s.collect(act, _tasks(2), 30, seed=4), clean)
+        assert s.restarts == 1
+
+
+def test_other_act_functions_run_in_the_learner_and_bad_settings_are_refused() -> None:
+    def plain(obs: np.ndarray, task_ids: np.ndarray):
+        return np.zeros((len(obs), 2), np.float32), {}
+
+    with ProcessSampler(STATE, num_workers=1, seed=0, inference="worker") as s:
+        assert s.collect(plain, _tasks(1), 5)[0].steps == 5  # no worker_policy: learner-side
+    pickle.loads(pickle.dumps(make_act_fn(*(_n := _nets())[:1], [_n[1]]).worker_policy))
+    with pytest.raises(ConfigError, match="sampler.inference"):
+        ProcessSampler(STATE, num_workers=1, inference="gpu")
+    with pytest.raises(ConfigError, match="sampler.inference"):
+        make_sampler(STATE, SamplerConfig(kind="process", num_workers=1, inference="gpu"), 0)
