@@ -84,7 +84,7 @@ def losses(nets, theta, phi, pre, val, inner, variant, lrs=None, vlrs=None) -> t
     pl, cl = 0.0, 0.0
     for b, v in zip(pre, val, strict=False):
         res = adapt_step(nets, theta, phi, b, inner, spec, lrs, vlrs)
-        p, c = task_outer_losses(nets, res, v, inner)
+        p, c, _ = task_outer_losses(nets, res, v, inner)
         pl, cl = pl + float(p.detach()) / len(pre), cl + float(c.detach()) / len(pre)
     return pl, cl
 
@@ -338,3 +338,21 @@ def test_gaussian_kl_matches_torch_and_trust_region_bounds_the_step() -> None:
     # a step inside the bound is kept as it is
     out, kl, scale = trust_region_step(nets, old, new, obs, max_kl=2 * full)
     assert scale == 1.0 and all(torch.equal(out[k], new[k]) for k in old)
+
+
+def test_outer_steps_reuse_the_iteration_data_with_the_clipped_surrogate() -> None:
+    nets = tiny_nets(torch.float32)
+    inner = dataclasses.replace(INNER, segment_steps=8)
+    one = MetaLearner(nets, inner, MetaConfig(beta=1e-2), seed=0)
+    three = MetaLearner(nets, inner, MetaConfig(beta=1e-2, outer_steps=3), seed=0)
+    for k in one.theta:
+        torch.testing.assert_close(one.theta[k], three.theta[k])
+    s1 = one.iteration(SyntheticSampler(), TASKS, seed=0)
+    s3 = three.iteration(SyntheticSampler(), TASKS, seed=0)
+    assert s1.env_steps == s3.env_steps  # no new data for the extra steps
+    d3 = s3.as_dict()
+    assert one.opt_theta.state_dict()["state"][0]["step"] == 1
+    assert three.opt_theta.state_dict()["state"][0]["step"] == 3
+    assert three.opt_phi.state_dict()["state"][0]["step"] == 3
+    assert any(not torch.equal(one.theta[k], three.theta[k]) for k in one.theta)
+    assert d3["meta/rejected"] == 0.0

@@ -169,7 +169,8 @@ class ActorCriticLoss:
 
 
 def actor_critic_losses(nets: Networks, theta: Params, phi: Params, batch: SegmentTensors, inner: InnerConfig,
-                        entropy_coef: float | None = None) -> ActorCriticLoss:
+                        entropy_coef: float | None = None, old_logp: Tensor | None = None,
+                        clip: float = 0.0) -> ActorCriticLoss:
     """Both losses of the n-step TD actor-critic on a segment, as every learner uses them.
 
     The inner step, Pre-RL, test-time adaptation and the outer loss all call this: delta_t from
@@ -183,10 +184,13 @@ def actor_critic_losses(nets: Networks, theta: Params, phi: Params, batch: Segme
         batch: the segment.
         inner: gamma, n (or GAE lambda), normalisation, entropy.
         entropy_coef: entropy weight (default ``inner.entropy_coef``; the outer loss uses 0).
+        old_logp, clip: the behaviour policy's log-probs and PPO's ratio clip, for a second or
+            later step on the same segment (:func:`policy_objective`).
     """
     _, deltas = td_errors(nets, phi, batch, inner, theta)
     coef = inner.entropy_coef if entropy_coef is None else entropy_coef
-    obj, logp = policy_objective(nets, theta, batch.obs, batch.actions, advantages(deltas, inner), coef)
+    obj, logp = policy_objective(nets, theta, batch.obs, batch.actions, advantages(deltas, inner), coef,
+                                 old_logp, clip)
     return ActorCriticLoss(critic=critic_loss(deltas), objective=obj, logp=logp, deltas=deltas)
 
 

@@ -123,7 +123,8 @@ def dice_weights(val_batches: Sequence[SegmentTensors], normalize: bool) -> list
 
 
 def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors, inner: InnerConfig,
-                      pre_logp_mean: Tensor | None = None, dice_weight: float = 0.0) -> tuple[Tensor, Tensor]:
+                      pre_logp_mean: Tensor | None = None, dice_weight: float = 0.0,
+                      old_logp: Tensor | None = None, clip: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
     """Outer losses of one task: (policy loss = -surrogate of R_{T_i}(theta'_i) [+ DiCE], critic loss).
 
     Args:
@@ -133,12 +134,18 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
         inner: gamma, n, normalisation, entropy (the entropy bonus is not part of the outer loss).
         pre_logp_mean: S_i for DiCE (sum over inner steps of the mean pre-update log-prob).
         dice_weight: (R_i - b) for DiCE (0: no DiCE term).
+        old_logp, clip: for a later outer step on the same validation segment, log pi of the
+            policy that collected it and the ratio clip (:func:`~adaptdrive.learn.inner.policy_objective`).
+
+    Returns:
+        (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the validation segment).
     """
-    losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0)
+    losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0,
+                                 old_logp=old_logp, clip=clip)
     surrogate = losses.objective
     if pre_logp_mean is not None and dice_weight:
         surrogate = surrogate + (magic_box(pre_logp_mean) - 1.0) * dice_weight
-    return -surrogate, losses.critic
+    return -surrogate, losses.critic, losses.logp
 
 
 def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Sequence[SegmentTensors],
@@ -166,16 +173,25 @@ def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Seque
 
 
 def outer_backward(nets: Networks, results: Sequence[tuple[InnerResult, Tensor | None]],
-                   val_batches: Sequence[SegmentTensors], inner: InnerConfig, dice: bool) -> dict[str, float]:
-    """Per-task outer losses, each back-propagated at once (frees its graph); grads accumulate."""
+                   val_batches: Sequence[SegmentTensors], inner: InnerConfig, dice: bool,
+                   old_logps: Sequence[Tensor] | None = None, clip: float = 0.0,
+                   logps_out: list[Tensor] | None = None) -> dict[str, float]:
+    """Per-task outer losses, each back-propagated at once (frees its graph); grads accumulate.
+
+    ``old_logps`` / ``clip``: behaviour log-probs of the validation segments for a later outer
+    step (clipped surrogate); ``logps_out`` receives this step's detached log-probs per task.
+    """
     m = len(results)
     weights = dice_weights(val_batches, inner.normalize_delta) if dice else [0.0] * m
     loss_sum, critic_sum = 0.0, 0.0
-    for (res, s), val, w in zip(results, val_batches, weights, strict=False):
-        pl, cl = task_outer_losses(nets, res, val, inner, s if dice else None, w)
+    for i, ((res, s), val, w) in enumerate(zip(results, val_batches, weights, strict=False)):
+        pl, cl, logp = task_outer_losses(nets, res, val, inner, s if dice else None, w,
+                                         None if old_logps is None else old_logps[i], clip)
         ((pl + cl) / m).backward()
         loss_sum += float(pl.detach())
         critic_sum += float(cl.detach())
+        if logps_out is not None:
+            logps_out.append(logp.detach())
     return {"loss": loss_sum / m, "critic_loss": critic_sum / m}
 
 
@@ -267,6 +283,7 @@ class MetaLearner(LearnerState):
         batches: list[SegmentTensors] = []
         inner_info: dict[str, list[float]] = {"critic": [], "obj": [], "norm": []}
         pre_summary = (0.0, None)
+        step_batches: list[list[SegmentTensors]] = []
         for step in range(k):
             if step == 0 or self.inner.fresh_data:
                 t0 = time.perf_counter()
@@ -276,6 +293,7 @@ class MetaLearner(LearnerState):
                 if step == 0:
                     pre_summary = segment_summary(segs)
                 batches = [segment_tensors(s, self.nets) for s in segs]
+            step_batches.append(batches)
             t0 = time.perf_counter()
             results = []
             for i in range(m):
@@ -300,10 +318,19 @@ class MetaLearner(LearnerState):
         post_summary = segment_summary(val_segs)
         t0 = time.perf_counter()
         val_batches = [segment_tensors(s, self.nets) for s in val_segs]
-        self.opt_theta.zero_grad(set_to_none=True)
-        self.opt_phi.zero_grad(set_to_none=True)
-        losses = outer_backward(self.nets, list(zip(results, s_pre, strict=False)), val_batches, self.inner, self.meta.dice)
-        v = self._step(losses)
+        behaviour: list[Tensor] = []
+        for j in range(self.meta.outer_steps):
+            if j > 0:  # ProMP-style: adapt again from the moved theta on the same pre-update data
+                results, s_pre = self._readapt(step_batches)
+            self.opt_theta.zero_grad(set_to_none=True)
+            self.opt_phi.zero_grad(set_to_none=True)
+            losses = outer_backward(self.nets, list(zip(results, s_pre, strict=False)), val_batches, self.inner,
+                                    self.meta.dice, old_logps=behaviour if j > 0 else None,
+                                    clip=self.meta.outer_clip if j > 0 else 0.0,
+                                    logps_out=behaviour if j == 0 else None)
+            v = self._step(losses)
+            if v["meta/rejected"]:
+                break
         stats.time_outer += time.perf_counter() - t0
         v.update({"meta/pre_adapt_return": pre_summary[0], "meta/post_adapt_return": post_summary[0],
                   "meta/inner_objective": float(np.mean(inner_info["obj"])),
@@ -319,6 +346,22 @@ class MetaLearner(LearnerState):
         stats.values = v
         self.iterations += 1
         return stats
+
+    def _readapt(self, step_batches: Sequence[Sequence[SegmentTensors]]) -> tuple[list[InnerResult], list[Tensor]]:
+        """The k inner steps of every task again, from the current theta and phi, on the segments already collected."""
+        results: list[InnerResult] = []
+        s_pre: list[Tensor] = []
+        for i in range(len(step_batches[0])):
+            th, ph, s = self.theta, self.phi, None
+            for step in range(self.inner.steps):
+                batch = step_batches[step if self.inner.fresh_data else 0][i]
+                res = adapt_step(self.nets, th, ph, batch, self.inner, self.spec, self.lrs, self.value_lrs,
+                                 self.meta.dice)
+                th, ph = res.theta, res.phi
+                s = res.logp.mean() if s is None else s + res.logp.mean()
+            results.append(res)
+            s_pre.append(s)
+        return results, s_pre
 
     def _step(self, losses: dict[str, float]) -> dict[str, float]:
         pol = list(self.theta.values()) + list(self.lrs.values())
