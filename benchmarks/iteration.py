@@ -1,12 +1,23 @@
-"""One full meta-iteration (sampling + inner + outer), broken down by phase, per meta-gradient variant.
+"""The whole training loop against the simulator: env steps/s of meta-training and of Pre-RL, learning included.
 
-Meta-batch of 8 seen tasks, ``--steps`` env steps per task for the pre-update and for the
-validation segment, on the process sampler (one engine per worker), the CNN policy of the default
-config. Reports per variant the median over ``--iterations`` of sampling, inner and outer time and
-the env steps per second of wall time overall.
+In one run, on the same cores, interleaved so that drifting load hits every measurement alike:
 
-    python benchmarks/iteration.py                  # MetaDrive, 2 workers, 8 tasks x 100 steps
-    python benchmarks/iteration.py --quick          # < 1 min (point backend)
+* **raw**: N plain worker processes stepping their env with random actions (``throughput.RawPool``,
+  the MetaDrive bench task, traffic 0.1): what the simulator can do on this machine;
+* **meta-train** and **pretrain**: whole iterations of :class:`~adaptdrive.learn.meta.MetaLearner`
+  and :class:`~adaptdrive.learn.baselines.PretrainLearner` on the seen tasks, in the learning
+  benchmark's regime (``configs/learning.yaml`` plus ``benchmarks/learning.py``'s Meta-RL
+  overrides), on the process sampler with the learner's threads as adaptdrive's Experiment sets
+  them (:class:`~adaptdrive.sampling.factory.PhaseThreads`), for each ``--inference`` mode
+  (``learner``: the policy batched in the learner process; ``worker``: each worker acts itself).
+
+Per learner and mode: env steps per second of wall time, its ratio to raw, and the share of the
+wall time spent sampling, in the inner/actor-critic update and in the outer (MAML) step. The first
+iteration of each (it also builds every task's map in every worker) is not timed.
+
+    python benchmarks/iteration.py                           # state obs + MLP, 2 workers (~4 min)
+    python benchmarks/iteration.py --observation topdown     # the 64 px view + CNN
+    python benchmarks/iteration.py --quick                   # point backend, < 1 min
 """
 
 from __future__ import annotations
@@ -16,75 +27,120 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import write_result  # noqa: E402
 
-VARIANTS = ("second_order", "first_order", "head_only", "meta_sgd")
+ROOT = Path(__file__).resolve().parent.parent
+LEARNERS = ("meta-train", "pretrain")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backend", choices=["metadrive", "point"], default="metadrive")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--tasks", type=int, default=8, help="meta-batch size (default 8)")
-    ap.add_argument("--steps", type=int, default=100, help="env steps per task per segment (default 100)")
-    ap.add_argument("--iterations", type=int, default=2, help="timed iterations per variant (default 2)")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
-    ap.add_argument("--learn-threads", type=int, default=0,
-                    help="torch threads for the updates between collections (default 0: all cores, as adaptdrive does)")
-    ap.add_argument("--quick", action="store_true", help="point backend, 1 iteration, 50 steps")
+    ap.add_argument("--config", default=str(ROOT / "configs" / "learning.yaml"))
+    ap.add_argument("--observation", choices=["state", "topdown"], default="state")
+    ap.add_argument("--raster", choices=["metadrive", "adaptdrive"], default="metadrive")
+    ap.add_argument("--inference", nargs="+", choices=["learner", "worker"], default=["learner", "worker"])
+    ap.add_argument("--iterations", type=int, default=3, help="timed iterations per learner and mode (default 3)")
+    ap.add_argument("--quick", action="store_true", help="point backend, 1 timed iteration, small segments")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    if args.quick:
-        args.backend, args.iterations, args.steps = "point", 1, 50
 
     import numpy as np
 
-    from adaptdrive.config import InnerConfig, MetaConfig, ModelConfig
-    from adaptdrive.envs.base import EnvConfig
+    from learning import OVERRIDES
+    from throughput import RawPool, bench_task
+
+    from adaptdrive.config import load_config
+    from adaptdrive.learn.baselines import PretrainLearner
     from adaptdrive.learn.meta import MetaLearner
     from adaptdrive.learn.policy import build_networks
     from adaptdrive.sampling.factory import PhaseThreads
-    from adaptdrive.sampling.workers import ProcessSampler, available_cpus, learner_threads
+    from adaptdrive.sampling.workers import ProcessSampler, learner_threads
     from adaptdrive.tasks import load_taskset
 
-    suite = load_taskset("urban" if args.backend == "metadrive" else "point")
-    tasks = [suite.seen[i % len(suite.seen)] for i in range(args.tasks)]
-    env_cfg = EnvConfig(backend=args.backend)
-    inner = InnerConfig(segment_steps=args.steps)
-    threads = learner_threads(args.workers)
-    learn_threads = args.learn_threads or available_cpus()
-    results = {}
-    with ProcessSampler(env_cfg, num_workers=args.workers, seed=0) as workers:
-        sampler = PhaseThreads(workers, threads, learn_threads)  # as adaptdrive's Experiment runs it
-        sampler.collect(lambda o, t: (np.zeros((len(o), 2), np.float32), {}), tasks[: args.workers], 5)  # warm-up
-        for variant in args.variants:
-            nets = build_networks(env_cfg.obs_shape, ModelConfig(), seed=0)
-            learner = MetaLearner(nets, inner, MetaConfig(meta_batch=args.tasks, variant=variant), seed=0)
-            rows = []
-            for it in range(args.iterations + 1):
-                t0 = time.perf_counter()
-                stats = learner.iteration(sampler, tasks, seed=it)
-                wall = time.perf_counter() - t0
-                if it == 0 and args.iterations > 1:
-                    continue  # the first iteration also pays set_task/map generation on every worker
-                rows.append({"wall_s": wall, "sample_s": stats.time_sample, "inner_s": stats.time_inner,
-                             "outer_s": stats.time_outer, "env_steps": stats.env_steps})
-            med = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-            med["learn_s"] = med["inner_s"] + med["outer_s"]
-            med["env_steps_per_s"] = med["env_steps"] / med["wall_s"]
-            results[variant] = {k: round(v, 3) for k, v in med.items()}
-            print(f"{variant:13s} wall {med['wall_s']:6.2f} s  sample {med['sample_s']:6.2f}  inner {med['inner_s']:5.2f}"
-                  f"  outer {med['outer_s']:5.2f}  {med['env_steps_per_s']:6.1f} env steps/s", flush=True)
-    data = {"backend": args.backend, "workers": args.workers, "meta_batch": args.tasks, "steps_per_segment": args.steps,
-            "iterations": args.iterations, "torch_threads": threads, "learn_threads": learn_threads,
-            "variants": results}
-    name = "iteration_quick" if args.quick else f"iteration_{args.backend}"
+    sets = [f"env.observation={args.observation}", f"env.raster={args.raster}"]
+    if args.quick:
+        args.iterations = 1
+        sets = ["env.backend=point", "tasks=point", "env.observation=state", "pretrain.segment_steps=64",
+                "pretrain.tasks_per_iteration=2"]
+    cfg = {"pretrain": load_config(args.config, sets),
+           "meta-train": load_config(args.config, sets + OVERRIDES["meta"] + (["inner.segment_steps=64"] if args.quick else []))}
+    env_cfg = cfg["pretrain"].env
+    workers = cfg["pretrain"].sampler.num_workers
+    tasks = load_taskset(cfg["pretrain"].tasks).seen
+    collect_threads = learner_threads(workers, cfg["pretrain"].sampler.torch_threads)
+    learn_threads = cfg["pretrain"].sampler.learn_threads or collect_threads + workers
+
+    raw = RawPool(env_cfg, bench_task(env_cfg.backend, 0.1), workers)
+    samplers = {m: PhaseThreads(ProcessSampler(env_cfg, num_workers=workers, seed=0, inference=m), collect_threads,
+                                learn_threads) for m in args.inference}
+    rows: dict[str, dict[str, list[dict[str, float]]]] = {m: {ln: [] for ln in LEARNERS} for m in samplers}
+    raw_rates: list[float] = []
+    raw_steps = 300 if not args.quick else 200
+    try:
+        raw.run(50)  # warm-up
+        learners = {}
+        for m, sampler in samplers.items():
+            for ln in LEARNERS:
+                c = cfg[ln]
+                nets = build_networks(env_cfg.obs_shape, c.model, seed=0)
+                learners[m, ln] = (MetaLearner(nets, c.inner, c.meta, seed=0) if ln == "meta-train"
+                                   else PretrainLearner(nets, c.inner, c.pretrain, seed=0))
+                _iteration(learners[m, ln], ln, sampler, tasks, c, 0)  # untimed: builds the maps
+        for it in range(1, args.iterations + 1):
+            raw_rates.append(raw.run(raw_steps)[0])
+            for m, sampler in samplers.items():
+                for ln in LEARNERS:
+                    rows[m][ln].append(_iteration(learners[m, ln], ln, sampler, tasks, cfg[ln], it))
+                    r = rows[m][ln][-1]
+                    print(f"{m:7s} {ln:10s} it {it}: {r['env_steps'] / r['wall_s']:6.0f} env steps/s "
+                          f"(sample {r['sample_s']:.2f} s, inner {r['inner_s']:.2f}, outer {r['outer_s']:.2f})", flush=True)
+        raw_rates.append(raw.run(raw_steps)[0])
+    finally:
+        raw.close()
+        for s in samplers.values():
+            s.sampler.close()
+    raw_sps = statistics.median(raw_rates)
+    results: dict[str, Any] = {}
+    for m in samplers:
+        for ln in LEARNERS:
+            rs = rows[m][ln]
+            tot = {k: float(np.sum([r[k] for r in rs])) for k in rs[0]}
+            sps = tot["env_steps"] / tot["wall_s"]
+            results[f"{ln}/{m}"] = {
+                "env_steps_per_s": round(sps, 1), "ratio_to_raw": round(sps / raw_sps, 3),
+                "share": {k: round(tot[f"{k}_s"] / tot["wall_s"], 3) for k in ("sample", "inner", "outer")}
+                | {"other": round(1 - sum(tot[f"{k}_s"] for k in ("sample", "inner", "outer")) / tot["wall_s"], 3)},
+                "sampling_env_steps_per_s": round(tot["env_steps"] / tot["sample_s"], 1),
+                "wall_s_per_iteration": round(tot["wall_s"] / len(rs), 2),
+                "env_steps_per_iteration": int(tot["env_steps"] / len(rs))}
+            print(f"{ln:10s} {m:7s}: {sps:6.0f} env steps/s = {sps / raw_sps:.2f} x raw {raw_sps:.0f}; shares "
+                  f"{results[f'{ln}/{m}']['share']}")
+    data = {"config": str(Path(args.config).resolve().relative_to(ROOT)), "sets": sets,
+            "meta_overrides": OVERRIDES["meta"], "backend": env_cfg.backend, "observation": env_cfg.observation,
+            "raster": env_cfg.raster, "workers": workers, "tasks": [t.name for t in tasks],
+            "iterations_timed": args.iterations, "collect_threads": collect_threads, "learn_threads": learn_threads,
+            "raw_task": "bench (SCS map, traffic 0.1), uniform random actions", "raw_steps_per_s": raw_rates,
+            "raw_median_steps_per_s": round(raw_sps, 1), "results": results, "target_meta_ratio": 0.6}
+    name = "iteration_quick" if args.quick else f"iteration_{env_cfg.backend}_{env_cfg.observation}"
     path = write_result(name, data, args.out)
     print(f"wrote {path}")
     return 0
+
+
+def _iteration(learner: Any, phase: str, sampler: Any, tasks: list, cfg: Any, it: int) -> dict[str, float]:
+    """One timed learner iteration on a draw of seen tasks, as the Experiment draws them."""
+    import random
+
+    k = cfg.meta.meta_batch if phase == "meta-train" else cfg.pretrain.tasks_per_iteration
+    batch = random.Random(it).sample(tasks, min(k, len(tasks)))
+    t0 = time.perf_counter()
+    stats = learner.iteration(sampler, batch, seed=it)
+    return {"wall_s": time.perf_counter() - t0, "sample_s": stats.time_sample, "inner_s": stats.time_inner,
+            "outer_s": stats.time_outer, "env_steps": float(stats.env_steps)}
 
 
 if __name__ == "__main__":

@@ -37,15 +37,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_result  # noqa: E402
 
-METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1")
+METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
     "pre": [],
     # the first Pre-RL regime: 2 of the 8 seen tasks per 1,024-step update, constant step sizes
     "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant"],
-    "meta": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
-             "inner.omega=0.05", "meta.beta=0.0003"],
+    # MAML on all 8 seen tasks per iteration (8 x 256 pre-update + 8 x 256 validation steps) with
+    # 10 outer Adam steps on each iteration's data (ProMP-style clipped surrogate from the second on)
+    "meta": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
+             "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10"],
+    # the first Meta-RL regime: 2 tasks per iteration, one outer step (MAML as in the paper)
+    "meta-v1": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
+                "inner.omega=0.05", "meta.beta=0.0003"],
     "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "pretrain.tasks_per_iteration=2",
                 "pretrain.lr_schedule=constant"],
 }
@@ -76,10 +81,9 @@ def main() -> int:
 # ---------------------------------------------------------------------------------------- adaptdrive
 def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
     """``adaptdrive pretrain`` / ``meta-train`` with evaluations, resumed when its run exists."""
-    phase = "meta-train" if method == "meta" else "pretrain"
+    phase = "meta-train" if method.startswith("meta") else "pretrain"
     run_dir = root / method
-    tasks = 2 if "pretrain.tasks_per_iteration=2" in OVERRIDES[method] else _tasks_per_iteration()
-    per_iter = tasks * 512 if phase == "pretrain" else 2 * 2 * 256
+    per_iter = _steps_per_iteration(method, phase)
     sets = [f"pretrain.env_step_budget={args.budget}", f"meta.env_step_budget={args.budget}",
             f"run.eval_every={max(1, args.eval_every // per_iter)}", f"run.root={root}", f"run.name={method}",
             *OVERRIDES[method]]
@@ -97,10 +101,15 @@ def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
     subprocess.run(cmd, check=True, cwd=ROOT)
 
 
-def _tasks_per_iteration() -> int:
+def _steps_per_iteration(method: str, phase: str) -> int:
+    """Env steps one iteration of ``method`` collects (to turn ``--eval-every`` into iterations)."""
     from adaptdrive.config import load_config
 
-    return load_config(CONFIG).pretrain.tasks_per_iteration
+    c = load_config(CONFIG, OVERRIDES[method])
+    if phase == "pretrain":
+        return c.pretrain.tasks_per_iteration * (c.pretrain.segment_steps or c.inner.segment_steps)
+    collections = 1 + (c.inner.steps if c.inner.fresh_data else 1)
+    return c.meta.meta_batch * c.inner.segment_steps * collections
 
 
 def _stage_done(run_dir: Path, phase: str) -> bool:
@@ -200,8 +209,9 @@ def curves(root: Path, method: str) -> dict[str, Any]:
     rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
     rows = [r for r in rows if r.get("kind") == "eval-summary"]
     out: dict[str, Any] = {}
-    for label, keep in (("curve", lambda r: r.get("adapted", method == "meta") == (method == "meta")),
-                        ("curve_before_adaptation", lambda r: method == "meta" and not r.get("adapted"))):
+    meta = method.startswith("meta")
+    for label, keep in (("curve", lambda r: r.get("adapted", meta) == meta),
+                        ("curve_before_adaptation", lambda r: meta and not r.get("adapted"))):
         sel = sorted((r for r in rows if keep(r)), key=lambda r: r["env_steps"])
         if sel:
             out[label] = {k: [r.get(k) for r in sel] for k in ("env_steps", "success_rate", "route_completion",
@@ -221,7 +231,7 @@ def _wall(root: Path, method: str) -> float | None:
     if not p.exists():
         return None
     compute = json.loads(p.read_text()).get("compute", {})
-    phase = compute.get("meta-train" if method == "meta" else "pretrain", {})
+    phase = compute.get("meta-train" if method.startswith("meta") else "pretrain", {})
     return phase.get("wall_s")
 
 
@@ -262,7 +272,8 @@ def plot(data: dict[str, Any], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    labels = {"pre": "Pre-RL (state, MLP)", "pre-v1": "Pre-RL v1 (2 tasks per update, constant lr)", "meta": "Meta-RL after 1 inner step (state, MLP)",
+    labels = {"pre": "Pre-RL (state, MLP)", "pre-v1": "Pre-RL v1 (2 tasks per update, constant lr)",
+              "meta": "Meta-RL after 1 inner step (state, MLP)", "meta-v1": "Meta-RL v1 (2 tasks, 1 outer step)",
               "sb3": "SB3 PPO (state, MLP)", "pre-cnn": "Pre-RL (top-down 64 px, CNN)"}
     for m, c in data["methods"].items():
         for key, style, suffix in (("curve", "-", ""), ("curve_before_adaptation", ":", " before the step")):
