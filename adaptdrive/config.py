@@ -123,6 +123,11 @@ class AdaptConfig:
     seen_tasks: int = field(0, doc="tasks of the seen group to adapt on (0: as tasks_per_group)", ge=0)
     few_shot_updates: list[int] = field(doc="updates at which the few-shot table reads reward/success",
                                         factory=lambda: [0, 1, 2, 5, 10, 50, 500])
+    eval_at: list[int] = field(doc="updates after which each stream's policy drives mean-action evaluation episodes "
+                                   "on its task, in separate envs so the stream goes on undisturbed (e.g. "
+                                   "[0, 1, 10, 50, 100, 500]; empty: none)", factory=list)
+    eval_episodes: int = field(1, doc="mean-action evaluation episodes per stream at each adapt.eval_at point",
+                               ge=1, le=100)
 
 
 @dataclass

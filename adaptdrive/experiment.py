@@ -59,6 +59,7 @@ class Experiment:
     quiet: bool = False
     taskset: TaskSet = field(init=False)
     _sampler: Any = field(default=None, init=False)
+    _eval_sampler: Any = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self.taskset = load_taskset(self.cfg.tasks)
@@ -81,15 +82,25 @@ class Experiment:
                                          self.cfg.sampler.learn_threads or available_cpus())
         return self._sampler
 
+    @property
+    def eval_sampler(self) -> Any:
+        """Separate envs for the mean-action evaluations during adaptation (``adapt.eval_at``), built on first use."""
+        if self._eval_sampler is None:
+            from adaptdrive.sampling.factory import make_sampler
+
+            self._eval_sampler = make_sampler(self.cfg.env, self.cfg.sampler, self.cfg.seed + 7919)
+        return self._eval_sampler
+
     def networks(self, seed: int) -> Any:
         from adaptdrive.learn.policy import build_networks
 
         return build_networks(self.cfg.env.obs_shape, self.cfg.model, device=self.device, seed=seed)
 
     def close(self) -> None:
-        if self._sampler is not None:
-            self._sampler.close()
-            self._sampler = None
+        for name in ("_sampler", "_eval_sampler"):
+            if getattr(self, name) is not None:
+                getattr(self, name).close()
+                setattr(self, name, None)
         self.run.close()
 
     # ------------------------------------------------------------------ helpers
@@ -278,10 +289,16 @@ class Experiment:
                 if i == 0:
                     bar.update(self.cfg.adapt.steps_per_update)
 
+            def on_eval(i: int, row: dict, chunk: list = chunk) -> None:
+                m, g, _ = chunk[i]
+                self.run.log({"kind": "adapt-eval", "phase": "adapt", "method": m, "seed": seed, "group": g, **row})
+
             try:
                 results = adapt_streams(nets, [inits[m] for m, _, _ in chunk], self.sampler, [t for _, _, t in chunk],
                                         self.cfg.inner, self.cfg.adapt, seed=derive_seed(seed, ci, 99),
-                                        on_episode=on_episode, on_update=on_update, device=self.device)
+                                        on_episode=on_episode, on_update=on_update, device=self.device,
+                                        eval_sampler=self.eval_sampler if self.cfg.adapt.eval_at else None,
+                                        on_eval=on_eval)
             except WorkerError as err:
                 raise UserError(f"adaptation stopped ({names}): {err}; continue with --resume") from None
             finally:

@@ -37,11 +37,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_result  # noqa: E402
 
-METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1")
+METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std037")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
     "pre": [],
+    # the initial action noise: sigma = exp(-1) = 0.37 instead of exp(-0.5) = 0.61
+    "pre-std037": ["model.init_log_std=-1.0"],
     # the first Pre-RL regime: 2 of the 8 seen tasks per 1,024-step update, constant step sizes
     "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant"],
     # MAML on all 8 seen tasks per iteration (8 x 256 pre-update + 8 x 256 validation steps) with

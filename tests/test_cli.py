@@ -115,7 +115,7 @@ def test_pretrain_needs_budget_and_runs(tmp_path, capsys):
 
 def test_compare_writes_both_figures(tmp_path, capsys):
     root = tmp_path / "runs"
-    assert main(["compare", *tiny(root, "run.name=cmp")]) == 0
+    assert main(["compare", *tiny(root, "run.name=cmp", "adapt.eval_at=[0,2,100]")]) == 0
     out = capsys.readouterr().out
     rep = root / "cmp" / "report"
     for name in ("report.md", "fig1_reward.png", "fig1_success.png", "fig2_seen_unseen.png", "results.json"):
@@ -127,6 +127,11 @@ def test_compare_writes_both_figures(tmp_path, capsys):
     streams = [r for r in eps if r["kind"] == "adapt-stream"]  # one summary per (method, task) stream
     assert {r["method"] for r in streams} == {"meta", "pre", "rand"}
     assert all(r["updates"] + r["rejected"] >= 1 and r["env_steps"] > 0 for r in streams)
+    # mean-action evaluations after 0 and 2 updates, and a final one (6 updates < 100), per stream
+    evals = [r for r in eps if r["kind"] == "adapt-eval"]
+    assert len(evals) == 3 * len(streams) and {r["updates"] for r in evals} >= {0, 2}
+    assert "## Mean-action success after k updates" in (rep / "report.md").read_text()
+    assert "k=final" in (rep / "report.md").read_text()
     # pretrain used the same env-step budget as meta-training
     info = json.loads((root / "cmp" / "run.json").read_text())
     assert info["compute"]["pretrain"]["env_steps"] >= info["compute"]["meta-train"]["env_steps"]

@@ -17,7 +17,9 @@ import torch
 
 from adaptdrive.config import AdaptConfig, InnerConfig, MetaConfig, ModelConfig, PretrainConfig
 from adaptdrive.envs.base import EnvConfig
+from adaptdrive.errors import ConfigError
 from adaptdrive.learn import MetaLearner, PretrainLearner, adapt_on_task, build_networks, few_shot_returns, random_init
+from adaptdrive.learn.adapt import adapt_streams
 from adaptdrive.sampling.inline import EnvSlot, InlineSampler
 from adaptdrive.tasks import DrivingTask, MapSpec, load_taskset
 
@@ -159,3 +161,33 @@ def test_test_time_trust_region_bounds_every_update_and_critic_lr_is_used(optimi
     r = adapt_on_task(nets, theta, phi, sampler, ts.unseen[0], inner,
                       dataclasses.replace(big, critic_lr=1e-12), seed=0)
     assert all(torch.allclose(r.phi[k], phi[k], atol=1e-9) for k in phi)
+
+
+def test_mean_action_evaluations_at_update_counts_leave_the_stream_untouched() -> None:
+    ts = load_taskset("point")
+    cfg = EnvConfig(backend="point")
+    nets = build_networks(cfg.obs_shape, ModelConfig(channels=[4, 8], hidden=16), seed=0)
+    theta, phi = random_init(nets, 0)
+    inner = InnerConfig(segment_steps=15, n_step=5)
+    tasks = [dataclasses.replace(t, horizon=30) for t in ts.unseen[:2]]
+    plain_cfg = AdaptConfig(steps=100, steps_per_update=20)
+    plain = adapt_streams(nets, [(theta, phi)] * 2, InlineSampler(cfg, num_envs=2, seed=0), tasks, inner, plain_cfg,
+                          seed=3)
+    seen: list[tuple[int, dict]] = []
+    with_eval = adapt_streams(nets, [(theta, phi)] * 2, InlineSampler(cfg, num_envs=2, seed=0), tasks, inner,
+                              dataclasses.replace(plain_cfg, eval_at=[0, 1, 3, 50], eval_episodes=2), seed=3,
+                              eval_sampler=InlineSampler(cfg, num_envs=2, seed=9),
+                              on_eval=lambda i, row: seen.append((i, row)))
+    for a, b in zip(plain, with_eval, strict=True):  # the streams are exactly the runs without evaluations
+        assert a.episodes == b.episodes and a.updates == b.updates
+        assert all(torch.equal(a.theta[k], b.theta[k]) for k in a.theta)
+    for i, res in enumerate(with_eval):
+        # 0, 1, 3 as listed; 50 is never reached in 5 updates: one final evaluation at 5 instead
+        assert [r["updates"] for r in res.evaluations] == [0, 0, 1, 1, 3, 3, 5, 5]
+        assert [r["final"] for r in res.evaluations][-2:] == [True, True]
+        assert {r["task"] for r in res.evaluations} == {tasks[i].name}
+        assert all(r["stream"] == i and "success" in r for r in res.evaluations)
+    assert len(seen) == 16
+    with pytest.raises(ConfigError, match="adapt.eval_at"):
+        adapt_streams(nets, [(theta, phi)], InlineSampler(cfg, num_envs=1, seed=0), tasks[:1], inner,
+                      dataclasses.replace(plain_cfg, eval_at=[0]), seed=0)

@@ -13,6 +13,12 @@ time runs hundreds of updates on small segments where meta-training ran one step
 bounds each policy step in KL (:func:`trust_region_step`). Every finished episode is recorded
 against the adaptation env steps and the number of updates done.
 
+With ``AdaptConfig.eval_at`` (e.g. ``[0, 1, 10, 50, 100, 500]``) the policy of each stream drives
+mean-action episodes (:func:`~adaptdrive.learn.evaluate.evaluate_policy`) on its task when its
+count of accepted updates reaches each listed k, in the envs of a separate ``eval_sampler``: the
+stream's own env and its continuing episode are not touched. A stream that ends below some k (its
+rejected updates do not count) is evaluated once more at the end with the updates it has.
+
 :func:`few_shot_returns` is the MAML test protocol (return after 0, 1, ..., k inner steps).
 """
 
@@ -45,6 +51,7 @@ class AdaptResult:
     updates: int = 0
     rejected: int = 0  # non-finite updates plus trust-region steps shrunk to nothing (``no_step``)
     no_step: int = 0
+    evaluations: list[dict[str, Any]] = field(default_factory=list)  # mean-action rows at adapt.eval_at
     theta: Params = field(default_factory=dict)
     phi: Params = field(default_factory=dict)
 
@@ -190,16 +197,27 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
                   tasks: Sequence[DrivingTask], inner: InnerConfig, adapt: AdaptConfig, *, seed: int,
                   on_episode: Callable[[int, dict], None] | None = None,
                   on_update: Callable[[int, dict], None] | None = None,
-                  device: str | torch.device = "cpu", max_rejections: int = 5) -> list[AdaptResult]:
+                  device: str | torch.device = "cpu", max_rejections: int = 5,
+                  eval_sampler: Sampler | None = None,
+                  on_eval: Callable[[int, dict], None] | None = None) -> list[AdaptResult]:
     """:func:`adapt_on_task` for several independent streams at once (one env each, in lockstep).
 
     Stream ``i`` adapts ``inits[i]`` on ``tasks[i]`` exactly as :func:`adapt_on_task` would; the
     streams only share the sampler calls, so every worker is busy (e.g. Meta-RL, Pre-RL and Rand-RL
     on the same task, or one method on several tasks). There must be no more streams than the
     sampler has envs, or a stream could not continue its episode between segments.
+
+    With ``adapt.eval_at``, ``eval_sampler`` runs the mean-action evaluation episodes (module
+    docstring); ``on_eval`` gets each row (task, stream, updates, env_steps, success, ...).
+
+    Raises:
+        ConfigError: a device mismatch, streams that do not fit the sampler, or ``adapt.eval_at``
+            without an ``eval_sampler``.
     """
     if torch.device(device) != nets.device:
         raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
+    if adapt.eval_at and eval_sampler is None:
+        raise ConfigError("adapt.eval_at", adapt.eval_at, "needs an evaluation sampler (separate envs) to run on")
     if len(inits) != len(tasks) or not tasks:
         raise ConfigError("adapt streams", len(tasks), "need one (theta, phi) per task and at least one task")
     if len(tasks) > getattr(sampler, "num_envs", len(tasks)):
@@ -212,6 +230,8 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     gen.manual_seed(seeds[-1])
     results = [AdaptResult(task=t.name) for t in tasks]
     ep_start = [0 for _ in tasks]
+    evaluator = _Evaluator(nets, eval_sampler, tasks, adapt, seeds[-1], on_eval)
+    evaluator.at([0 for _ in tasks], upds, results)
     for u in range(n_seg):
         steps = min(adapt.steps_per_update, adapt.steps - results[0].env_steps)
         act = make_act_fn(nets, [up.theta for up in upds], generator=gen)
@@ -247,10 +267,51 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
             res.updates_log.append(row)
             if on_update is not None:
                 on_update(i, row)
+        evaluator.at([r.updates for r in results], upds, results)
+    evaluator.at([r.updates for r in results], upds, results, final=True)
     for res, upd in zip(results, upds, strict=True):
         res.theta = {k: v.detach().clone() for k, v in upd.theta.items()}
         res.phi = {k: v.detach().clone() for k, v in upd.phi.items()}
     return results
+
+
+class _Evaluator:
+    """Mean-action episodes of each stream's policy when its update count reaches an ``adapt.eval_at`` point."""
+
+    def __init__(self, nets: Networks, sampler: Sampler | None, tasks: Sequence[DrivingTask], adapt: AdaptConfig,
+                 seed: int, on_eval: Callable[[int, dict], None] | None) -> None:
+        self.nets, self.sampler, self.tasks, self.on_eval = nets, sampler, list(tasks), on_eval
+        self.points = sorted(set(int(k) for k in adapt.eval_at))
+        self.episodes = adapt.eval_episodes
+        self.seed = seed
+        self.done: list[set[int]] = [set() for _ in tasks]  # update counts evaluated per stream
+        self.calls = 0
+
+    def at(self, updates: Sequence[int], upds: Sequence[_Updater], results: Sequence[AdaptResult],
+           final: bool = False) -> None:
+        """Evaluate the streams whose update count is a due point (at the end: any stream short of the last point)."""
+        if not self.points or self.sampler is None:
+            return
+        due = [i for i, k in enumerate(updates) if k not in self.done[i]
+               and (k in self.points or (final and k < self.points[-1]))]
+        if not due:
+            return
+        from adaptdrive.learn.evaluate import evaluate_policy
+
+        rows = evaluate_policy(self.nets, [upds[i].theta for i in due], self.sampler, [self.tasks[i] for i in due],
+                               seed=int(np.random.SeedSequence([self.seed, self.calls]).generate_state(1)[0] >> 1),
+                               episodes=self.episodes)
+        self.calls += 1
+        # rows come task-major, ``episodes`` per due stream, in the order of ``due``
+        for n, row in enumerate(rows):
+            i = due[n // self.episodes]
+            row.update(stream=i, updates=int(updates[i]), env_steps=results[i].env_steps,
+                       final=bool(final and updates[i] not in self.points))
+            results[i].evaluations.append(row)
+            if self.on_eval is not None:
+                self.on_eval(i, row)
+        for i in due:
+            self.done[i].add(int(updates[i]))
 
 
 def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sampler, tasks: Sequence[DrivingTask],

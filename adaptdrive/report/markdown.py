@@ -233,6 +233,25 @@ def _few_shot_md(summary: Mapping[str, Any]) -> list[str]:
             + _table(["Method", "Group", *[f"k={k}" for k in ks]], body) + [""])
 
 
+def _evaluations_md(summary: Mapping[str, Any]) -> list[str]:
+    evals = summary.get("evaluations") or {}
+    lines = ["## Mean-action success after k updates", ""]
+    if not evals:
+        return lines + ["No `adapt-eval` rows (set `adapt.eval_at`, e.g. [0, 1, 10, 50, 100, 500], to evaluate "
+                        "each stream's policy with its mean action after k updates).", ""]
+    ks = sorted({k for groups in evals.values() for cells in groups.values() for k in cells},
+                key=lambda k: (k == "final", int(k) if k != "final" else 0))
+    body = []
+    for m, groups in evals.items():
+        for g, cells in groups.items():
+            body.append([label(m), g, *[_fmt_ci(cells[k]["success"], 100, 0, "%") if k in cells else "–" for k in ks]])
+    return (lines + ["Success rate of mean-action evaluation episodes (separate envs; the stream goes on "
+                     "undisturbed) after k accepted updates, mean over (task, seed) pairs with its 95% interval; "
+                     "'final' is a stream's last policy when it ended short of the largest k (rejected updates "
+                     "do not count).", ""]
+            + _table(["Method", "Group", *[f"k={k}" for k in ks]], body) + [""])
+
+
 def _fmt_duration(seconds: float | None) -> str:
     if seconds is None:
         return "–"
@@ -289,5 +308,5 @@ def render_markdown(summary: Mapping[str, Any], figures: Mapping[str, str], run_
                     notes: Sequence[str] = ()) -> str:
     """report.md text from a :func:`summarize` result and the figures written."""
     parts = [_md_header(summary, run_dir, notes), _claims_md(summary), _results_md(summary), _gap_md(summary),
-             _few_shot_md(summary), _updates_md(summary), _compute_md(summary), _figures_md(figures, summary)]
+             _few_shot_md(summary), _evaluations_md(summary), _updates_md(summary), _compute_md(summary), _figures_md(figures, summary)]
     return "\n".join(line for part in parts for line in part)

@@ -23,6 +23,7 @@ from adaptdrive.report.stats import (
     few_shot_cell,
     final_success_rate,
     make_grid,
+    mean_ci,
     pair_means,
 )
 
@@ -189,6 +190,37 @@ def update_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict
     return out
 
 
+def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Mean-action success after k test-time updates (``adapt.eval_at``), per method, group and k.
+
+    Args:
+        rows: Rows from :func:`load_rows`; the ``adapt-eval`` rows (one per evaluation episode of a
+            stream, with ``updates`` = k; a stream's ``final`` row, short of the last point, is
+            kept apart under ``"final"``).
+
+    Returns:
+        ``{method: {group: {k: {"success": mean_ci over (task, seed) pairs of each pair's mean
+        success, "route_completion": likewise}}}}`` (k as a string for JSON).
+    """
+    by: dict[tuple[str, str, str], dict[tuple[Any, Any], list[Mapping[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        if row.get("kind") != "adapt-eval" or row.get("method") is None or row.get("group") is None:
+            continue
+        k = "final" if row.get("final") else str(int(row.get("updates", 0)))
+        by[(str(row["method"]), str(row["group"]), k)][(row.get("task"), row.get("seed"))].append(row)
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for m in ordered({m for m, _, _ in by}, METHODS):
+        for g in ordered({g for mm, g, _ in by if mm == m}, GROUPS):
+            ks = sorted({k for mm, gg, k in by if mm == m and gg == g}, key=lambda k: (k == "final", int(k) if k != "final" else 0))
+            for k in ks:
+                pairs = by[(m, g, k)]
+                out.setdefault(m, {}).setdefault(g, {})[k] = {
+                    metric: mean_ci([float(np.mean([float(r.get(metric) or 0.0) for r in rs])) for rs in pairs.values()],
+                                    (0.0, 1.0))
+                    for metric in ("success", "route_completion")}
+    return out
+
+
 def _sum_or_none(values: Iterable[Any]) -> float | None:
     vals = [float(v) for v in values if isinstance(v, (int, float))]
     return sum(vals) if vals else None
@@ -233,7 +265,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
             "generalization_gap": gaps,
             "few_shot": few_shot(rows, cfg["few_shot_updates"]),
             "training": training, "compute": _compute(run_info, training, episodes),
-            "updates": update_counts(rows), "claims": claims}
+            "updates": update_counts(rows), "evaluations": evaluations_after_updates(rows), "claims": claims}
 
 
 def json_safe(obj: Any) -> Any:
