@@ -55,17 +55,16 @@ def test_mean_action_collections_equal_the_learner_side_ones() -> None:
     act = make_act_fn(nets, [theta] * 3, deterministic=True)
     with ProcessSampler(STATE, num_workers=2, seed=3) as learner_side, \
             ProcessSampler(STATE, num_workers=2, seed=3, inference="worker", rollout_chunk=7) as worker_side:
-        want = learner_side.collect(act, _tasks(3), 40, envs_per_task=2, seed=11)
-        got = worker_side.collect(act, _tasks(3), 40, envs_per_task=2, seed=11)
-        _close(got, want)
+        # 6 pairs on 2 workers: each worker takes the pairs the lockstep waves give it, so seeded and
+        # unseeded (the workers' own reset counters) collections and reset=False streams all agree
+        for kwargs in (dict(seed=11), dict(seed=None), dict(seed=None, reset=False), dict(seed=4, reset=False)):
+            want = learner_side.collect(act, _tasks(3, 200), 40, envs_per_task=2, **kwargs)
+            got = worker_side.collect(act, _tasks(3, 200), 40, envs_per_task=2, **kwargs)
+            _close(got, want)
+        got = worker_side.collect(act, _tasks(3), 40, envs_per_task=2, seed=1)
+        _close(got, learner_side.collect(act, _tasks(3), 40, envs_per_task=2, seed=1))
         assert sum(len(s.episodes) for s in got) >= 6  # episodes ended and restarted inside chunks
-        # unseeded, which worker takes which pair depends on timing (as with lockstep=False)
-        assert [s.steps for s in worker_side.collect(act, _tasks(3), 40, envs_per_task=2)] == [80] * 3
-        # reset=False goes on with the same episodes, as on the learner side
-        want = learner_side.collect(act, _tasks(1, 200), 15, reset=False, seed=2)
-        got = worker_side.collect(act, _tasks(1, 200), 15, reset=False, seed=2)
-        _close(got, want)
-        assert worker_side.stats["act_s"] == 0.0 and worker_side.stats["env_steps"] == 15
+        assert worker_side.stats["act_s"] == 0.0 and worker_side.stats["env_steps"] == 240
 
 
 def test_sampled_collections_are_reproducible_and_log_their_own_density() -> None:

@@ -17,9 +17,11 @@ How a collection runs (:meth:`ProcessSampler.collect`):
   (which carries a picklable :class:`~adaptdrive.learn.policy.WorkerPolicy`), each worker acts
   itself instead: it gets the policy once per collection and steps ``rollout_chunk`` steps per
   message, so no pipe round trip and no learner-side forward pass sits between two simulator
-  steps. The action noise is then drawn in the worker from a generator seeded by the collection's
-  ``seed`` and the (task, env) pair, so seeded collections are reproducible (whatever the timing),
-  but they differ from the learner-side ones. Any other ``act`` runs in the learner as below.
+  steps. Pair j goes to worker j mod N (the worker the lockstep waves give it), whatever the
+  timing. The action noise is drawn in the worker from a generator seeded by the collection's
+  ``seed`` and the (task, env) pair, so seeded collections are reproducible, but sampled ones
+  differ from the learner-side ones (mean-action ones equal them to float rounding). Any other
+  ``act`` runs in the learner as below.
 * Observations travel through shared memory (two slots per worker, of the observation's dtype: the current observation
   and the true final observation of an episode that just ended); actions and scalars go through
   pipes; per-episode metrics only at episode ends.
@@ -482,12 +484,17 @@ class ProcessSampler:
              seed: int | None) -> None:
         self._tasks, self._steps, self._reset, self._seed = tasks, steps, reset, seed
         pending = deque(pairs)
+        # acting workers do not wait for each other, so which one frees up first depends on timing:
+        # give pair j to slot j mod N, the slot the lockstep waves give it (reset=False continues the
+        # same episodes, and a resumed run replays them)
+        own = [deque(pairs[w::len(self._slots)]) for w in range(len(self._slots))]
         while True:
             for slot in self._slots:  # in slot order, as the inline sampler fills its waves
                 if slot.cmd is None and slot.job is not None and slot.job.t >= steps:
                     self._finish(slot)
-                if slot.cmd is None and slot.job is None and pending:
-                    self._assign(slot, pending.popleft())
+                queue = own[slot.index] if self._worker_policy is not None else pending
+                if slot.cmd is None and slot.job is None and queue:
+                    self._assign(slot, queue.popleft())
             ready = [s for s in self._slots if s.cmd is None and s.job is not None]
             if ready and self._worker_policy is not None:
                 for slot in ready:
