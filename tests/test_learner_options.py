@@ -146,12 +146,15 @@ def test_speed_bar_encodes_speed_without_wrapping() -> None:
     assert obs[1, -1].max() == 0
 
 
-def test_pretrain_epochs_learn_and_log_ppo_diagnostics() -> None:
+def _point_state_setup():
+    """Point backend with the state vector: its seen tasks, an inline sampler, a tiny MLP, GAE settings."""
     cfg = EnvConfig(backend="point", observation="state")
-    ts = load_taskset("point")
-    sampler = InlineSampler(cfg, 2, seed=0)
     nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
-    inner = InnerConfig(advantage="gae", segment_steps=16)
+    return load_taskset("point"), InlineSampler(cfg, 2, seed=0), nets, InnerConfig(advantage="gae", segment_steps=16)
+
+
+def test_pretrain_epochs_learn_and_log_ppo_diagnostics() -> None:
+    ts, sampler, nets, inner = _point_state_setup()
     pl = PretrainLearner(nets, inner, PretrainConfig(tasks_per_iteration=2, epochs=3, minibatches=4), seed=0)
     before = {k: v.detach().clone() for k, v in pl.theta.items()}
     d = pl.iteration(sampler, ts.seen[:2], seed=0).as_dict()
@@ -163,11 +166,7 @@ def test_pretrain_epochs_learn_and_log_ppo_diagnostics() -> None:
 
 
 def test_linear_lr_schedule_decays_both_step_sizes_with_the_budget() -> None:
-    cfg = EnvConfig(backend="point", observation="state")
-    ts = load_taskset("point")
-    sampler = InlineSampler(cfg, 2, seed=0)
-    nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
-    inner = InnerConfig(advantage="gae", segment_steps=16)
+    ts, sampler, nets, inner = _point_state_setup()
     for schedule, want in (("constant", 1.0), ("linear", 0.25)):
         pl = PretrainLearner(nets, inner, PretrainConfig(tasks_per_iteration=2, epochs=2, minibatches=2,
                                                          lr_schedule=schedule), seed=0)

@@ -10,7 +10,7 @@ import numpy as np
 
 from adaptdrive.report.load import GROUPS, METHODS, label, ordered
 from adaptdrive.report.stats import FINAL_FRACTION
-from adaptdrive.report.summary import SUCCESS_AFTER
+from adaptdrive.report.summary import SUCCESS_AFTER, eval_point_key
 
 
 def _fmt(x: Any, digits: int = 2) -> str:
@@ -239,8 +239,7 @@ def _evaluations_md(summary: Mapping[str, Any]) -> list[str]:
     if not evals:
         return lines + ["No `adapt-eval` rows (set `adapt.eval_at`, e.g. [0, 1, 10, 50, 100, 500], to evaluate "
                         "each stream's policy with its mean action after k updates).", ""]
-    ks = sorted({k for groups in evals.values() for cells in groups.values() for k in cells},
-                key=lambda k: (k == "final", int(k) if k != "final" else 0))
+    ks = sorted({k for groups in evals.values() for cells in groups.values() for k in cells}, key=eval_point_key)
     body = []
     for m, groups in evals.items():
         for g, cells in groups.items():

@@ -190,6 +190,11 @@ def update_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict
     return out
 
 
+def eval_point_key(k: str) -> tuple[bool, int]:
+    """Sort key of ``adapt-eval`` points: the update counts in order, then ``final``."""
+    return (k == "final", int(k) if k != "final" else 0)
+
+
 def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
     """Mean-action success after k test-time updates (``adapt.eval_at``), per method, group and k.
 
@@ -211,7 +216,7 @@ def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, di
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for m in ordered({m for m, _, _ in by}, METHODS):
         for g in ordered({g for mm, g, _ in by if mm == m}, GROUPS):
-            ks = sorted({k for mm, gg, k in by if mm == m and gg == g}, key=lambda k: (k == "final", int(k) if k != "final" else 0))
+            ks = sorted({k for mm, gg, k in by if mm == m and gg == g}, key=eval_point_key)
             for k in ks:
                 pairs = by[(m, g, k)]
                 out.setdefault(m, {}).setdefault(g, {})[k] = {
