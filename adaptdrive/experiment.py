@@ -446,27 +446,25 @@ def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict,
 
 def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str, DrivingTask]], episodes: int,
              seed: int, deterministic: bool = True) -> list[dict[str, Any]]:
-    """No learning: success rate, reward and infractions of (theta) per task."""
+    """No learning: success rate, reward and infractions of (theta) per task, ``episodes`` episodes each.
+
+    The episodes of a task run side by side, one env each (:func:`adaptdrive.learn.evaluate.evaluate_act`),
+    with the mean action or (``deterministic=False``) actions sampled from a generator seeded by ``seed``.
+    """
+    import torch
+
+    from adaptdrive.learn.evaluate import evaluate_act, summarise
     from adaptdrive.learn.policy import make_act_fn
 
     nets = exp.networks(seed)
     rows = []
     for ti, (group, task) in enumerate(tasks):
-        act = make_act_fn(nets, [theta], deterministic=deterministic)
-        eps: list[dict] = []
-        k = 0
-        while len(eps) < episodes:
-            segs = exp.sampler.collect(lambda o, t, act=act: act(o, np.zeros_like(t)), [task], task.horizon + 1,
-                                       seed=derive_seed(seed, ti, k))
-            eps.extend(segs[0].episodes)
-            k += 1
-        eps = eps[:episodes]
-        rows.append({"task": task.name, "group": group, "episodes": len(eps),
-                     "success_rate": float(np.mean([bool(e["success"]) for e in eps])),
-                     "reward": float(np.mean([e["episode_reward"] for e in eps])),
-                     "collision_rate": float(np.mean([bool(e["collision"]) for e in eps])),
-                     "off_road_rate": float(np.mean([bool(e["off_road"]) for e in eps])),
-                     "route_completion": float(np.mean([e["route_completion"] for e in eps]))})
+        act = make_act_fn(nets, [theta] * episodes, deterministic=deterministic,
+                          generator=torch.Generator().manual_seed(derive_seed(seed, ti, 1)))
+        s = summarise(evaluate_act(act, exp.sampler, [task], seed=derive_seed(seed, ti, 0), episodes=episodes))
+        rows.append({"task": task.name, "group": group, "episodes": int(s["episodes"]),
+                     **{k: s[k] for k in ("success_rate", "reward", "collision_rate", "off_road_rate",
+                                          "route_completion")}})
         exp.run.log({"kind": "eval", "seed": seed, **rows[-1]})
     return rows
 

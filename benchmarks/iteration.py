@@ -49,7 +49,6 @@ def main() -> int:
     args = ap.parse_args()
 
     import numpy as np
-
     from learning import OVERRIDES
     from throughput import RawPool, bench_task
 

@@ -184,8 +184,9 @@ def actor_critic_losses(nets: Networks, theta: Params, phi: Params, batch: Segme
         batch: the segment.
         inner: gamma, n (or GAE lambda), normalisation, entropy.
         entropy_coef: entropy weight (default ``inner.entropy_coef``; the outer loss uses 0).
-        old_logp, clip: the behaviour policy's log-probs and PPO's ratio clip, for a second or
-            later step on the same segment (:func:`policy_objective`).
+        old_logp: the behaviour policy's log-probs, for a second or later step on the same
+            segment (:func:`policy_objective`; None: eq. 7's plain objective).
+        clip: PPO's ratio clip with ``old_logp`` (0: unclipped).
     """
     _, deltas = td_errors(nets, phi, batch, inner, theta)
     coef = inner.entropy_coef if entropy_coef is None else entropy_coef

@@ -134,8 +134,9 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
         inner: gamma, n, normalisation, entropy (the entropy bonus is not part of the outer loss).
         pre_logp_mean: S_i for DiCE (sum over inner steps of the mean pre-update log-prob).
         dice_weight: (R_i - b) for DiCE (0: no DiCE term).
-        old_logp, clip: for a later outer step on the same validation segment, log pi of the
-            policy that collected it and the ratio clip (:func:`~adaptdrive.learn.inner.policy_objective`).
+        old_logp: for a later outer step on the same validation segment, log pi of the policy
+            that collected it (:func:`~adaptdrive.learn.inner.policy_objective`).
+        clip: the ratio clip with ``old_logp``.
 
     Returns:
         (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the validation segment).
