@@ -84,9 +84,12 @@ class MetaConfig:
     iterations: int = field(20, doc="meta-iterations (stops earlier at env_step_budget)", ge=0, le=10**7)
     env_step_budget: int = field(0, doc="stop after this many env steps (0: no budget, iterations only)", ge=0)
     max_grad_norm: float = field(1.0, doc="clip of the meta-gradient norm (0: none)", ge=0)
-    outer_steps: int = field(1, doc="outer Adam steps per meta-iteration on its data, each re-running the inner "
-                                    "step from the current theta (ProMP-style; 1: MAML's single step)", ge=1, le=100)
+    outer_steps: int = field(1, doc="outer passes per meta-iteration over its data (each meta.outer_minibatches Adam "
+                                    "steps), every step after the first re-running the inner step from the current "
+                                    "theta (ProMP-style; 1 and 1: MAML's single step)", ge=1, le=100)
     outer_clip: float = field(0.2, doc="PPO ratio clip of the outer surrogate from the second outer step on", ge=0, le=10)
+    outer_minibatches: int = field(1, doc="outer steps per epoch of meta.outer_steps, each on a disjoint set of the "
+                                          "meta-batch's tasks (1: the whole meta-batch per step)", ge=1, le=1024)
 
 
 @dataclass

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, write_result  # noqa: E402
 
 METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std037", "pre-std037-g995",
-           "pre-std022-g995")
+           "pre-std022-g995", "meta-outer10")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
@@ -52,11 +52,16 @@ OVERRIDES: dict[str, list[str]] = {
     # the first Pre-RL regime: 2 of the 8 seen tasks per 1,024-step update, constant step sizes
     "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant"],
     # MAML on all 8 seen tasks per iteration (8 x 256 pre-update + 8 x 256 validation steps) with
-    # 10 outer Adam steps on each iteration's data (ProMP-style clipped surrogate from the second on),
+    # 10 passes x 4 minibatches of 2 tasks = 40 outer Adam steps on each iteration's data
+    # (ProMP-style clipped surrogate),
     # the initial noise of pre-std037, and the workers acting themselves (sampler.inference)
     "meta": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
-             "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "model.init_log_std=-1.0",
-             "sampler.inference=worker"],
+             "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "meta.outer_minibatches=4",
+             "model.init_log_std=-1.0", "sampler.inference=worker"],
+    # the same with one full-batch step per pass (10 outer steps per iteration instead of 40)
+    "meta-outer10": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
+                     "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "model.init_log_std=-1.0",
+                     "sampler.inference=worker"],
     # the first Meta-RL regime: 2 tasks per iteration, one outer step (MAML as in the paper)
     "meta-v1": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
                 "inner.omega=0.05", "meta.beta=0.0003"],

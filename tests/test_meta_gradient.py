@@ -356,3 +356,13 @@ def test_outer_steps_reuse_the_iteration_data_with_the_clipped_surrogate() -> No
     assert three.opt_phi.state_dict()["state"][0]["step"] == 3
     assert any(not torch.equal(one.theta[k], three.theta[k]) for k in one.theta)
     assert d3["meta/rejected"] == 0.0
+
+
+def test_outer_minibatches_split_the_meta_batch_into_steps() -> None:
+    nets = tiny_nets(torch.float32)
+    inner = dataclasses.replace(INNER, segment_steps=8)
+    ml = MetaLearner(nets, inner, MetaConfig(beta=1e-2, outer_steps=2, outer_minibatches=2), seed=0)
+    before = {k: v.detach().clone() for k, v in ml.theta.items()}
+    d = ml.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()
+    assert ml.opt_theta.state_dict()["state"][0]["step"] == 4  # 2 passes x 2 minibatches of tasks
+    assert d["meta/rejected"] == 0.0 and any(not torch.equal(before[k], ml.theta[k]) for k in before)

@@ -62,7 +62,7 @@ from adaptdrive.learn.common import (
     segment_summary,
 )
 from adaptdrive.learn.inner import InnerResult, SegmentTensors, actor_critic_losses, inner_step, segment_tensors
-from adaptdrive.learn.policy import Networks, Params, make_act_fn
+from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
 
@@ -319,19 +319,7 @@ class MetaLearner(LearnerState):
         post_summary = segment_summary(val_segs)
         t0 = time.perf_counter()
         val_batches = [segment_tensors(s, self.nets) for s in val_segs]
-        behaviour: list[Tensor] = []
-        for j in range(self.meta.outer_steps):
-            if j > 0:  # ProMP-style: adapt again from the moved theta on the same pre-update data
-                results, s_pre = self._readapt(step_batches)
-            self.opt_theta.zero_grad(set_to_none=True)
-            self.opt_phi.zero_grad(set_to_none=True)
-            losses = outer_backward(self.nets, list(zip(results, s_pre, strict=False)), val_batches, self.inner,
-                                    self.meta.dice, old_logps=behaviour if j > 0 else None,
-                                    clip=self.meta.outer_clip if j > 0 else 0.0,
-                                    logps_out=behaviour if j == 0 else None)
-            v = self._step(losses)
-            if v["meta/rejected"]:
-                break
+        v = self._outer_steps(results, s_pre, step_batches, val_batches)
         stats.time_outer += time.perf_counter() - t0
         v.update({"meta/pre_adapt_return": pre_summary[0], "meta/post_adapt_return": post_summary[0],
                   "meta/inner_objective": float(np.mean(inner_info["obj"])),
@@ -347,6 +335,46 @@ class MetaLearner(LearnerState):
         stats.values = v
         self.iterations += 1
         return stats
+
+    def _outer_steps(self, results: list[InnerResult], s_pre: list[Tensor | None],
+                     step_batches: Sequence[Sequence[SegmentTensors]],
+                     val_batches: Sequence[SegmentTensors]) -> dict[str, float]:
+        """``meta.outer_steps`` epochs of ``meta.outer_minibatches`` outer Adam steps on this iteration's data.
+
+        The first step uses the inner results already computed (MAML's step exactly when there is
+        one minibatch); every later one adapts its tasks again from the moved theta (ProMP-style)
+        and uses the clipped surrogate against the validation segments' behaviour log-probs.
+        Minibatches are disjoint sets of tasks, drawn anew each epoch.
+        """
+        m = len(val_batches)
+        behaviour: list[Tensor] = []
+        chunks_n = min(self.meta.outer_minibatches, m)
+        v: dict[str, float] = {}
+        step = 0
+        for _ in range(self.meta.outer_steps):
+            order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
+            for chunk in np.array_split(np.array(order), chunks_n):
+                idx = [int(i) for i in chunk]
+                if step == 0 and chunks_n == 1:
+                    res_c, s_c = results, s_pre
+                else:
+                    res_c, s_c = self._readapt([[b[i] for i in idx] for b in step_batches]) if step > 0 else \
+                        ([results[i] for i in idx], [s_pre[i] for i in idx])
+                self.opt_theta.zero_grad(set_to_none=True)
+                self.opt_phi.zero_grad(set_to_none=True)
+                if step == 0:  # behaviour log-probs of every task, from the policies that collected the data
+                    with torch.no_grad():
+                        behaviour = [policy_dist(self.nets, r.theta, val.obs).log_prob(val.actions)
+                                     for r, val in zip(results, val_batches, strict=True)]
+                first = step == 0 and chunks_n == 1
+                losses = outer_backward(self.nets, list(zip(res_c, s_c, strict=False)), [val_batches[i] for i in idx],
+                                        self.inner, self.meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
+                                        clip=0.0 if first else self.meta.outer_clip)
+                v = self._step(losses)
+                step += 1
+                if v["meta/rejected"]:
+                    return v
+        return v
 
     def _readapt(self, step_batches: Sequence[Sequence[SegmentTensors]]) -> tuple[list[InnerResult], list[Tensor]]:
         """The k inner steps of every task again, from the current theta and phi, on the segments already collected."""
