@@ -37,36 +37,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_result  # noqa: E402
 
-METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std037", "pre-std037-g995",
+METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std061", "pre-std037-g995",
            "pre-std022-g995", "meta-outer10")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
     "pre": [],
-    # the initial action noise: sigma = exp(-1) = 0.37 instead of exp(-0.5) = 0.61
-    "pre-std037": ["model.init_log_std=-1.0"],
-    # ... and gamma 0.995 (an effective horizon of 200 steps, about one episode, instead of 100)
-    "pre-std037-g995": ["model.init_log_std=-1.0", "inner.gamma=0.995"],
+    # the initial action noise of the global default, sigma = exp(-0.5) = 0.61 (learning.yaml: 0.37)
+    "pre-std061": ["model.init_log_std=-0.5"],
+    # gamma 0.995 (an effective horizon of 200 steps, about one episode, instead of 100)
+    "pre-std037-g995": ["inner.gamma=0.995"],
     # ... with sigma = exp(-1.5) = 0.22
     "pre-std022-g995": ["model.init_log_std=-1.5", "inner.gamma=0.995"],
     # the first Pre-RL regime: 2 of the 8 seen tasks per 1,024-step update, constant step sizes
-    "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant"],
+    "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant", "model.init_log_std=-0.5"],
     # MAML on all 8 seen tasks per iteration (8 x 256 pre-update + 8 x 256 validation steps) with
     # 10 passes x 4 minibatches of 2 tasks = 40 outer Adam steps on each iteration's data
-    # (ProMP-style clipped surrogate),
-    # the initial noise of pre-std037, and the workers acting themselves (sampler.inference)
+    # (ProMP-style clipped surrogate), with the workers acting themselves (sampler.inference)
     "meta": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
              "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "meta.outer_minibatches=4",
-             "model.init_log_std=-1.0", "sampler.inference=worker"],
+             "sampler.inference=worker"],
     # the same with one full-batch step per pass (10 outer steps per iteration instead of 40)
     "meta-outer10": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
-                     "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "model.init_log_std=-1.0",
-                     "sampler.inference=worker"],
+                     "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "sampler.inference=worker"],
     # the first Meta-RL regime: 2 tasks per iteration, one outer step (MAML as in the paper)
     "meta-v1": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
-                "inner.omega=0.05", "meta.beta=0.0003"],
+                "inner.omega=0.05", "meta.beta=0.0003", "model.init_log_std=-0.5"],
     "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "pretrain.tasks_per_iteration=2",
-                "pretrain.lr_schedule=constant"],
+                "pretrain.lr_schedule=constant", "model.init_log_std=-0.5"],
 }
 
 
@@ -279,29 +277,35 @@ def success_at(curve: dict[str, list], marks: tuple[int, ...] = (102_400, 204_80
     return out
 
 
+LABELS = {"pre": "Pre-RL (state, MLP)", "sb3": "SB3 PPO (state, MLP)", "meta": "Meta-RL after 1 inner step",
+          "pre-cnn": "Pre-RL (top-down 64 px, CNN)", "pre-v1": "v1: 2 tasks per update, constant lr, sigma 0.61",
+          "pre-std061": "sigma 0.61", "pre-std037-g995": "gamma 0.995", "pre-std022-g995": "sigma 0.22, gamma 0.995",
+          "meta-outer10": "10 full-batch outer steps", "meta-v1": "v1: 2 tasks, 1 outer step"}
+PANELS = (("the methods", ("pre", "sb3", "meta", "pre-cnn")),
+          ("Pre-RL variants", ("pre", "pre-v1", "pre-std061", "pre-std037-g995", "pre-std022-g995")),
+          ("Meta-RL variants (after 1 inner step)", ("meta", "meta-outer10", "meta-v1")))
+
+
 def plot(data: dict[str, Any], out: Path) -> None:
+    """Mean-action success against env steps: the methods side by side, then the variants of each learner."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    labels = {"pre": "Pre-RL (state, MLP)", "pre-v1": "Pre-RL v1 (2 tasks per update, constant lr)",
-              "meta": "Meta-RL after 1 inner step (state, MLP)", "meta-v1": "Meta-RL v1 (2 tasks, 1 outer step)",
-              "sb3": "SB3 PPO (state, MLP)", "pre-cnn": "Pre-RL (top-down 64 px, CNN)"}
-    for m, c in data["methods"].items():
-        for key, style, suffix in (("curve", "-", ""), ("curve_before_adaptation", ":", " before the step")):
-            cur = c.get(key)
-            if not cur:
-                continue
-            for ax, k in zip(axes, ("success_rate", "route_completion"), strict=True):
-                ax.plot(cur["env_steps"], cur[k], style, marker=".", label=labels[m] + suffix)
-    for ax, title in zip(axes, ("success rate (mean action, seen tasks)", "route completion"), strict=True):
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(16, 4.2), sharey=True)
+    for ax, (title, methods) in zip(axes, PANELS, strict=True):
+        for m in methods:
+            cur = data["methods"].get(m, {}).get("curve")
+            if cur:
+                ax.plot(cur["env_steps"], cur["success_rate"], "-", marker=".", lw=2 if m in ("pre", "meta") else 1,
+                        label=LABELS.get(m, m))
         ax.set_xlabel("env steps")
-        ax.set_title(title)
+        ax.set_title(title, fontsize=10)
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("success rate (mean action, 8 seen tasks)")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
