@@ -200,6 +200,9 @@ class Experiment:
                           "env_steps": env_steps, "group": "seen", **r})
         adapted = phase == "meta-train"
         summary = summarise([r for r in rows if r["adapted"] == adapted])
+        if adapted:  # Meta-RL's policy before the inner step too (its pre-update initialisation)
+            self.run.log({"kind": "eval-summary", "phase": phase, "seed": seed, "iteration": it,
+                          "env_steps": env_steps, "adapted": False, **summarise([r for r in rows if not r["adapted"]])})
         self.run.log({"kind": "eval-summary", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
                       "adapted": adapted, "eval_s": round(time.perf_counter() - t0, 2), **summary})
         self.say(f"{phase} seed {seed} @ {env_steps} steps: mean-action success {summary['success_rate']:.2f}, "

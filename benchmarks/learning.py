@@ -218,8 +218,10 @@ def curves(root: Path, method: str) -> dict[str, Any]:
     path = root / method / ("evals.jsonl" if method == "sb3" else "metrics.jsonl")
     if not path.exists():
         return {}
-    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
-    rows = [r for r in rows if r.get("kind") == "eval-summary"]
+    every = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    rows = [r for r in every if r.get("kind") == "eval-summary"]
+    if method.startswith("meta") and not any(r.get("adapted") is False for r in rows):
+        rows += _pre_step_summaries(every)  # runs from before the pre-step summary row was logged
     out: dict[str, Any] = {}
     meta = method.startswith("meta")
     for label, keep in (("curve", lambda r: r.get("adapted", meta) == meta),
@@ -233,6 +235,17 @@ def curves(root: Path, method: str) -> dict[str, Any]:
     if wall is not None:
         out["train_wall_s"] = wall
     return out
+
+
+def _pre_step_summaries(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Meta-RL's pre-step eval-summary rows rebuilt from its ``eval-train`` rows (``adapted: false``)."""
+    from adaptdrive.learn.evaluate import summarise
+
+    by: dict[int, list[dict[str, Any]]] = {}
+    for r in rows:
+        if r.get("kind") == "eval-train" and r.get("adapted") is False:
+            by.setdefault(int(r["env_steps"]), []).append(r)
+    return [{"kind": "eval-summary", "env_steps": k, "adapted": False, **summarise(v)} for k, v in sorted(by.items())]
 
 
 def _wall(root: Path, method: str) -> float | None:

@@ -220,3 +220,19 @@ def test_run_dir_from_another_version(tmp_path, capsys):
     run.update_info(format_version=0)
     assert main(["meta-train", "--resume", str(tmp_path / "old")]) == 2
     assert "format" in capsys.readouterr().err
+
+
+def test_training_evaluations_log_mean_action_rows(tmp_path):
+    root = tmp_path / "runs"
+    assert main(["meta-train", *tiny(root, "run.name=mt", "run.eval_every=1", "run.eval_tasks=2")]) == 0
+    rows = RunDir(root / "mt").rows()
+    summaries = [r for r in rows if r["kind"] == "eval-summary"]
+    # after each of the 2 iterations: Meta-RL's policy before and after one inner step
+    assert sorted((r["iteration"], r["adapted"]) for r in summaries) == [(1, False), (1, True), (2, False), (2, True)]
+    assert all(0.0 <= r["success_rate"] <= 1.0 and r["episodes"] == 2 for r in summaries)
+    per_task = [r for r in rows if r["kind"] == "eval-train"]
+    assert len(per_task) == 8 and {r["group"] for r in per_task} == {"seen"}
+    assert main(["pretrain", *tiny(root, "run.name=pre", "pretrain.env_step_budget=120", "run.eval_every=1",
+                                   "run.eval_tasks=1")]) == 0
+    pre = [r for r in RunDir(root / "pre").rows() if r["kind"] == "eval-summary"]
+    assert pre and all(r["adapted"] is False for r in pre)
