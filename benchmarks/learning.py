@@ -37,34 +37,37 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_result  # noqa: E402
 
-METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std061", "pre-std037-g995",
-           "pre-std022-g995", "meta-outer10")
+METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std061", "pre-std037", "pre-std037-g995",
+           "meta-outer10", "sb3-paper-reward")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
     "pre": [],
-    # the initial action noise of the global default, sigma = exp(-0.5) = 0.61 (learning.yaml: 0.37)
-    "pre-std061": ["model.init_log_std=-0.5"],
-    # gamma 0.995 (an effective horizon of 200 steps, about one episode, instead of 100)
-    "pre-std037-g995": ["inner.gamma=0.995"],
-    # ... with sigma = exp(-1.5) = 0.22
-    "pre-std022-g995": ["model.init_log_std=-1.5", "inner.gamma=0.995"],
+    # what led there: the initial noise of the global default, sigma = exp(-0.5) = 0.61, gamma 0.99
+    "pre-std061": ["model.init_log_std=-0.5", "inner.gamma=0.99"],
+    # sigma = exp(-1) = 0.37, gamma 0.99
+    "pre-std037": ["model.init_log_std=-1.0", "inner.gamma=0.99"],
+    # sigma 0.37, gamma 0.995
+    "pre-std037-g995": ["model.init_log_std=-1.0"],
     # the first Pre-RL regime: 2 of the 8 seen tasks per 1,024-step update, constant step sizes
-    "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant", "model.init_log_std=-0.5"],
+    "pre-v1": ["pretrain.tasks_per_iteration=2", "pretrain.lr_schedule=constant", "model.init_log_std=-0.5",
+               "inner.gamma=0.99"],
     # MAML on all 8 seen tasks per iteration (8 x 256 pre-update + 8 x 256 validation steps) with
     # 10 passes x 4 minibatches of 2 tasks = 40 outer Adam steps on each iteration's data
-    # (ProMP-style clipped surrogate), with the workers acting themselves (sampler.inference)
+    # (ProMP-style clipped surrogate), with the workers acting themselves (sampler.inference);
+    # it ran with sigma 0.37 and gamma 0.99, before the Pre-RL variants showed 0.22 / 0.995
     "meta": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
              "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "meta.outer_minibatches=4",
-             "sampler.inference=worker"],
+             "sampler.inference=worker", "model.init_log_std=-1.0", "inner.gamma=0.99"],
     # the same with one full-batch step per pass (10 outer steps per iteration instead of 40)
     "meta-outer10": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
-                     "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "sampler.inference=worker"],
+                     "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "sampler.inference=worker",
+                     "model.init_log_std=-1.0", "inner.gamma=0.99"],
     # the first Meta-RL regime: 2 tasks per iteration, one outer step (MAML as in the paper)
     "meta-v1": ["meta.iterations=100000", "meta.meta_batch=2", "inner.segment_steps=256", "inner.alpha=0.1",
-                "inner.omega=0.05", "meta.beta=0.0003", "model.init_log_std=-0.5"],
+                "inner.omega=0.05", "meta.beta=0.0003", "model.init_log_std=-0.5", "inner.gamma=0.99"],
     "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "pretrain.tasks_per_iteration=2",
-                "pretrain.lr_schedule=constant", "model.init_log_std=-0.5"],
+                "pretrain.lr_schedule=constant", "model.init_log_std=-0.5", "inner.gamma=0.99"],
 }
 
 
@@ -85,7 +88,7 @@ def main() -> int:
     if not args.report_only:
         for m in args.methods:
             t0 = time.time()
-            (run_sb3 if m == "sb3" else run_adaptdrive)(m, root, args)
+            (run_sb3 if m.startswith("sb3") else run_adaptdrive)(m, root, args)
             walls[m] = round(time.time() - t0, 1)
     return publish(root, args, walls)
 
@@ -149,7 +152,10 @@ def run_sb3(method: str, root: Path, args: argparse.Namespace) -> None:
     run_dir = root / method
     run_dir.mkdir(parents=True, exist_ok=True)
     model_path, log_path = run_dir / "model.zip", run_dir / "evals.jsonl"
-    env_data = {"observation": cfg.env.observation}
+    # the whole env config of the regime: observation, reward weights (with the terminal terms), episode
+    # ends; sb3-paper-reward is the first SB3 run, whose env got the observation only (the paper's
+    # reward without MetaDrive's terminal +10 / -5 / -5), kept for the record
+    env_data = cfg.env if method == "sb3" else {"observation": cfg.env.observation}
     tasks = load_taskset(cfg.tasks).seen[: 2 if args.quick else None]
     venv = SubprocVecEnv([lambda i=i: make_gym_env(cfg.tasks, env=env_data, seed=i, worker_index=i) for i in range(2)],
                          start_method="forkserver")
@@ -215,7 +221,7 @@ def _add_wall(run_dir: Path, seconds: float) -> None:
 # ---------------------------------------------------------------------------------------- results
 def curves(root: Path, method: str) -> dict[str, Any]:
     """The evaluation curve of one method's run: env steps, success, route completion (and Meta-RL's pre-step)."""
-    path = root / method / ("evals.jsonl" if method == "sb3" else "metrics.jsonl")
+    path = root / method / ("evals.jsonl" if method.startswith("sb3") else "metrics.jsonl")
     if not path.exists():
         return {}
     every = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
@@ -249,7 +255,7 @@ def _pre_step_summaries(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _wall(root: Path, method: str) -> float | None:
-    if method == "sb3":
+    if method.startswith("sb3"):
         p = root / method / "wall.json"
         return json.loads(p.read_text())["train_s"] if p.exists() else None
     p = root / method / "run.json"
@@ -292,10 +298,11 @@ def success_at(curve: dict[str, list], marks: tuple[int, ...] = (102_400, 204_80
 
 LABELS = {"pre": "Pre-RL (state, MLP)", "sb3": "SB3 PPO (state, MLP)", "meta": "Meta-RL after 1 inner step",
           "pre-cnn": "Pre-RL (top-down 64 px, CNN)", "pre-v1": "v1: 2 tasks per update, constant lr, sigma 0.61",
-          "pre-std061": "sigma 0.61", "pre-std037-g995": "gamma 0.995", "pre-std022-g995": "sigma 0.22, gamma 0.995",
-          "meta-outer10": "10 full-batch outer steps", "meta-v1": "v1: 2 tasks, 1 outer step"}
-PANELS = (("the methods", ("pre", "sb3", "meta", "pre-cnn")),
-          ("Pre-RL variants", ("pre", "pre-v1", "pre-std061", "pre-std037-g995", "pre-std022-g995")),
+          "pre-std061": "sigma 0.61, gamma 0.99", "pre-std037": "sigma 0.37, gamma 0.99",
+          "pre-std037-g995": "sigma 0.37, gamma 0.995",
+          "meta-outer10": "10 full-batch outer steps", "sb3-paper-reward": "SB3 PPO, the paper's reward alone", "meta-v1": "v1: 2 tasks, 1 outer step"}
+PANELS = (("the methods", ("pre", "sb3", "meta", "pre-cnn", "sb3-paper-reward")),
+          ("Pre-RL variants", ("pre", "pre-v1", "pre-std061", "pre-std037", "pre-std037-g995")),
           ("Meta-RL variants (after 1 inner step)", ("meta", "meta-outer10", "meta-v1")))
 
 
