@@ -10,11 +10,15 @@ Methods, each on the `urban` suite's seen tasks with the same env, reward and en
 * ``pre-cnn``: Pre-RL on the 64 px top-down view with the CNN (the paper's observation), drawn by
   adaptdrive's raster (``env.raster: adaptdrive``: the same frames as MetaDrive's, 2x the env steps/s).
 
+The other methods (``pre-v1``, ``pre-std061``, ``pre-std037``, ``pre-std037-g995``, ``meta-v1``,
+``meta-outer10``, ``sb3-paper-reward``) are the measured steps that led to the regime, each with
+its overrides in :data:`OVERRIDES`; they train only when named in ``--methods``.
+
 Every method is evaluated by the same procedure (:func:`adaptdrive.learn.evaluate.evaluate_act`):
 one mean-action episode per seen task every ``--eval-every`` env steps. Each method's run lives
 in ``--root`` and is resumed where it stopped (kill it, start the same command again).
 
-    python benchmarks/learning.py                        # all methods, the default budget
+    python benchmarks/learning.py                        # the four methods, the default budget
     python benchmarks/learning.py --methods pre sb3      # some of them
     python benchmarks/learning.py --report-only          # rebuild JSON + figure from the runs so far
     python benchmarks/learning.py --quick                # every part at toy scale (~3 min)
@@ -39,6 +43,8 @@ from _common import RESULTS, write_result  # noqa: E402
 
 METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std061", "pre-std037", "pre-std037-g995",
            "meta-outer10", "sb3-paper-reward")
+#: The methods compared; the others are the measured steps that led to the regime (trained on request).
+MAIN = ("pre", "meta", "sb3", "pre-cnn")
 CONFIG = ROOT / "configs" / "learning.yaml"
 #: Per-method overrides of configs/learning.yaml.
 OVERRIDES: dict[str, list[str]] = {
@@ -73,7 +79,8 @@ OVERRIDES: dict[str, list[str]] = {
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    ap.add_argument("--methods", nargs="+", default=list(MAIN), choices=METHODS,
+                    help="methods to train (default: the four compared; the variants on request)")
     ap.add_argument("--budget", type=int, default=1_000_000, help="env steps per method")
     ap.add_argument("--eval-every", type=int, default=25_600, help="env steps between evaluations")
     ap.add_argument("--root", default=str(ROOT / "runs" / "learning"))
