@@ -355,11 +355,10 @@ class MetaLearner(LearnerState):
             order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
             for chunk in np.array_split(np.array(order), chunks_n):
                 idx = [int(i) for i in chunk]
-                if step == 0 and chunks_n == 1:
-                    res_c, s_c = results, s_pre
+                if step == 0:
+                    res_c, s_c = [results[i] for i in idx], [s_pre[i] for i in idx]
                 else:
-                    res_c, s_c = self._readapt([[b[i] for i in idx] for b in step_batches]) if step > 0 else \
-                        ([results[i] for i in idx], [s_pre[i] for i in idx])
+                    res_c, s_c = self._readapt([[b[i] for i in idx] for b in step_batches])
                 self.opt_theta.zero_grad(set_to_none=True)
                 self.opt_phi.zero_grad(set_to_none=True)
                 if step == 0:  # behaviour log-probs of every task, from the policies that collected the data
