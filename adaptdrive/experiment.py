@@ -150,7 +150,7 @@ class Experiment:
             while it < max_iters and not (budget_steps and env_steps >= budget_steps):
                 t0 = time.perf_counter()
                 tasks = self.meta_batch(seed, it, batch)
-                if budget_steps and hasattr(learner, "set_progress"):
+                if budget_steps:
                     learner.set_progress(env_steps / budget_steps)
                 stats = learner.iteration(self.sampler, tasks, seed=derive_seed(seed, it, 1 if phase == "pretrain" else 0))
                 dt = time.perf_counter() - t0

@@ -117,11 +117,6 @@ class PretrainLearner(LearnerState):
         self.generator.manual_seed(seed)
         self.outer = UpdateGuard(max_rejections)
         self.iterations = 0
-        self.progress = 0.0
-
-    def set_progress(self, fraction: float) -> None:
-        """The fraction of the env-step budget done (0..1); scales the step sizes under ``lr_schedule: linear``."""
-        self.progress = min(1.0, max(0.0, float(fraction)))
 
     def lr_scale(self) -> float:
         """The step-size multiplier of the schedule now: 1 (constant) or 1 - progress (linear)."""

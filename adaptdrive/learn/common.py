@@ -123,6 +123,14 @@ class LearnerState:
     generator: torch.Generator
     outer: UpdateGuard
     iterations: int
+    progress: float = 0.0  # fraction of the env-step budget done, as the trainer last reported it
+
+    def set_progress(self, fraction: float) -> None:
+        """The fraction of the env-step budget done (0..1), reported by the trainer before each iteration.
+
+        Pre-RL scales its step sizes by it under ``pretrain.lr_schedule: linear``; Meta-RL ignores it.
+        """
+        self.progress = min(1.0, max(0.0, float(fraction)))
 
     def params(self) -> tuple[Params, Params]:
         """Detached copies of the current parameters (theta, phi)."""
