@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -167,10 +167,16 @@ class Networks:
 
     def to_input(self, obs: np.ndarray | Tensor) -> Tensor:
         """uint8 ``(B, C, H, W)`` observations as a float tensor in [0, 1] on the device."""
-        x = torch.as_tensor(obs, device=self.device)
-        if x.dtype == torch.uint8:
-            return x.to(self.dtype) / 255.0
-        return x.to(self.dtype)
+        return float_input(obs, self.dtype, self.device)
+
+
+def float_input(obs: np.ndarray | Tensor, dtype: torch.dtype = torch.float32,
+                device: str | torch.device = "cpu") -> Tensor:
+    """Observations as the networks take them: uint8 rasters scaled to [0, 1], state vectors as they are."""
+    x = torch.as_tensor(obs, device=device)
+    if x.dtype == torch.uint8:
+        return x.to(dtype) / 255.0
+    return x.to(dtype)
 
 
 def build_networks(obs_shape: tuple[int, ...], model: ModelConfig, action_dim: int = 2,
@@ -278,6 +284,14 @@ def values(nets: Networks, phi: Params, obs: np.ndarray | Tensor, theta: Params 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
+def logp_of_noise(eps: Any, log_std: Any) -> Any:
+    """Log-density of mu + std * eps under N(mu, std), summed over action dims (torch or numpy alike).
+
+    It depends on the noise ``eps`` and the log standard deviation only, not on the mean.
+    """
+    return (-0.5 * eps * eps - log_std - _HALF_LOG_2PI).sum(-1)
+
+
 def inference_policy(nets: Networks, theta: Params) -> nn.Module:
     """A detached copy of the policy module holding ``theta``, for acting only.
 
@@ -348,7 +362,7 @@ def make_act_fn(nets: Networks, thetas: Sequence[Params], *, deterministic: bool
                 actions[rows] = a.cpu().numpy()
                 means[rows] = mu.cpu().numpy()
                 # log N(a; mu, std) summed over action dims, with (a - mu) / std = eps exactly
-                logp[rows] = (-0.5 * eps * eps - log_std - _HALF_LOG_2PI).sum(-1).cpu().numpy()
+                logp[rows] = logp_of_noise(eps, log_std).cpu().numpy()
         return actions, {"logp": logp, "mean": means}
 
     act.worker_policy = worker  # type: ignore[attr-defined]  # what a sampler's workers need to act themselves
@@ -367,7 +381,8 @@ class WorkerPolicy:
     def __init__(self, nets: Networks, states: Sequence[dict[str, Tensor]], group_of: Sequence[int],
                  deterministic: bool) -> None:
         self.obs_shape, self.model, self.action_dim = nets.obs_shape, nets.model, nets.action_dim
-        self.states = [{k: v.detach().to("cpu").clone() for k, v in st.items()} for st in states]
+        # the states of make_act_fn's frozen modules: private copies already, detached; pickling copies them
+        self.states = [{k: v.detach().to("cpu") for k, v in st.items()} for st in states]
         self.group_of = [int(g) for g in group_of]
         self.deterministic = bool(deterministic)
 
@@ -401,11 +416,9 @@ class OneRowActor:
         shape = (n, self.log_std.shape[0])
         eps = np.zeros(shape, np.float32) if self.deterministic else \
             torch.randn(shape, generator=generator).numpy()
-        return eps, (-0.5 * eps * eps - self.log_std - _HALF_LOG_2PI).sum(-1).astype(np.float32)
+        return eps, logp_of_noise(eps, self.log_std).astype(np.float32)
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
         """The mean action (A,) at one observation."""
-        x = torch.as_tensor(obs[None])
-        x = x.to(torch.float32) / 255.0 if x.dtype == torch.uint8 else x.to(torch.float32)
         with torch.inference_mode():
-            return self.module(x)[0][0].numpy()
+            return self.module(float_input(obs[None]))[0][0].numpy()
