@@ -283,7 +283,8 @@ class _Evaluator:
         self.nets, self.sampler, self.tasks, self.on_eval = nets, sampler, list(tasks), on_eval
         self.points = sorted(set(int(k) for k in adapt.eval_at))
         self.episodes = adapt.eval_episodes
-        self.seed = seed
+        # one evaluation call per (point, stream) at most, plus the final ones
+        self.seeds = derive_seeds(seed, (len(self.points) + 1) * max(1, len(self.tasks)))
         self.done: list[set[int]] = [set() for _ in tasks]  # update counts evaluated per stream
         self.calls = 0
 
@@ -299,8 +300,7 @@ class _Evaluator:
         from adaptdrive.learn.evaluate import evaluate_policy
 
         rows = evaluate_policy(self.nets, [upds[i].theta for i in due], self.sampler, [self.tasks[i] for i in due],
-                               seed=int(np.random.SeedSequence([self.seed, self.calls]).generate_state(1)[0] >> 1),
-                               episodes=self.episodes)
+                               seed=self.seeds[self.calls], episodes=self.episodes)
         self.calls += 1
         # rows come task-major, ``episodes`` per due stream, in the order of ``due``
         for n, row in enumerate(rows):
