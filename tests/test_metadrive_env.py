@@ -200,6 +200,11 @@ for other in ("SS", "CT"):
     env.reset(seed=0)
     env.set_task(T(map={"blocks": "SX", "seed": 2}, traffic={"vehicle_density": 0.2}))
 R["revisit_equal"] = runs[0] == runs[1]
+env.reset(seed=5)  # generates the map (the task was switched back)
+env.reset(seed=5)  # loads the map MetaDrive stored at the reset before
+runs.append([env.step(env.expert_action())[1] for _ in range(60)])
+R["stored_map_equal"] = runs[0] == runs[2]
+R["stored_maps"] = sum(m is not None for m in env._md.engine.map_manager.maps.values())
 env.close()
 R["closed_then_new"] = type(MetaDriveEnv(EnvConfig())).__name__
 emit(R)
@@ -330,6 +335,9 @@ def test_reset_is_deterministic_across_fresh_processes(sim: dict) -> None:
 @pytest.mark.metadrive
 def test_a_seed_replays_exactly_in_the_same_process(sim: dict) -> None:
     assert sim["checks"]["revisit_equal"]
+    # a reset on the map MetaDrive kept from the reset before replays like one on a fresh map
+    assert sim["checks"]["stored_map_equal"]
+    assert sim["checks"]["stored_maps"] == 1  # the maps of the tasks before were dropped at the switch
 
 
 @pytest.mark.metadrive

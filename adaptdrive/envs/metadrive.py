@@ -35,9 +35,11 @@ Importing this module does not import MetaDrive (it is imported when the first e
 
 MetaDrive builds its engine once (docs/metadrive.md); closing and rebuilding it on every task switch leaks
 about 160 MB per rebuild in 0.4.3, so a task switch reconfigures the live engine instead: map,
-lanes, traffic density and obstacle probability are read from the global config at each reset
-(``store_map=False``), and a new seed window renews MetaDrive's scenario-index bounds
-(:meth:`MetaDriveEnv._reconfigure`; set_task + reset takes about 0.1-0.6 s, memory stays flat).
+lanes, traffic density and obstacle probability are read from the global config when a map is
+generated, the stored maps of the old task are dropped and a new seed window renews MetaDrive's
+scenario-index bounds (:meth:`MetaDriveEnv._reconfigure`; set_task + reset takes about 0.1-0.6 s,
+memory stays flat). Between two switches MetaDrive keeps the task's map (``store_map=True``), so an
+episode reset does not generate it again (generation was ~70 % of a reset's ~0.1 s).
 Vehicle dynamics go through the agent config at each reset. ``MetaDriveEnv.REBUILD = True``
 restores the rebuild path.
 
@@ -61,6 +63,7 @@ import logging
 import math
 import sys
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -83,6 +86,8 @@ from adaptdrive.tasks import DrivingTask, MapSpec
 LIDAR_SLICE = slice(19, 259)
 #: Scenario seeds searched (from ``map.seed`` on) for a route of the requested kind.
 SEED_WINDOW = 32
+#: map layouts whose generated maps a worker keeps across task switches (see MetaDriveEnv._swap_maps)
+MAP_CACHE = 16
 #: Blocks per map when a task gives neither ``blocks`` nor ``num_blocks`` (MetaDrive's default).
 DEFAULT_NUM_BLOCKS = 3
 #: A route is straight when its start-to-goal heading change is within this many degrees.
@@ -271,7 +276,9 @@ def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -
     return dict(
         use_render=False, log_level=logging.ERROR, **view,
         map_config=dict(type=sim.map_type, config=sim.map_config, lane_num=sim.lane_num, lane_width=sim.lane_width),
-        start_seed=sim.start_seed, num_scenarios=SEED_WINDOW, store_map=False,
+        # store_map: a reset of the same task loads its map instead of generating it again (map
+        # generation was about 70 % of a reset, ~75 ms); a task switch drops the stored maps
+        start_seed=sim.start_seed, num_scenarios=SEED_WINDOW, store_map=True,
         horizon=None, truncate_as_terminate=False,
         # new objects every episode instead of recycled ones: a seed replays exactly in-process too
         force_destroy=True,
@@ -345,6 +352,7 @@ class MetaDriveEnv(gym.Env):
         self._built: SimSpec | None = None
         self._builds = 0
         self._reconfigures = 0
+        self._map_cache: OrderedDict[tuple[Any, ...], dict[int, Any]] = OrderedDict()
         self._scenario_seed: int | None = None
         self._rng = np.random.default_rng([self.worker_index, 0x5EED])
         self._expert: Any = None
@@ -395,9 +403,10 @@ class MetaDriveEnv(gym.Env):
     def _reconfigure(self, sim: SimSpec) -> None:
         """Switch the live engine to ``sim`` for the next reset, without a rebuild.
 
-        Map, lanes, traffic density and obstacle probability are read from the global config at
-        every reset (with ``store_map=False``); a new seed window also needs MetaDrive's
-        scenario-index bounds and the map manager's seed table renewed.
+        Map, lanes, traffic density and obstacle probability are read from the global config when
+        a map is generated, so the maps MetaDrive stored for the old task are dropped (the current
+        one taken off the world first); a new seed window also needs MetaDrive's scenario-index
+        bounds renewed (the map manager's seed table follows them in ``clear_stored_maps``).
         """
         md = self._md
         md.config["map_config"].update(dict(type=sim.map_type, config=sim.map_config,
@@ -407,14 +416,41 @@ class MetaDriveEnv(gym.Env):
         if self._built is None or sim.start_seed != self._built.start_seed:
             md.config["start_seed"] = sim.start_seed
             md.start_index = md.start_seed = sim.start_seed
-            if md.engine is not None:
-                md.engine.map_manager.clear_stored_maps()
+        manager = md.engine.map_manager if md.engine is not None else None
+        if manager is not None and self._built is not None:
+            self._swap_maps(manager, self._built.map_key(), sim)
         self._built = sim
         self._reconfigures += 1
+
+    def _swap_maps(self, manager: Any, old_key: tuple[Any, ...], sim: SimSpec) -> None:
+        """Put the old map's stored maps aside (off the world) and give the manager the new map's.
+
+        MetaDrive's map manager keeps the maps of one seed window; a worker that goes back and forth
+        between a meta-batch's tasks would generate each map again at every switch (~45 ms). The
+        maps of the last :data:`MAP_CACHE` map layouts stay in this process, detached; the oldest
+        beyond that are destroyed.
+        """
+        if manager.current_map is not None:
+            manager.unload_map(manager.current_map)  # detached; still in manager.maps
+        self._map_cache.pop(old_key, None)
+        self._map_cache[old_key] = manager.maps  # most recently used last
+        while len(self._map_cache) > MAP_CACHE:
+            _, maps = self._map_cache.popitem(last=False)
+            for m in maps.values():
+                if m is not None:
+                    m.destroy()
+        window = range(sim.start_seed, sim.start_seed + SEED_WINDOW)
+        manager.start_seed, manager.env_num = sim.start_seed, SEED_WINDOW
+        manager.maps = self._map_cache.pop(sim.map_key(), None) or {seed: None for seed in window}
 
     def _close_md(self) -> None:
         if self._md is not None:
             self._destroy_expert()
+            for maps in self._map_cache.values():
+                for m in maps.values():
+                    if m is not None:
+                        m.destroy()
+            self._map_cache.clear()
             self._md.close()
             self._md = None
             self._built = None
