@@ -17,8 +17,12 @@ How a collection runs (:meth:`ProcessSampler.collect`):
   (which carries a picklable :class:`~adaptdrive.learn.policy.WorkerPolicy`), each worker acts
   itself instead: it gets the policy once per collection and steps ``rollout_chunk`` steps per
   message, so no pipe round trip and no learner-side forward pass sits between two simulator
-  steps. Pair j goes to worker j mod N (the worker the lockstep waves give it), whatever the
-  timing. The action noise is drawn in the worker from a generator seeded by the collection's
+  steps. In a seeded collection that resets every pair (``reset=True``; every training
+  collection) a free worker takes the next pending pair, one of the task its env holds first: the
+  data do not depend on which worker runs a pair, and no worker idles while another has a queue.
+  Otherwise pair j goes to worker j mod N (the worker the lockstep waves give it), whatever the
+  timing, except that a seeded ``reset=False`` collection of distinct tasks keeps each task on the
+  worker whose env holds it (:func:`_own_queues`). The action noise is drawn in the worker from a generator seeded by the collection's
   ``seed`` and the (task, env) pair, so seeded collections are reproducible, but sampled ones
   differ from the learner-side ones (mean-action ones equal them to float rounding). Any other
   ``act`` runs in the learner as below.
@@ -288,6 +292,55 @@ class _Pair:
             setattr(self, name, getattr(fresh, name))
 
 
+def _own_queues(pairs: list[_Pair], tasks: Sequence[DrivingTask], held: list[DrivingTask | None],
+                reset: bool, seeded: bool) -> list[deque]:
+    """Which slot runs which pairs with ``inference="worker"``, when that must not depend on timing.
+
+    By default pair j goes to slot j mod N, the slot the lockstep waves give it. A *seeded*
+    ``reset=False`` collection of distinct tasks (Pre-RL's continuing streams, the task list in a
+    new order each update) first hands each slot a pair of the task its env already holds, in slot
+    order, and the rest round robin, each slot keeping its j-mod-N load: a stream continues in the
+    env that holds its task. Seeded collections do not depend on the slot (reset seeds and noise
+    follow from the (task, env) pair). Unseeded ones (the slots' own reset counters) and
+    ``reset=False`` collections whose pairs share a task (several envs per task, the same task
+    twice) keep j mod N, so every stream returns to its env and a resumed run replays them.
+    (Seeded ``reset=True`` collections do not come here: any free worker takes their next pair.)
+    """
+    n = len(held)
+    loads = [len(pairs[w::n]) for w in range(n)]
+    shared = len({p.ti for p in pairs}) < len(pairs) or len(set(map(_task_key, tasks))) < len(tasks)
+    if not seeded or (not reset and shared):
+        return [deque(pairs[w::n]) for w in range(n)]
+    queues: list[list[_Pair]] = [[] for _ in range(n)]
+    left = list(pairs)
+    for w, task in enumerate(held):
+        match = next((p for p in left if tasks[p.ti] == task), None) if task is not None and loads[w] else None
+        if match is not None:
+            queues[w].append(match)
+            left.remove(match)
+    w = 0
+    for p in left:  # the rest in pair order, round robin over the slots with room left
+        while len(queues[w % n]) >= loads[w % n]:
+            w += 1
+        queues[w % n].append(p)
+        w += 1
+    return [deque(q) for q in queues]
+
+
+def _take(queue: deque, tasks: Sequence[DrivingTask], held: DrivingTask | None) -> _Pair:
+    """The first pending pair of the task ``held`` (the env keeps its map), else the first one."""
+    if held is not None:
+        for i, p in enumerate(queue):
+            if tasks[p.ti] == held:
+                del queue[i]
+                return p
+    return queue.popleft()
+
+
+def _task_key(task: DrivingTask) -> str:
+    return repr(task)
+
+
 class _Slot:
     """The learner-side state of one worker slot: process, pipe, seeds, task, current obs, job.
 
@@ -383,7 +436,8 @@ class ProcessSampler:
         self.recycle_rss_mb = float(recycle_rss_mb)
         self.recycled = 0  # workers replaced for memory (not faults)
         #: timings of the last collection: wall_s, act_s (in ``act``), env_s (workers inside
-        #: ``env.step`` incl. episode resets, summed over workers), env_steps
+        #: ``env.step`` incl. episode resets, summed over workers), env_steps; resets at the
+        #: pairs' starts (not at episode ends) and task_switches (those that re-task the env)
         self.stats: dict[str, float] = {}
         self._closed = False
         self._ctx = mp.get_context(start_method)
@@ -418,7 +472,7 @@ class ProcessSampler:
             raise WorkerError("ProcessSampler.collect: the sampler is closed; build a new one")
         _check_collect(tasks, steps, envs_per_task)
         pairs = [_Pair(ti, k) for ti in range(len(tasks)) for k in range(envs_per_task)]
-        self.stats = {"wall_s": 0.0, "act_s": 0.0, "env_s": 0.0, "env_steps": 0}
+        self.stats = {"wall_s": 0.0, "act_s": 0.0, "env_s": 0.0, "env_steps": 0, "resets": 0, "task_switches": 0}
         self._collections += 1
         self._worker_policy = getattr(act, "worker_policy", None) if self.inference == "worker" else None
         start = time.perf_counter()
@@ -484,17 +538,22 @@ class ProcessSampler:
              seed: int | None) -> None:
         self._tasks, self._steps, self._reset, self._seed = tasks, steps, reset, seed
         pending = deque(pairs)
-        # acting workers do not wait for each other, so which one frees up first depends on timing:
-        # give pair j to slot j mod N, the slot the lockstep waves give it (reset=False continues the
-        # same episodes, and a resumed run replays them)
-        own = [deque(pairs[w::len(self._slots)]) for w in range(len(self._slots))]
+        acting = self._worker_policy is not None
+        # acting workers do not wait for each other, so which one frees up first depends on timing.
+        # A seeded collection that resets every pair gives the same data on any slot (reset seeds
+        # and noise follow from the pair): a free worker takes the next pending pair, one of the
+        # task its env holds first. Otherwise each slot gets its own queue, fixed before the
+        # collection starts (see _own_queues), so the data do not depend on timing.
+        shared = acting and reset and seed is not None
+        own = _own_queues(pairs, tasks, [s.task for s in self._slots], reset, seed is not None) \
+            if acting and not shared else None
         while True:
             for slot in self._slots:  # in slot order, as the inline sampler fills its waves
                 if slot.cmd is None and slot.job is not None and slot.job.t >= steps:
                     self._finish(slot)
-                queue = own[slot.index] if self._worker_policy is not None else pending
+                queue = own[slot.index] if own is not None else pending
                 if slot.cmd is None and slot.job is None and queue:
-                    self._assign(slot, queue.popleft())
+                    self._assign(slot, _take(queue, tasks, slot.task) if shared else queue.popleft())
             ready = [s for s in self._slots if s.cmd is None and s.job is not None]
             if ready and self._worker_policy is not None:
                 for slot in ready:
@@ -525,6 +584,8 @@ class ProcessSampler:
         task = self._tasks[slot.job.ti]  # type: ignore[union-attr]
         if self._reset or slot.obs is None or slot.task is None or slot.task != task:
             changed = slot.task is None or slot.task != task
+            self.stats["resets"] = self.stats.get("resets", 0) + 1
+            self.stats["task_switches"] = self.stats.get("task_switches", 0) + int(changed)
             s = slot.peek_seed()
             slot.commit_seed()
             slot.task = task
