@@ -410,6 +410,12 @@ class OneRowActor:
         self.module, self.deterministic = module, deterministic
         self.log_std = torch.clamp(module.log_std.detach(), min=float(min_log_std)).numpy().astype(np.float32)
         self.std = np.exp(self.log_std)
+        # an MLP policy runs as numpy matrix-vector products: one row through torch's module calls
+        # cost about as much again as the products themselves (benchmarks/throughput.py, worker mode)
+        self.layers: list[tuple[np.ndarray, np.ndarray]] | None = None
+        if isinstance(module.encoder, MLPEncoder):
+            linears = [m for m in module.encoder.net if isinstance(m, nn.Linear)] + [module.mu]
+            self.layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
 
     def noise(self, n: int, generator: torch.Generator | None) -> tuple[np.ndarray, np.ndarray]:
         """``eps`` (n, A) for the next n steps (zeros for the mean action) and their log-densities (n,)."""
@@ -420,5 +426,10 @@ class OneRowActor:
 
     def mean(self, obs: np.ndarray) -> np.ndarray:
         """The mean action (A,) at one observation."""
+        if self.layers is not None:
+            h = np.asarray(obs, np.float32)
+            for w, b in self.layers:  # tanh after every layer: the encoder's and the bounded mean's
+                h = np.tanh(h @ w + b)
+            return h
         with torch.inference_mode():
             return self.module(float_input(obs[None]))[0][0].numpy()

@@ -9,6 +9,7 @@ pass over a segment.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -132,7 +133,17 @@ def gae(rewards: Tensor, values: Tensor, bootstrap: Tensor, terminated: Tensor, 
     boot = torch.where(term, torch.zeros((), dtype=dtype, device=values.device), bootstrap.to(dtype))
     delta = rewards.to(dtype) + gamma * boot - values
     carry = (gamma * lam) * (~done).to(dtype)
-    adv = torch.zeros_like(values)
+    if not (delta.requires_grad or carry.requires_grad) and delta.device.type == "cpu":
+        # the same float operations in the same order on numpy rows: about 10x fewer per-step
+        # overheads than torch's for the usual detached inputs (the targets of td_errors)
+        d, c = delta.numpy(), carry.numpy()
+        out = np.empty_like(d)
+        acc = np.zeros_like(d[0])
+        for t in range(shape[0] - 1, -1, -1):
+            acc = d[t] + c[t] * acc
+            out[t] = acc
+        adv = torch.from_numpy(out)
+        return adv + values, adv
     nxt = torch.zeros_like(values[0])
     rows = []
     for t in range(shape[0] - 1, -1, -1):
