@@ -44,6 +44,11 @@ def main() -> int:
     ap.add_argument("--raster", choices=["metadrive", "adaptdrive"], default="metadrive")
     ap.add_argument("--inference", nargs="+", choices=["learner", "worker"], default=["learner", "worker"])
     ap.add_argument("--iterations", type=int, default=3, help="timed iterations per learner and mode (default 3)")
+    ap.add_argument("--sampler-workers", type=int, default=0,
+                    help="worker processes of the learners' samplers (default: the config's, as raw); e.g. 8 = one "
+                         "per seen task, so no collection rebuilds a map")
+    ap.add_argument("--learn-threads", type=int, default=0,
+                    help="torch threads of the updates (default: the config's sampler.learn_threads, else all cores)")
     ap.add_argument("--quick", action="store_true", help="point backend, 1 timed iteration, small segments")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -71,11 +76,12 @@ def main() -> int:
     workers = cfg["pretrain"].sampler.num_workers
     tasks = load_taskset(cfg["pretrain"].tasks).seen
     collect_threads = learner_threads(workers, cfg["pretrain"].sampler.torch_threads)
-    learn_threads = cfg["pretrain"].sampler.learn_threads or collect_threads + workers
+    learn_threads = args.learn_threads or cfg["pretrain"].sampler.learn_threads or collect_threads + workers
 
     raw = RawPool(env_cfg, bench_task(env_cfg.backend, 0.1), workers)
-    samplers = {m: PhaseThreads(ProcessSampler(env_cfg, num_workers=workers, seed=0, inference=m), collect_threads,
-                                learn_threads) for m in args.inference}
+    sampler_workers = args.sampler_workers or workers
+    samplers = {m: PhaseThreads(ProcessSampler(env_cfg, num_workers=sampler_workers, seed=0, inference=m),
+                                collect_threads, learn_threads) for m in args.inference}
     rows: dict[str, dict[str, list[dict[str, float]]]] = {m: {ln: [] for ln in LEARNERS} for m in samplers}
     raw_rates: list[float] = []
     raw_steps = 300 if not args.quick else 200
@@ -118,13 +124,15 @@ def main() -> int:
                 "env_steps_per_iteration": int(tot["env_steps"] / len(rs))}
             print(f"{ln:10s} {m:7s}: {sps:6.0f} env steps/s = {sps / raw_sps:.2f} x raw {raw_sps:.0f}; shares "
                   f"{results[f'{ln}/{m}']['share']}")
-    data = {"config": str(Path(args.config).resolve().relative_to(ROOT)), "sets": sets,
+    data = {"config": _shown(args.config), "sets": sets,
             "meta_overrides": OVERRIDES["meta"], "backend": env_cfg.backend, "observation": env_cfg.observation,
-            "raster": env_cfg.raster, "workers": workers, "tasks": [t.name for t in tasks],
+            "raster": env_cfg.raster, "workers": workers, "sampler_workers": sampler_workers, "tasks": [t.name for t in tasks],
             "iterations_timed": args.iterations, "collect_threads": collect_threads, "learn_threads": learn_threads,
             "raw_task": "bench (SCS map, traffic 0.1), uniform random actions", "raw_steps_per_s": raw_rates,
             "raw_median_steps_per_s": round(raw_sps, 1), "results": results, "target_meta_ratio": 0.6}
     name = "iteration_quick" if args.quick else f"iteration_{env_cfg.backend}_{env_cfg.observation}"
+    if sampler_workers != workers:
+        name += f"_{sampler_workers}workers"
     path = write_result(name, data, args.out)
     print(f"wrote {path}")
     return 0
@@ -142,5 +150,12 @@ def _iteration(learner: Any, phase: str, sampler: Any, tasks: list, cfg: Any, it
             "outer_s": stats.time_outer, "env_steps": float(stats.env_steps)}
 
 
+def _shown(path: str) -> str:
+    """A config path relative to the repository when it lies inside it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
 if __name__ == "__main__":
     sys.exit(main())
+
