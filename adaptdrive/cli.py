@@ -294,7 +294,8 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         ts = sample_taskset(spec, file=str(p))
         text = ts.to_yaml(args.out)
         if args.out:
-            print(f"wrote {args.out}: {len(ts.seen)} seen, {len(ts.unseen)} unseen tasks")
+            extra = "".join(f", {len(ts.group(g))} {g}" for g in ("validation", "sampled") if ts.group(g))
+            print(f"wrote {args.out}: {len(ts.seen)} seen, {len(ts.unseen)} unseen tasks{extra}")
         else:
             print(text, end="")
     return 0

@@ -7,7 +7,9 @@ approximately or refuses it (and records which in ``info``; see ``envs/base.py``
 A :class:`TaskSet` holds named tasks in two evaluated groups, ``seen`` (meta-training; Meta-World's
 ``train_tasks``) and ``unseen`` (test-time adaptation; ``test_tasks``), and an optional third,
 ``validation``: tasks of neither evaluated group, for choosing hyperparameters (a test-time step
-size, a trust region) without looking at the tasks the claims are measured on. Task sets load from
+size, a trust region) without looking at the tasks the claims are measured on, and an optional
+fourth, ``sampled``: a second unseen distribution, tasks drawn by ``adaptdrive tasks sample`` from
+ranges outside the seen ones (so that "unseen" is not only a hand-picked list). Task sets load from
 and write back to YAML, and :func:`sample_tasks` draws random tasks from ranges under a seed.
 
 Vocabulary: a *task* is one driving condition; an *episode* is one drive from start to target,
@@ -191,18 +193,19 @@ class DrivingTask:
         return from_dict(cls, data, path)
 
 
-Group = Literal["seen", "unseen", "validation"]
-#: The task groups of a task set, in file order; ``validation`` may be empty.
-GROUPS: tuple[str, ...] = ("seen", "unseen", "validation")
+Group = Literal["seen", "unseen", "validation", "sampled"]
+#: The task groups of a task set, in file order; ``validation`` and ``sampled`` may be empty.
+GROUPS: tuple[str, ...] = ("seen", "unseen", "validation", "sampled")
 _REQUIRED_GROUPS = ("seen", "unseen")
 
 
 @dataclass
 class TaskSet:
-    """Named tasks in groups: ``seen``, ``unseen`` and the optional ``validation``.
+    """Named tasks in groups: ``seen``, ``unseen`` and the optional ``validation`` and ``sampled``.
 
-    ``seen`` tasks are for meta-training, ``unseen`` ones for test-time adaptation, and
-    ``validation`` ones (default: none) for choosing hyperparameters on tasks of neither group.
+    ``seen`` tasks are for meta-training, ``unseen`` ones for test-time adaptation,
+    ``validation`` ones (default: none) for choosing hyperparameters on tasks of neither group, and
+    ``sampled`` ones (default: none) a second unseen group drawn from ranges (``tasks sample``).
     """
 
     name: str
@@ -211,6 +214,7 @@ class TaskSet:
     description: str = ""
     backend: str = "metadrive"
     validation: list[DrivingTask] = dataclasses.field(default_factory=list)
+    sampled: list[DrivingTask] = dataclasses.field(default_factory=list)
 
     @property
     def train_tasks(self) -> list[DrivingTask]:
@@ -223,13 +227,13 @@ class TaskSet:
         return self.unseen
 
     def group(self, group: str) -> list[DrivingTask]:
-        """The tasks of ``group`` ('seen', 'unseen' or 'validation'; the last may be empty)."""
+        """The tasks of ``group`` ('seen', 'unseen', 'validation' or 'sampled'; the last two may be empty)."""
         if group not in GROUPS:
             raise ConfigError("group", group, "must be one of " + ", ".join(repr(g) for g in GROUPS))
         return getattr(self, group)
 
     def all_tasks(self) -> list[tuple[str, DrivingTask]]:
-        """``(group, task)`` of every task: seen, then unseen, then validation, each in file order."""
+        """``(group, task)`` of every task: seen, unseen, validation, then sampled, each in file order."""
         return [(grp, t) for grp in GROUPS for t in self.group(grp)]
 
     def get(self, name: str) -> tuple[DrivingTask, str]:
@@ -243,7 +247,8 @@ class TaskSet:
         """Non-empty seen and unseen groups, unique names, every group's conditions distinct from the others'.
 
         An unseen task may not be a seen condition; a validation task may be neither a seen nor an
-        unseen condition (choosing hyperparameters on it must not be choosing them on either).
+        unseen condition (choosing hyperparameters on it must not be choosing them on either); a
+        sampled task may be none of those.
         """
         for grp in _REQUIRED_GROUPS:
             if not self.group(grp):
@@ -266,11 +271,12 @@ class TaskSet:
             earlier.update({t.condition_key(): (grp, t.name) for t in self.group(grp)})
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form; ``validation`` only when the set has validation tasks."""
+        """Plain-data form; ``validation`` and ``sampled`` only when the set has such tasks."""
         out = {"name": self.name, "description": self.description, "backend": self.backend,
                "seen": [t.to_dict() for t in self.seen], "unseen": [t.to_dict() for t in self.unseen]}
-        if self.validation:
-            out["validation"] = [t.to_dict() for t in self.validation]
+        for grp in ("validation", "sampled"):
+            if self.group(grp):
+                out[grp] = [t.to_dict() for t in self.group(grp)]
         return out
 
     def to_yaml(self, path: str | Path | None = None) -> str:
@@ -286,7 +292,7 @@ class TaskSet:
         try:
             if not isinstance(data, dict):
                 raise ConfigError("<root>", data, "a task file must be a mapping with keys name, seen, unseen "
-                                  "(and optionally validation)")
+                                  "(and optionally validation, sampled)")
             allowed = {"name", "description", "backend", "defaults", *GROUPS}
             for key in data:
                 if key not in allowed:
@@ -312,7 +318,7 @@ class TaskSet:
             if backend not in ("metadrive", "carla", "point"):
                 raise ConfigError("backend", backend, "must be one of 'metadrive', 'carla', 'point'")
             ts = cls(name=name, seen=groups["seen"], unseen=groups["unseen"], validation=groups["validation"],
-                     description=str(data.get("description", "")), backend=backend)
+                     sampled=groups["sampled"], description=str(data.get("description", "")), backend=backend)
             ts.validate()
         except ConfigError as err:
             raise (err.with_file(file) if file and not err.file else err) from None
@@ -405,29 +411,39 @@ def sample_taskset(spec: dict[str, Any], file: str | None = None) -> TaskSet:
     """A task set from a sampling spec.
 
     ``spec`` keys: ``name``, ``seed``, ``base`` (task fields shared by all), ``seen`` and ``unseen``,
-    each ``{count: N, ranges: {dotted.field: range}}``, and optionally ``validation`` of the same form.
+    each ``{count: N, ranges: {dotted.field: range}}``, and optionally ``validation`` and ``sampled``
+    of the same form. With ``extends`` (a built-in suite or a task file) the groups of that task set
+    are kept and only the groups the spec lists are drawn (e.g. a ``sampled`` group for ``urban``).
     """
     try:
         if not isinstance(spec, dict):
             raise ConfigError("<root>", spec, "a sampling spec is a mapping with keys name, seed, base, seen, unseen")
-        allowed = {"name", "seed", "base", "description", "backend", *GROUPS}
+        allowed = {"name", "seed", "base", "description", "backend", "extends", *GROUPS}
         for key in spec:
             if key not in allowed:
                 raise ConfigError(str(key), spec[key], "unknown key; allowed keys: " + ", ".join(sorted(allowed)))
         seed = spec.get("seed", 0)
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise ConfigError("seed", seed, "must be an integer")
-        groups: dict[str, list[DrivingTask]] = {"validation": []}
+        groups: dict[str, list[DrivingTask]] = {"validation": [], "sampled": []}
+        parent = None
+        if "extends" in spec:
+            if not isinstance(spec["extends"], str):
+                raise ConfigError("extends", spec["extends"], "must name a built-in suite or a task file")
+            parent = load_taskset(spec["extends"])
+            groups.update({grp: list(parent.group(grp)) for grp in GROUPS})
         for offset, grp in enumerate(GROUPS):
-            if grp not in _REQUIRED_GROUPS and grp not in spec:
+            if grp not in spec and (grp not in _REQUIRED_GROUPS or parent is not None):
                 continue
             g = spec.get(grp)
             if not isinstance(g, dict) or set(g) - {"count", "ranges", "base"}:
                 raise ConfigError(grp, g, "must be a mapping with keys count, ranges (and optionally base)")
             base = _merge(spec.get("base") or {}, g.get("base") or {}, grp)
             groups[grp] = sample_tasks(base, g.get("ranges") or {}, g.get("count", 1), seed * 1000 + offset, grp)
-        ts = TaskSet(name=str(spec.get("name", "sampled")), seen=groups["seen"], unseen=groups["unseen"],
-                     validation=groups["validation"], description=str(spec.get("description", "")), backend=str(spec.get("backend", "metadrive")))
+        default = (parent.name, parent.description, parent.backend) if parent else ("sampled", "", "metadrive")
+        ts = TaskSet(name=str(spec.get("name", default[0])), seen=groups["seen"], unseen=groups["unseen"],
+                     validation=groups["validation"], sampled=groups["sampled"],
+                     description=str(spec.get("description", default[1])), backend=str(spec.get("backend", default[2])))
         ts.validate()
     except ConfigError as err:
         raise (err.with_file(file) if file and not err.file else err) from None

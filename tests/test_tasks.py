@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import yaml
 
@@ -145,8 +147,41 @@ def test_urban_validation_group():
     assert sum(any(v is not None for v in t.vehicle.__dict__.values()) for t in val) == 1
     task, grp = urban.get(val[0].name)
     assert task is val[0] and grp == "validation"
-    assert [g for g, _ in urban.all_tasks()] == ["seen"] * 8 + ["unseen"] * 4 + ["validation"] * 4
+    assert [g for g, _ in urban.all_tasks()] == ["seen"] * 8 + ["unseen"] * 4 + ["validation"] * 4 + ["sampled"] * 4
     assert "validation" in urban.to_dict()
+
+
+# ------------------------------------------------------------------------------------ sampled group
+URBAN_SPEC = Path(__file__).resolve().parent.parent / "configs" / "urban-sampled.spec.yaml"
+
+
+def test_urban_sampled_group_is_the_specs_draw_outside_the_seen_ranges():
+    urban = load_taskset("urban")
+    sampled = urban.group("sampled")
+    assert len(sampled) == 4 and "sampled" in urban.to_dict()
+    drawn = {t.name: t for t in sample_taskset(yaml.safe_load(URBAN_SPEC.read_text())).sampled}
+    for t in sampled:  # each one is the spec's draw of that name, unchanged
+        assert t == drawn[t.name]
+    seen_blocks = {t.map.blocks for t in urban.seen}
+    for t in sampled:
+        assert t.map.blocks not in seen_blocks and len(t.map.blocks) == 3
+        assert 0.55 <= t.vehicle.tyre_friction <= 0.75 < min(s.vehicle.tyre_friction or 0.9 for s in urban.seen)
+        assert t.traffic.vehicle_density > max(s.traffic.vehicle_density for s in urban.seen)
+        assert t.vehicle.mass >= 1400 and t.vehicle.max_steering is not None
+
+
+def test_a_spec_that_extends_a_suite_keeps_its_groups_and_draws_the_listed_ones():
+    spec = {"extends": "point", "seed": 3, "sampled": {"count": 2, "ranges": {"map.seed": [500, 600]}}}
+    ts = sample_taskset(spec)
+    point = load_taskset("point")
+    assert ts.name == point.name and ts.seen == point.seen and ts.unseen == point.unseen
+    assert [t.name for t in ts.sampled] == ["sampled-000", "sampled-001"]
+    assert all(500 <= t.map.seed <= 600 for t in ts.sampled)
+    assert sample_taskset(spec).sampled == ts.sampled  # same spec, same draw
+    with pytest.raises(ConfigError, match="extends"):
+        sample_taskset({**spec, "extends": 3})
+    with pytest.raises(ConfigError, match="tasks"):
+        sample_taskset({**spec, "extends": "no-such-suite"})
 
 
 def test_task_file_without_validation_loads_with_an_empty_group(tmp_path):
@@ -206,5 +241,5 @@ def test_taskcheck_selects_validation_tasks():
     from adaptdrive.taskcheck import select_tasks
 
     urban = load_taskset("urban")
-    assert [g for g, _ in select_tasks(urban)][-4:] == ["validation"] * 4
+    assert [g for g, _ in select_tasks(urban)][-8:] == ["validation"] * 4 + ["sampled"] * 4
     assert select_tasks(urban, [urban.validation[1].name]) == [("validation", urban.validation[1])]

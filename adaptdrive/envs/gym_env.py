@@ -24,7 +24,7 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import ConfigError
-from adaptdrive.tasks import DrivingTask, load_taskset
+from adaptdrive.tasks import GROUPS, DrivingTask, load_taskset
 
 
 class MultiTaskEnv(gym.Wrapper):
@@ -81,8 +81,8 @@ def make_gym_env(tasks: str | Sequence[DrivingTask] = "urban", *, group: str = "
 
     if isinstance(tasks, str):
         taskset = load_taskset(tasks)
-        if group not in ("seen", "unseen", "validation"):
-            raise ConfigError("group", group, "must be 'seen', 'unseen' or 'validation'")
+        if group not in GROUPS:
+            raise ConfigError("group", group, "must be one of " + ", ".join(repr(g) for g in GROUPS))
         task_list = taskset.group(group)
         if not task_list:
             raise ConfigError("group", group, f"task set {taskset.name!r} has no {group} tasks")

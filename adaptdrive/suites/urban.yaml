@@ -50,3 +50,14 @@ validation:
   # 550 = 1.4x its time.
   - {name: validation-random2-heavy, map: {num_blocks: 2, seed: 33}, route: {kind: any}, traffic: {vehicle_density: 0.05}, weather: {preset: clear}, vehicle: {engine_force: 650, mass: 1500}, horizon: 550}
   - {name: validation-straight-clear, map: {blocks: "SS", seed: 34}, route: {kind: straight}, traffic: {vehicle_density: 0.15}, weather: {preset: clear}}
+# Sampled: a second unseen distribution, drawn by `adaptdrive tasks sample configs/urban-sampled.spec.yaml`
+# (seed 2026) from ranges outside the seen ones: 3-block strings no other task uses, tyre friction 0.55-0.75,
+# traffic 0.15-0.3, mass 1400-1800 kg with engine force 700-1100 and steering 40-60 deg, fog/night/rain/dusk.
+# Of the 12 draws the IDM reference driver finished 7 in 3 of 3 episodes (`adaptdrive tasks check` on the
+# spec's output, --episodes 3; the others ended in collisions at the junction or off road); these are the
+# first 4 of those 7, in draw order. Three of the four are STC maps: the feasibility filter narrows the draw.
+sampled:
+  - {name: sampled-002, map: {blocks: STC, seed: 196}, route: {kind: any}, traffic: {vehicle_density: 0.2019}, weather: {preset: night}, vehicle: {engine_force: 982.0, max_steering: 49.0, tyre_friction: 0.6075, mass: 1517.0}, horizon: 650}
+  - {name: sampled-004, map: {blocks: STC, seed: 479}, route: {kind: any}, traffic: {vehicle_density: 0.1879}, weather: {preset: night}, vehicle: {engine_force: 920.0, max_steering: 49.0, tyre_friction: 0.6223, mass: 1583.0}, horizon: 650}
+  - {name: sampled-006, map: {blocks: STC, seed: 208}, route: {kind: any}, traffic: {vehicle_density: 0.2947}, weather: {preset: dusk}, vehicle: {engine_force: 872.0, max_steering: 57.0, tyre_friction: 0.6175, mass: 1563.0}, horizon: 650}
+  - {name: sampled-008, map: {blocks: SXS, seed: 151}, route: {kind: any}, traffic: {vehicle_density: 0.1767}, weather: {preset: night}, vehicle: {engine_force: 872.0, max_steering: 58.0, tyre_friction: 0.6921, mass: 1589.0}, horizon: 650}
