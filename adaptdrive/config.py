@@ -119,9 +119,10 @@ class AdaptConfig:
     max_kl: float = field(0.0, doc="trust region: largest mean KL(pi_old || pi_new) on the segment per test-time "
                                    "update, the policy step is shrunk to meet it (0: off)", ge=0)
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
-    groups: list[Literal["unseen", "seen", "validation"]] = field(
+    groups: list[Literal["unseen", "seen", "validation", "sampled"]] = field(
         doc="task groups to adapt on (validation: the task set's validation tasks, for choosing hyperparameters "
-            "on tasks of neither evaluated group)", factory=lambda: ["unseen", "seen"])
+            "on tasks of neither evaluated group; sampled: its second unseen group, drawn by 'tasks sample')",
+        factory=lambda: ["unseen", "seen"])
     tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)
     seen_tasks: int = field(0, doc="tasks of the seen group to adapt on (0: as tasks_per_group)", ge=0)
     few_shot_updates: list[int] = field(doc="updates at which the few-shot table reads reward/success",
@@ -131,6 +132,12 @@ class AdaptConfig:
                                    "[0, 1, 10, 50, 100, 500]; empty: none)", factory=list)
     eval_episodes: int = field(1, doc="mean-action evaluation episodes per stream at each adapt.eval_at point",
                                ge=1, le=100)
+    methods: list[Literal["meta", "pre", "pre-adam", "rand"]] = field(
+        doc="initialisations compare adapts: meta, pre, rand, and pre-adam (the Pre-RL policy fine-tuned with "
+            "Adam at Pre-RL's own step sizes, adapt.finetune_lr / finetune_critic_lr, the trust region as the others)",
+        factory=lambda: ["meta", "pre", "rand"])
+    finetune_lr: float = field(0.0, doc="pre-adam: policy step size of its Adam (0: pretrain.lr)", ge=0)
+    finetune_critic_lr: float = field(0.0, doc="pre-adam: critic step size of its Adam (0: pretrain.critic_lr)", ge=0)
 
 
 @dataclass

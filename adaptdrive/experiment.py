@@ -15,6 +15,7 @@ same parameters as an uninterrupted one on CPU.
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import sys
 import time
@@ -24,7 +25,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from adaptdrive.config import ExperimentConfig, dump_config
+from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config
 from adaptdrive.errors import UserError, WorkerError
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
 from adaptdrive.tasks import DrivingTask, TaskSet, load_taskset
@@ -301,7 +302,7 @@ class Experiment:
                                         self.cfg.inner, self.cfg.adapt, seed=derive_seed(seed, ci, 99),
                                         on_episode=on_episode, on_update=on_update, device=self.device,
                                         eval_sampler=self.eval_sampler if self.cfg.adapt.eval_at else None,
-                                        on_eval=on_eval)
+                                        on_eval=on_eval, rules=[self.adapt_rule(m) for m, _, _ in chunk])
             except WorkerError as err:
                 raise UserError(f"adaptation stopped ({names}): {err}; continue with --resume") from None
             finally:
@@ -312,17 +313,40 @@ class Experiment:
             self.run.add_compute("adapt", time.perf_counter() - t0, sum(r.env_steps for r in results))
             self.run.mark_done(*stages)
 
+    def adapt_rule(self, method: str) -> AdaptConfig:
+        """The test-time update rule of ``method``.
+
+        ``adapt`` as configured; for ``pre-adam``, Adam at Pre-RL's own step sizes
+        (``adapt.finetune_lr`` / ``finetune_critic_lr`` where set).
+        """
+        a = self.cfg.adapt
+        if method != "pre-adam":
+            return a
+        return dataclasses.replace(a, optimizer="adam", lr=a.finetune_lr or self.cfg.pretrain.lr,
+                                   critic_lr=a.finetune_critic_lr or self.cfg.pretrain.critic_lr)
+
     # ------------------------------------------------------------------ commands
     def compare(self) -> Path:
-        """Meta-train, pretrain on the same env-step budget, random init; adapt all three; report."""
+        """Meta-train, pretrain on the same env-step budget, random init; adapt each of ``adapt.methods``; report."""
         from adaptdrive.learn.baselines import random_init
 
+        methods = self.cfg.adapt.methods
         for seed in self.cfg.seeds:
-            theta_m, phi_m, steps = self.train("meta-train", seed)
-            budget = self.cfg.pretrain.env_step_budget or steps
-            theta_p, phi_p, _ = self.train("pretrain", seed, budget_steps=budget)
-            theta_r, phi_r = random_init(self.networks(seed), seed)
-            self.adapt({"meta": (theta_m, phi_m), "pre": (theta_p, phi_p), "rand": (theta_r, phi_r)}, seed)
+            inits: dict[str, tuple[dict, dict]] = {}
+            if "meta" in methods:
+                theta_m, phi_m, steps = self.train("meta-train", seed)
+                inits["meta"] = (theta_m, phi_m)
+            else:
+                steps = 0
+            if {"pre", "pre-adam"} & set(methods):
+                budget = self.cfg.pretrain.env_step_budget or steps
+                if not budget:
+                    raise UserError("adapt.methods has Pre-RL without Meta-RL: set pretrain.env_step_budget")
+                theta_p, phi_p, _ = self.train("pretrain", seed, budget_steps=budget)
+                inits.update({m: (theta_p, phi_p) for m in ("pre", "pre-adam") if m in methods})
+            if "rand" in methods:
+                inits["rand"] = random_init(self.networks(seed), seed)
+            self.adapt({m: inits[m] for m in methods}, seed)
         return self.finish()
 
     def finish(self) -> Path:

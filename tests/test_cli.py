@@ -236,3 +236,45 @@ def test_training_evaluations_log_mean_action_rows(tmp_path):
                                    "run.eval_tasks=1")]) == 0
     pre = [r for r in RunDir(root / "pre").rows() if r["kind"] == "eval-summary"]
     assert pre and all(r["adapted"] is False for r in pre)
+
+
+def test_compare_with_pre_adam_and_a_sampled_group(tmp_path, capsys):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("extends: point\nseed: 4\nbase: {horizon: 60, route: {length: 15, kind: left}}\n"
+                    "sampled: {count: 1, ranges: {map.seed: [500, 599]}}\n")
+    tasks = tmp_path / "point-sampled.yaml"
+    assert main(["tasks", "sample", str(spec), "-o", str(tasks)]) == 0
+    assert "1 sampled" in capsys.readouterr().out
+    root = tmp_path / "runs"
+    argv = tiny(root, "run.name=cmp4", f"tasks={tasks}", "adapt.groups=[unseen,sampled,seen]",
+                "adapt.methods=[meta,pre,pre-adam,rand]", "adapt.finetune_lr=0.01")
+    assert main(["compare", *argv]) == 0
+    rows = RunDir(root / "cmp4").rows()
+    streams = {(r["method"], r["group"]): r for r in rows if r.get("kind") == "adapt-stream"}
+    assert {m for m, _ in streams} == {"meta", "pre", "pre-adam", "rand"}
+    assert {g for _, g in streams} == {"unseen", "sampled", "seen"}
+    # the same Pre-RL policy, another update rule: the streams part ways
+    pre = [r["reward"] for r in rows if r.get("kind") == "episode" and r.get("method") == "pre"]
+    ada = [r["reward"] for r in rows if r.get("kind") == "episode" and r.get("method") == "pre-adam"]
+    assert pre != ada
+    results = json.loads((root / "cmp4" / "report" / "results.json").read_text())
+    assert {"claim1", "claim2", "claim1_sampled", "claim2_sampled"} <= set(results["claims"])
+    assert "pre-adam" in results["claims"]["claim1"]["compared_with"]
+    assert results["claims"]["claim1_sampled"]["group"] == "sampled"
+    report = (root / "cmp4" / "report" / "report.md").read_text()
+    assert "on the sampled unseen tasks" in report and "Pre-RL + Adam" in report
+
+
+def test_adapt_rule_of_pre_adam_is_adam_at_pretrain_step_sizes():
+    from adaptdrive.config import load_config
+    from adaptdrive.experiment import Experiment
+
+    cfg = load_config(None, ["tasks=point", "env.backend=point", "pretrain.lr=0.002", "pretrain.critic_lr=0.004",
+                             "adapt.lr=0.05", "adapt.max_kl=0.01"])
+    exp = Experiment.__new__(Experiment)  # the rule needs only the config
+    exp.cfg = cfg
+    assert exp.adapt_rule("pre") is cfg.adapt
+    rule = exp.adapt_rule("pre-adam")
+    assert (rule.optimizer, rule.lr, rule.critic_lr, rule.max_kl) == ("adam", 0.002, 0.004, 0.01)
+    cfg.adapt.finetune_lr = 0.0005
+    assert exp.adapt_rule("pre-adam").lr == 0.0005

@@ -199,7 +199,8 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
                   on_update: Callable[[int, dict], None] | None = None,
                   device: str | torch.device = "cpu", max_rejections: int = 5,
                   eval_sampler: Sampler | None = None,
-                  on_eval: Callable[[int, dict], None] | None = None) -> list[AdaptResult]:
+                  on_eval: Callable[[int, dict], None] | None = None,
+                  rules: Sequence[AdaptConfig] | None = None) -> list[AdaptResult]:
     """:func:`adapt_on_task` for several independent streams at once (one env each, in lockstep).
 
     Stream ``i`` adapts ``inits[i]`` on ``tasks[i]`` exactly as :func:`adapt_on_task` would; the
@@ -209,6 +210,9 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
 
     With ``adapt.eval_at``, ``eval_sampler`` runs the mean-action evaluation episodes (module
     docstring); ``on_eval`` gets each row (task, stream, updates, env_steps, success, ...).
+    ``rules`` gives stream ``i`` its own update rule (optimizer, step sizes, trust region; e.g.
+    Pre-RL fine-tuned with Adam beside the inner rule); the stream layout (steps, steps per update,
+    evaluation points) is ``adapt``'s for all.
 
     Raises:
         ConfigError: a device mismatch, streams that do not fit the sampler, or ``adapt.eval_at``
@@ -222,7 +226,10 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
         raise ConfigError("adapt streams", len(tasks), "need one (theta, phi) per task and at least one task")
     if len(tasks) > getattr(sampler, "num_envs", len(tasks)):
         raise ConfigError("adapt streams", len(tasks), f"must be at most the sampler's {sampler.num_envs} envs")
-    upds = [_Updater(nets, th, ph, inner, adapt) for th, ph in inits]
+    if rules is not None and len(rules) != len(inits):
+        raise ConfigError("adapt rules", len(rules), f"need one per stream ({len(inits)})")
+    upds = [_Updater(nets, th, ph, inner, rule) for (th, ph), rule in zip(inits, rules or [adapt] * len(inits),
+                                                                          strict=True)]
     guards = [UpdateGuard(max_rejections) for _ in tasks]
     n_seg = -(-adapt.steps // adapt.steps_per_update)
     seeds = derive_seeds(seed, n_seg + 1)

@@ -6,9 +6,13 @@ shown** (an interval that lies wholly on the other side of 0 is still just "not 
 report says where the interval lies). Point estimates never decide.
 
 * Claim 1, Meta-RL adapts faster on unseen tasks: Meta-RL's unseen-task AUC minus each baseline's
-  (Pre-RL, Rand-RL), paired by (task, seed) pair; shown only when shown against every baseline run.
+  (Pre-RL, Rand-RL, and Pre-RL fine-tuned with Adam where it ran), paired by (task, seed) pair;
+  shown only when shown against every baseline run.
 * Claim 2, Meta-RL generalises better than Pre-RL: Pre-RL's seen - unseen AUC gap minus Meta-RL's,
   paired by seed; shown when its interval lies above 0.
+
+Both claims are decided on each unseen group a run adapted on: ``unseen`` (the task file's list)
+and ``sampled`` (a second unseen distribution drawn by ``adaptdrive tasks sample``).
 
 Each claim is decided on the AUC of reward and reported, by the same rule, on the AUC of success
 (the success rate over the same window). ``holds`` is True (shown), False (not shown: the interval
@@ -27,6 +31,8 @@ RULE = ("shown only when the 95% t interval of the paired difference excludes 0 
         "otherwise not shown")
 #: (name, statistic of a group's summary): the first decides a claim, the others are reported with it.
 CLAIM_METRICS: tuple[tuple[str, str], ...] = (("reward", "auc"), ("success", "success_auc"))
+#: The baselines claim 1 compares Meta-RL with, in report order.
+BASELINES: tuple[str, ...] = ("pre", "rand", "pre-adam")
 
 
 def decide(diff: Mapping[str, Any]) -> bool | None:
@@ -67,11 +73,12 @@ def _band(stats: Mapping[str, Any]) -> list[float]:
     return [stats["lo"], stats["mean"], stats["hi"]]
 
 
-def claim1(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
+def claim1(table: Mapping[str, Mapping[str, Any]], group: str = "unseen") -> dict[str, Any] | None:
     """Meta-RL adapts faster on unseen tasks: Meta-RL - baseline AUC, paired by (task, seed), above 0.
 
     Args:
         table: ``{method: {group: {"pooled": stats, ...}}}`` as built by :func:`summarize`.
+        group: the unseen group it is decided on (``unseen`` or ``sampled``).
 
     Returns:
         None without Meta-RL or any baseline on unseen tasks; else ``{"rule", "unit", "decided_on",
@@ -79,13 +86,13 @@ def claim1(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
         metric name ("reward", "success"): {"vs": {baseline: difference + "holds"}, "holds"},
         "holds", "verdict"}`` and ``"reason"`` when ``holds`` is None.
     """
-    if "unseen" not in table.get("meta", {}):
+    if group not in table.get("meta", {}):
         return None
-    others = [m for m in ("pre", "rand") if "unseen" in table.get(m, {})]
+    others = [m for m in BASELINES if group in table.get(m, {})]
     if not others:
         return None
-    unseen = {m: table[m]["unseen"]["pooled"] for m in ["meta", *others]}
-    out: dict[str, Any] = {"rule": RULE, "unit": "(task, seed) pair", "decided_on": "reward",
+    unseen = {m: table[m][group]["pooled"] for m in ["meta", *others]}
+    out: dict[str, Any] = {"rule": RULE, "unit": "(task, seed) pair", "decided_on": "reward", "group": group,
                            "compared_with": others, "missing": [m for m in ("pre", "rand") if m not in others],
                            "meta_auc_unseen": _band(unseen["meta"]["auc"])}
     out.update({m: _band(unseen[m]["auc"]) for m in others})
@@ -104,12 +111,13 @@ def claim1(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any] | None:
     return out
 
 
-def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any]) -> dict[str, Any] | None:
+def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any], group: str = "unseen") -> dict[str, Any] | None:
     """Meta-RL generalises better: Pre-RL's seen - unseen gap minus Meta-RL's, paired by seed, above 0.
 
     Args:
         table: The per-(method, group) statistics (unused beyond what ``gaps`` holds; kept for callers).
-        gaps: :func:`generalization_gaps` of the table.
+        gaps: :func:`generalization_gaps` of the table (for ``group``).
+        group: the unseen group the gaps were taken to (``unseen`` or ``sampled``; a label here).
 
     Returns:
         None unless both Meta-RL and Pre-RL ran on seen and unseen tasks; else ``{"rule", "unit",
@@ -121,7 +129,7 @@ def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any]) -> d
     if "meta" not in gaps or "pre" not in gaps:
         return None
     meta, pre = gaps["meta"], gaps["pre"]
-    out: dict[str, Any] = {"rule": RULE, "unit": "seed", "decided_on": "reward",
+    out: dict[str, Any] = {"rule": RULE, "unit": "seed", "decided_on": "reward", "group": group,
                            "meta_gap": meta["auc"], "pre_gap": pre["auc"],
                            "meta_gap_per_seed": meta["auc_per_seed"], "pre_gap_per_seed": pre["auc_per_seed"],
                            "meta_final_success_gap": meta["final_success"],
@@ -137,8 +145,8 @@ def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any]) -> d
     return out
 
 
-def generalization_gaps(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """Seen - unseen differences of reward AUC, success AUC and final success, pooled and per seed.
+def generalization_gaps(table: Mapping[str, Mapping[str, Any]], group: str = "unseen") -> dict[str, Any]:
+    """Seen - ``group`` differences of reward AUC, success AUC and final success, pooled and per seed.
 
     Returns:
         ``{method: {"auc", "auc_by_seed": {seed: gap}, "auc_per_seed": mean and CI over seeds,
@@ -147,9 +155,9 @@ def generalization_gaps(table: Mapping[str, Mapping[str, Any]]) -> dict[str, Any
     """
     out = {}
     for method, groups in table.items():
-        if "seen" not in groups or "unseen" not in groups:
+        if "seen" not in groups or group not in groups:
             continue
-        s, u = groups["seen"], groups["unseen"]
+        s, u = groups["seen"], groups[group]
         seeds = sorted(set(s["per_seed"]) & set(u["per_seed"]))
         gap: dict[str, Any] = {}
         for _, key in CLAIM_METRICS:

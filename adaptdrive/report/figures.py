@@ -16,8 +16,8 @@ import numpy as np
 from adaptdrive.report.load import GROUPS, METHODS, Key, label, ordered
 from adaptdrive.report.stats import adaptation_curves
 
-COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "rand": "#2ca02c"}
-GROUP_STYLES: dict[str, str] = {"seen": "-", "unseen": "--"}
+COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "pre-adam": "#9467bd", "rand": "#2ca02c"}
+GROUP_STYLES: dict[str, str] = {"seen": "-", "unseen": "--", "sampled": ":"}
 ZOOM_FRACTION = 0.1  # Figure 1 zoom panel: the first 10% of the adaptation window
 
 
@@ -80,11 +80,11 @@ def _fig_seen_unseen(reward: Mapping[Key, Any], success: Mapping[Key, Any], meth
         for row, (curves, ylabel, scale) in enumerate(((reward, "mean episodic reward", 1.0),
                                                        (success, "success rate (%)", 100.0))):
             ax = axes[row, col]
-            for group in ordered({g for m, g in curves if m == method}, ("seen", "unseen")):
+            for group in ordered({g for m, g in curves if m == method}, ("seen", "unseen", "sampled")):
                 c = curves[(method, group)]
                 c = {**c, **{k: c[k] * scale for k in ("mean", "lo", "hi")}}
                 _plot_band(ax, c, color=color(method), linestyle=GROUP_STYLES.get(group, ":"),
-                           band_alpha=0.1 if group == "unseen" else 0.25,
+                           band_alpha=0.25 if group == "seen" else 0.1,
                            label=f"{group} (n={c['n_pairs']})", linewidth=1.6)
             ax.set_title(f"{label(method)}")
             ax.set_xlabel("adaptation env steps")

@@ -111,8 +111,8 @@ def _claim_md(title: str, claim: Mapping[str, Any] | None, unchecked: str,
     return text
 
 
-def _claim1_md(summary: Mapping[str, Any], c1: Mapping[str, Any] | None) -> str:
-    lacking = [label(m) for m in METHODS if "unseen" not in summary["adaptation"].get(m, {})]
+def _claim1_md(summary: Mapping[str, Any], c1: Mapping[str, Any] | None, group: str = "unseen") -> str:
+    lacking = [label(m) for m in ("meta", "pre", "rand") if group not in summary["adaptation"].get(m, {})]
 
     def per_metric(name: str, what: str, scale: float, unit: str) -> str:
         parts = [f"Meta-RL − {label(m)} {_fmt_diff(d, 'task-seed pairs', scale, unit)} "
@@ -121,31 +121,36 @@ def _claim1_md(summary: Mapping[str, Any], c1: Mapping[str, Any] | None) -> str:
                 if name == "reward" else f" Reported on the {what} (success rate over the window, same rule): ")
         return lead + "; ".join(parts) + "."
 
-    text = _claim_md("Claim 1 (Meta-RL adapts faster on unseen tasks)", c1,
-                     f"no unseen-task adaptation of {' / '.join(lacking)} in this run (needs Meta-RL and at least "
+    text = _claim_md(f"Claim 1 (Meta-RL adapts faster on unseen tasks){_on(group)}", c1,
+                     f"no {group}-task adaptation of {' / '.join(lacking)} in this run (needs Meta-RL and at least "
                      "one baseline).", per_metric)
     if c1 is not None:
         bands = [f"{label(m)} {_fmt_band(c1['meta_auc_unseen' if m == 'meta' else m])}"
                  for m in ["meta", *c1["compared_with"]]]
-        text += " Unseen reward AUC per method, mean [95% CI]: " + "; ".join(bands) + "."
+        text += f" {group.capitalize()} reward AUC per method, mean [95% CI]: " + "; ".join(bands) + "."
         if c1["missing"]:
             text += f" Not run: {', '.join(label(m) for m in c1['missing'])}."
     return text
 
 
-def _claim2_md(summary: Mapping[str, Any], c2: Mapping[str, Any] | None) -> str:
+def _on(group: str) -> str:
+    """The title suffix of a claim decided on the second unseen distribution."""
+    return " — on the sampled unseen tasks" if group == "sampled" else ""
+
+
+def _claim2_md(summary: Mapping[str, Any], c2: Mapping[str, Any] | None, group: str = "unseen") -> str:
     have = [f"{label(m)} on {', '.join(g)}" for m, g in summary["adaptation"].items() if m in ("meta", "pre")]
 
     def per_metric(name: str, what: str, scale: float, unit: str) -> str:
         c = c2[name]
-        lead = (f" Decided on Pre-RL's seen − unseen {what} gap minus Meta-RL's, paired by seed: " if name == "reward"
+        lead = (f" Decided on Pre-RL's seen − {group} {what} gap minus Meta-RL's, paired by seed: " if name == "reward"
                 else f" Reported on the {what} gap (same rule): ")
         return (lead + f"{_fmt_diff(c['difference'], 'seeds', scale, unit)} "
                 f"({_diff_verdict(c['difference'], c['holds'])}); gap per seed Meta-RL "
                 f"{_fmt_ci(c['meta_gap'], scale, 2, unit)}, Pre-RL {_fmt_ci(c['pre_gap'], scale, 2, unit)}.")
 
-    text = _claim_md("Claim 2 (Meta-RL generalises better than Pre-RL)", c2,
-                     "it needs Meta-RL and Pre-RL on both seen and unseen tasks (this run has "
+    text = _claim_md(f"Claim 2 (Meta-RL generalises better than Pre-RL){_on(group)}", c2,
+                     f"it needs Meta-RL and Pre-RL on both seen and {group} tasks (this run has "
                      f"{'; '.join(have) or 'neither'}).", per_metric)
     if c2 is not None:
         text += (f" Final success-rate gap Meta-RL {_fmt(c2['meta_final_success_gap'] * 100, 1)} pts vs Pre-RL "
@@ -160,7 +165,10 @@ def _claims_md(summary: Mapping[str, Any]) -> list[str]:
             "difference it rests on excludes 0 in the claimed direction (above 0), otherwise it is **not shown**; "
             "a point estimate never decides. Each claim is decided on the reward AUC and reported on the "
             "success AUC by the same rule.", "",
-            _claim1_md(summary, claims.get("claim1")), _claim2_md(summary, claims.get("claim2")), ""]
+            _claim1_md(summary, claims.get("claim1")), _claim2_md(summary, claims.get("claim2")),
+            *([_claim1_md(summary, claims.get("claim1_sampled"), "sampled"),
+               _claim2_md(summary, claims.get("claim2_sampled"), "sampled")]
+              if "sampled" in summary["groups"] else []), ""]
 
 
 def _results_md(summary: Mapping[str, Any]) -> list[str]:

@@ -263,7 +263,11 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
                          for s in seeds}}
     gaps = generalization_gaps(table)
     training = _training(rows)
-    claims = {k: v for k, v in (("claim1", claim1(table)), ("claim2", claim2(table, gaps))) if v is not None}
+    decided = [("claim1", claim1(table)), ("claim2", claim2(table, gaps))]
+    if "sampled" in groups:  # the second unseen distribution: both claims again, by the same rule
+        decided += [("claim1_sampled", claim1(table, "sampled")),
+                    ("claim2_sampled", claim2(table, generalization_gaps(table, "sampled"), "sampled"))]
+    claims = {k: v for k, v in decided if v is not None}
     return {"run": {k: run_info.get(k) for k in ("command", "date", "machine", "git_commit", "seeds", "config")},
             "settings": cfg, "methods": methods, "groups": groups,
             "adaptation": {m: {g: table[m][g] for g in groups if g in table[m]} for m in methods},
