@@ -1,13 +1,14 @@
 """Evidence for the paper's two claims on the embedded default (MetaDrive, urban suite).
 
 Runs ``adaptdrive compare --config configs/paper-embedded.yaml`` (meta-train, Pre-RL on the same
-env-step budget, Rand-RL; test-time adaptation of all three on unseen and seen tasks, 3 seeds,
-10,000 adaptation steps per task) and copies the report, figures and results.json to
+env-step budget, Rand-RL; test-time adaptation of those and of Pre-RL fine-tuned with Adam on unseen,
+sampled-unseen and seen tasks, 3 seeds, 10,000 adaptation steps per task) and copies the report,
+figures and results.json to
 ``benchmarks/results/paper-embedded/`` (``paper-embedded-quick/`` with ``--quick``), stamped with
 the command, machine and date.
 
-    python benchmarks/paper.py            # the full run (about 1-2 h on 2 cores)
-    python benchmarks/paper.py --quick    # the whole pipeline at toy scale (< 15 min)
+    python benchmarks/paper.py            # the full run (hours on 2 cores; resumable)
+    python benchmarks/paper.py --quick    # every part of the pipeline at toy scale (minutes)
     python benchmarks/paper.py --resume runs/paper-embedded   # continue an interrupted run
 """
 
@@ -25,8 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import machine_info  # noqa: E402
 
-QUICK = ["seeds=[0]", "meta.iterations=3", "meta.meta_batch=2", "adapt.steps=600", "adapt.tasks_per_group=1",
-         "adapt.seen_tasks=1"]
+from adaptdrive.report.load import LABELS, METHODS  # noqa: E402
+
+QUICK = ["seeds=[0]", "meta.iterations=2", "meta.env_step_budget=0", "meta.meta_batch=2", "inner.segment_steps=64",
+         "pretrain.tasks_per_iteration=2", "pretrain.segment_steps=64", "pretrain.minibatches=2", "adapt.steps=700",
+         "adapt.tasks_per_group=1", "adapt.eval_at=[0,1,5]", "run.eval_every=1"]
 
 DESIGN = """
 ## Task distribution design
@@ -43,7 +47,7 @@ engine force off the image; it has to learn them from the reward stream.
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="toy scale: 1 seed, 3 meta-iterations, 600 adaptation steps")
+    ap.add_argument("--quick", action="store_true", help="toy scale: 1 seed, 2 meta-iterations, 700 adaptation steps")
     ap.add_argument("--resume", default=None, help="continue this run directory")
     ap.add_argument("--root", default=str(ROOT / "runs"), help="where the run directory goes (default: runs/)")
     ap.add_argument("--report-only", default=None, metavar="RUN_DIR",
@@ -117,8 +121,8 @@ def early_windows(run_dir: Path) -> dict[str, dict[str, dict[str, dict[str, floa
 
     rows = load_rows(run_dir)
     out: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
-    for group in ("unseen", "seen"):
-        for method in ("meta", "pre", "rand"):
+    for group in ("unseen", "sampled", "seen"):
+        for method in METHODS:
             for w in EARLY_WINDOWS:
                 a = area_under_curve(rows, method, group, max_steps=w)
                 if a["n"]:
@@ -129,7 +133,6 @@ def early_windows(run_dir: Path) -> dict[str, dict[str, dict[str, dict[str, floa
 
 def early_md(early: dict) -> str:
     """The early-window table (descriptive: the claims use the 10,000-step AUC)."""
-    names = {"meta": "Meta-RL", "pre": "Pre-RL", "rand": "Rand-RL"}
     lines = ["", "## Early adaptation (descriptive)", "",
              "Mean episodic reward over the first 1,000 and 2,500 adaptation steps (50 and 125 updates), "
              "mean [95% CI] over (task, seed) pairs. The claims above use the 10,000-step window, as the "
@@ -139,7 +142,7 @@ def early_md(early: dict) -> str:
         for m, ws in methods.items():
             cells = [f"{ws[str(w)]['mean']:.2f} [{ws[str(w)].get('lo', float('nan')):.2f}, "
                      f"{ws[str(w)].get('hi', float('nan')):.2f}]" if str(w) in ws else "–" for w in EARLY_WINDOWS]
-            lines.append(f"| {group} | {names[m]} | " + " | ".join(cells) + " |")
+            lines.append(f"| {group} | {LABELS[m]} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -1,25 +1,36 @@
-# The paper's protocol on the embedded default (MetaDrive, urban suite), sized for about
-# 1-2 hours on a 2-core machine: benchmarks/paper.py runs it and writes
-# benchmarks/results/paper-embedded/.
-#   - 3 seeds; per seed: MAML meta-training (40 iterations x 4 seen tasks x (100 pre + 100
-#     validation) steps = 32,000 env steps), Pre-RL on the same env-step budget, Rand-RL.
-#   - test-time adaptation: 10,000 env steps per task at 20 steps per update (500 updates, as in
-#     the paper) on 2 unseen tasks and 1 seen task, for each of the three initialisations.
-#   - v2 (after the v1 run, benchmarks/results/paper-embedded-v1/, failed claim 1): twice the
-#     meta-training budget (v1: 20 iterations, its learning curves were only taking off), the
-#     critic's inner gradient clipped (v1: V_phi diverged to NaN during adaptation), test-time
-#     step sizes scaled by the batch ratio 20 / 100 (alpha 0.1 -> 0.02, omega 0.05 -> 0.01) and a
-#     KL trust region of 0.01 per update (TRPO's default; v1: each update moved the trained
-#     policies far along their gradient and adaptation destroyed them). Selection only on a seen
-#     task (seen-straight-clear, seed-0 v1 checkpoints); see the report.
+# v3 of the paper's protocol on the embedded default (MetaDrive, urban suite): benchmarks/paper.py runs
+# it (`adaptdrive compare`) and writes benchmarks/results/paper-embedded/. Resumable:
+# `python benchmarks/paper.py --resume runs/paper-embedded`.
+#
+# The learning regime is the one the learning benchmark found to drive (configs/learning.yaml:
+# state observation + MLP, MetaDrive's terminal rewards, GAE(0.95), gamma 0.995, initial action noise
+# 0.22; benchmarks/results/learning.json), so that the comparison is between agents that drive:
+#   - per seed: Meta-RL (MAML on all 8 seen tasks per iteration, 256 + 256 steps per task, 10 passes x 4
+#     task-minibatches of outer Adam steps with the inner step re-run, as the learning benchmark's Meta-RL)
+#     for 491,520 env steps; Pre-RL (PPO-style multi-task actor-critic, the learning benchmark's Pre-RL)
+#     on the same env-step budget; Rand-RL.
+#   - test-time adaptation, 10,000 env steps per task at 20 steps per update (500 updates, the paper's),
+#     on 4 unseen, 4 sampled-unseen (a second distribution drawn by `adaptdrive tasks sample`, see the
+#     suite) and 4 seen tasks, for Meta-RL, Pre-RL, Rand-RL and Pre-RL fine-tuned with Adam (pre-adam);
+#     mean-action evaluation episodes after 0, 1, 10, 50, 100 and 500 updates on every stream.
+# The test-time rule is not tuned on any evaluated task: the inner rule (SGD, alpha 0.1 / omega 0.05 on
+# 256 transitions per task) scaled by the batch ratio 20 / 256 (alpha 0.0078, omega 0.0039) with TRPO's
+# default trust region of 0.01 per update for Meta-RL, Pre-RL and Rand-RL; pre-adam uses Adam at
+# Pre-RL's own step sizes (3e-4 / 1e-3) inside the same trust region.
+# Meta-training does not run the test-time procedure (500 steps of 20 transitions): a second-order
+# meta-gradient through 500 inner steps is out of reach here; it meta-trains one inner step on 256
+# transitions, and the test-time step is that step scaled to 20 transitions (see README, v3).
 tasks: urban
 seeds: [0, 1, 2]
-env: {backend: metadrive, obs_size: 64, frame_stack: 3}
-sampler: {kind: process, num_workers: 2}
-model: {channels: [16, 32, 32], hidden: 128}
-inner: {alpha: 0.1, omega: 0.05, gamma: 0.99, n_step: 10, segment_steps: 100, steps: 1}
-meta: {meta_batch: 4, iterations: 40, variant: second_order, beta: 0.0003}
-pretrain: {tasks_per_iteration: 4}
-adapt: {steps: 10000, steps_per_update: 20, lr: 0.02, critic_lr: 0.01, max_kl: 0.01,
-        groups: [unseen, seen], tasks_per_group: 2, seen_tasks: 1}
-run: {root: runs, checkpoint_every: 1}
+env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}
+sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 2}
+model: {mlp_hidden: [256, 256], init_log_std: -1.5}
+inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.995, alpha: 0.1, omega: 0.05, segment_steps: 256}
+meta: {meta_batch: 8, iterations: 100000, env_step_budget: 491520, beta: 0.001, outer_steps: 10,
+       outer_minibatches: 4}
+pretrain: {lr: 0.0003, critic_lr: 0.001, tasks_per_iteration: 8, segment_steps: 512, epochs: 10, minibatches: 16,
+           clip_ratio: 0.2, lr_schedule: linear}
+adapt: {steps: 10000, steps_per_update: 20, lr: 0.0078, critic_lr: 0.0039, max_kl: 0.01,
+        groups: [unseen, sampled, seen], tasks_per_group: 4, methods: [meta, pre, pre-adam, rand],
+        eval_at: [0, 1, 10, 50, 100, 500], eval_episodes: 1}
+run: {root: runs, checkpoint_every: 5, eval_every: 25, eval_episodes: 1}
