@@ -3,8 +3,9 @@
 # `python benchmarks/paper.py --resume runs/paper-embedded`.
 #
 # The learning regime is the one the learning benchmark found to drive (configs/learning.yaml:
-# state observation + MLP, MetaDrive's terminal rewards, GAE(0.95), gamma 0.995, initial action noise
-# 0.22; benchmarks/results/learning.json), so that the comparison is between agents that drive:
+# state observation + MLP, MetaDrive's terminal rewards, GAE(0.95); benchmarks/results/learning.json),
+# with the noise and discount its Meta-RL ran with (below), so that the comparison is between agents
+# that drive:
 #   - per seed: Meta-RL (MAML on all 8 seen tasks per iteration, 256 + 256 steps per task, 10 passes x 4
 #     task-minibatches of outer Adam steps with the inner step re-run, as the learning benchmark's Meta-RL)
 #     for 491,520 env steps; Pre-RL (PPO-style multi-task actor-critic, the learning benchmark's Pre-RL)
@@ -24,8 +25,14 @@ tasks: urban
 seeds: [0, 1, 2]
 env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}
 sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 2}
-model: {mlp_hidden: [256, 256], init_log_std: -1.5}
-inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.995, alpha: 0.1, omega: 0.05, segment_steps: 256}
+# Initial action noise sigma = exp(-1) = 0.37 and gamma 0.99, the values the learning benchmark's Meta-RL ran
+# with (0.25 mean-action success after one inner step at 504k steps); Pre-RL's own best, sigma 0.22 with
+# gamma 0.995, made Meta-RL collapse here: a first v3 start reached a pre-update segment return of -88
+# (every episode off road) by iteration 21 with the inner gradient norm down to 0.16 (runs/paper-embedded-
+# sigma022-collapsed, killed at iteration ~30). Pre-RL at 0.37 / 0.99: 0.50 at 512k, 0.62 at 1M steps
+# (benchmarks/results/learning.json, pre-std037).
+model: {mlp_hidden: [256, 256], init_log_std: -1.0}
+inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.99, alpha: 0.1, omega: 0.05, segment_steps: 256}
 meta: {meta_batch: 8, iterations: 100000, env_step_budget: 491520, beta: 0.001, outer_steps: 10,
        outer_minibatches: 4}
 pretrain: {lr: 0.0003, critic_lr: 0.001, tasks_per_iteration: 8, segment_steps: 512, epochs: 10, minibatches: 16,
