@@ -109,3 +109,38 @@ def test_other_act_functions_run_in_the_learner_and_bad_settings_are_refused() -
         ProcessSampler(STATE, num_workers=1, inference="gpu")
     with pytest.raises(ConfigError, match="sampler.inference"):
         make_sampler(STATE, SamplerConfig(kind="process", num_workers=1, inference="gpu"), 0)
+
+
+def test_which_worker_runs_which_pair() -> None:
+    from adaptdrive.sampling.workers import _own_queues, _Pair, _take
+
+    a, b, c, d = _tasks(4)
+    pairs = [_Pair(ti, 0) for ti in range(4)]
+    layout = lambda qs: [[(p.ti, p.k) for p in q] for q in qs]  # noqa: E731
+    default = [[(0, 0), (2, 0)], [(1, 0), (3, 0)]]
+    # unseeded, or a reset=False stream layout with a task twice: pair j on slot j mod N
+    assert layout(_own_queues(pairs, [a, b, c, d], [d, c], reset=False, seeded=False)) == default
+    twice = [_Pair(0, 0), _Pair(1, 0), _Pair(2, 0)]
+    assert layout(_own_queues(twice, [a, a, b], [b, a], reset=False, seeded=True)) == [[(0, 0), (2, 0)], [(1, 0)]]
+    # a seeded reset=False collection of distinct tasks: each slot first continues the task its env holds
+    got = layout(_own_queues(pairs, [a, b, c, d], [d, c], reset=False, seeded=True))
+    assert got == [[(3, 0), (0, 0)], [(2, 0), (1, 0)]]
+    assert [len(q) for q in got] == [len(q) for q in default]  # loads as j mod N
+    # the shared queue of a seeded reset=True collection: a free worker takes its env's task first
+    from collections import deque
+
+    queue = deque(pairs)
+    assert _take(queue, [a, b, c, d], c).ti == 2 and _take(queue, [a, b, c, d], None).ti == 0
+    assert [p.ti for p in queue] == [1, 3]
+
+
+def test_a_seeded_collection_does_not_depend_on_which_worker_took_a_pair() -> None:
+    nets, theta = _nets()
+    act = make_act_fn(nets, [theta] * 3, generator=torch.Generator().manual_seed(0))
+    tasks = _tasks(3)
+    with ProcessSampler(STATE, num_workers=2, seed=0, inference="worker", rollout_chunk=8) as s:
+        first = s.collect(act, tasks, 30, seed=9)
+        s.collect(act, tasks[::-1], 30, seed=1)  # the workers' envs now hold other tasks
+        again = s.collect(act, tasks, 30, seed=9)
+        assert s.stats["task_switches"] <= 1  # a free worker took a pair of the task its env holds
+    assert_same_segments(first, again)
