@@ -36,12 +36,16 @@ DESIGN = """
 ## Task distribution design
 
 The `urban` suite (adaptdrive/suites/urban.yaml) is built so that adaptation matters: the unseen
-tasks differ from the seen ones not only in what the top-down view shows (other maps, denser
-traffic) but in what the first observations do not reveal — tyre friction (0.45 and 0.6 against
-0.8-0.9 seen), vehicle dynamics (engine force 500 with mass 1800 kg, or 60° steering with brake
-force 80, against stock vehicles), traffic behaviour (aggressive NPCs) and visibility (fog and
-night reduce what the view shows, rain drops pixels). A fixed policy cannot read friction or
-engine force off the image; it has to learn them from the reward stream.
+tasks differ from the seen ones not only in what the observation shows (other maps, denser
+traffic; with the top-down view also fog, night and rain) but in what the first observations do
+not reveal — tyre friction (0.45 and 0.6 against 0.8-0.9 seen), vehicle dynamics (engine force 500
+with mass 1800 kg, or 60° steering with brake force 80, against stock vehicles) and traffic
+behaviour (aggressive NPCs). A fixed policy cannot read friction or engine force off its input; it
+has to learn them from the reward stream. The `sampled` group is a second unseen distribution,
+drawn by `adaptdrive tasks sample configs/urban-sampled.spec.yaml` from ranges outside the seen
+ones (3-block maps no other task uses, friction 0.55-0.75, traffic 0.15-0.3, a heavier car with
+another engine and steering); the first 4 draws that the IDM reference driver finishes (7 of 12
+were feasible).
 """
 
 

@@ -5,9 +5,13 @@ seeds:
 device: cpu
 env:
   backend: metadrive
+  observation: state
+  speed_bar: true
+  terminate_off_road: true
   obs_size: 64
   frame_stack: 3
   top_down_distance: 30.0
+  raster: metadrive
   reward:
     progress: 1.0
     progress_clip: 10.0
@@ -15,8 +19,9 @@ env:
     damage: 2.0e-05
     sidewalk: 2.0
     opposite: 2.0
-    success: 0.0
-    collision: 0.0
+    success: 10.0
+    collision: 5.0
+    off_road: 5.0
   perception_effects: true
   success_on_route_completion: 0.95
   carla_servers:
@@ -33,54 +38,69 @@ sampler:
   max_restarts: 5
   ray_address: null
   lockstep: true
+  inference: worker
   torch_threads: 0
-  learn_threads: 0
+  learn_threads: 2
 model:
   channels:
   - 16
   - 32
   - 32
   hidden: 128
+  mlp_hidden:
+  - 256
+  - 256
   shared_encoder: false
-  init_log_std: -0.5
+  init_log_std: -1.0
   min_log_std: -3.0
 inner:
   alpha: 0.1
   omega: 0.05
   gamma: 0.99
   n_step: 10
-  segment_steps: 100
+  advantage: gae
+  gae_lambda: 0.95
+  segment_steps: 64
   steps: 1
   fresh_data: true
   entropy_coef: 0.0
   normalize_delta: true
   max_grad_norm: 10.0
 meta:
-  beta: 0.0003
+  beta: 0.001
   critic_lr: 0.001
   meta_batch: 2
   variant: second_order
   dice: false
-  iterations: 3
+  iterations: 2
   env_step_budget: 0
   max_grad_norm: 1.0
+  outer_steps: 10
+  outer_clip: 0.2
+  outer_minibatches: 4
 pretrain:
   lr: 0.0003
   critic_lr: 0.001
-  tasks_per_iteration: 4
+  tasks_per_iteration: 2
   env_step_budget: 0
+  segment_steps: 64
+  epochs: 10
+  minibatches: 2
+  clip_ratio: 0.2
+  lr_schedule: linear
 adapt:
-  steps: 600
+  steps: 700
   steps_per_update: 20
-  lr: 0.02
-  critic_lr: 0.01
+  lr: 0.0078
+  critic_lr: 0.0039
   max_kl: 0.01
   optimizer: sgd
   groups:
   - unseen
+  - sampled
   - seen
   tasks_per_group: 1
-  seen_tasks: 1
+  seen_tasks: 0
   few_shot_updates:
   - 0
   - 1
@@ -89,8 +109,23 @@ adapt:
   - 10
   - 50
   - 500
+  eval_at:
+  - 0
+  - 1
+  - 5
+  eval_episodes: 1
+  methods:
+  - meta
+  - pre
+  - pre-adam
+  - rand
+  finetune_lr: 0.0
+  finetune_critic_lr: 0.0
 run:
   root: /work/main/runs
   name: paper-embedded-quick
-  checkpoint_every: 1
+  checkpoint_every: 5
+  eval_every: 1
+  eval_episodes: 1
+  eval_tasks: 0
   tensorboard: true
