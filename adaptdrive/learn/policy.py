@@ -373,7 +373,7 @@ class WorkerPolicy:
     """pi_theta for a worker process that acts itself (``sampler.inference: worker``); picklable.
 
     Holds what :func:`make_act_fn` acts with -- the architecture and one parameter set per distinct
-    theta, as CPU tensors -- and builds, in the worker, a one-row actor with the same outputs
+    theta, as numpy arrays -- and builds, in the worker, a one-row actor with the same outputs
     (action, ``logp``, ``mean``) as ``make_act_fn``'s batched one. The action noise comes from the
     worker's generator (seeded per (task, env) pair by the sampler), not from the learner's.
     """
@@ -381,8 +381,10 @@ class WorkerPolicy:
     def __init__(self, nets: Networks, states: Sequence[dict[str, Tensor]], group_of: Sequence[int],
                  deterministic: bool) -> None:
         self.obs_shape, self.model, self.action_dim = nets.obs_shape, nets.model, nets.action_dim
-        # the states of make_act_fn's frozen modules: private copies already, detached; pickling copies them
-        self.states = [{k: v.detach().to("cpu") for k, v in st.items()} for st in states]
+        # numpy, not tensors: a tensor goes through a pipe as a shared-memory file descriptor (a dup, an
+        # mmap and a storage on each side), which cost the 20-step test-time collections more than the
+        # 20 simulator steps; arrays pickle as plain bytes
+        self.states = [{k: v.detach().to("cpu").numpy().copy() for k, v in st.items()} for st in states]
         self.group_of = [int(g) for g in group_of]
         self.deterministic = bool(deterministic)
 
@@ -392,8 +394,11 @@ class WorkerPolicy:
 
     def actor(self, group: int) -> "OneRowActor":
         """The actor of one parameter set (on CPU; the worker runs it on one torch thread)."""
+        state = self.states[group]
+        if len(self.obs_shape) == 1:  # the MLP: numpy layers straight from the arrays, no module built
+            return OneRowActor(None, self.model.min_log_std, self.deterministic, state=state)
         module = PolicyNet(self.obs_shape, self.model, self.action_dim)
-        module.load_state_dict(self.states[group], strict=True)
+        module.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()}, strict=True)
         module.requires_grad_(False)
         return OneRowActor(module, self.model.min_log_std, self.deterministic)
 
@@ -403,19 +408,26 @@ class OneRowActor:
 
     The log standard deviation is a state-independent parameter, so the standard deviation, the
     noise ``eps`` of the chunk and the log-densities ``log N(mu + std * eps; mu, std)`` need no
-    forward pass; per step only the mean is computed.
+    forward pass; per step only the mean is computed. An MLP policy (given as its ``state``, the
+    arrays of a :class:`PolicyNet` state dict) runs as numpy matrix-vector products: one row through
+    torch's module calls cost about as much again as the products themselves
+    (benchmarks/throughput.py, worker mode). A CNN policy runs its ``module``.
     """
 
-    def __init__(self, module: nn.Module, min_log_std: float, deterministic: bool) -> None:
+    def __init__(self, module: nn.Module | None, min_log_std: float, deterministic: bool,
+                 state: dict[str, np.ndarray] | None = None) -> None:
         self.module, self.deterministic = module, deterministic
-        self.log_std = torch.clamp(module.log_std.detach(), min=float(min_log_std)).numpy().astype(np.float32)
-        self.std = np.exp(self.log_std)
-        # an MLP policy runs as numpy matrix-vector products: one row through torch's module calls
-        # cost about as much again as the products themselves (benchmarks/throughput.py, worker mode)
         self.layers: list[tuple[np.ndarray, np.ndarray]] | None = None
-        if isinstance(module.encoder, MLPEncoder):
-            linears = [m for m in module.encoder.net if isinstance(m, nn.Linear)] + [module.mu]
-            self.layers = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy()) for m in linears]
+        if state is not None:
+            log_std = np.asarray(state["log_std"], np.float32)
+            hidden = sorted({int(k.split(".")[2]) for k in state if k.startswith("encoder.net.")})
+            names = [f"encoder.net.{i}" for i in hidden] + ["mu"]
+            self.layers = [(np.ascontiguousarray(state[f"{n}.weight"].T), state[f"{n}.bias"].copy()) for n in names]
+        else:
+            assert module is not None  # internal invariant: a module or a state
+            log_std = module.log_std.detach().numpy()
+        self.log_std = np.maximum(log_std, np.float32(min_log_std)).astype(np.float32)
+        self.std = np.exp(self.log_std)
 
     def noise(self, n: int, generator: torch.Generator | None) -> tuple[np.ndarray, np.ndarray]:
         """``eps`` (n, A) for the next n steps (zeros for the mean action) and their log-densities (n,)."""

@@ -24,7 +24,7 @@ class EnvSlot:
         self.task: DrivingTask | None = None
         self.obs: np.ndarray | None = None
         self.seed = seed
-        self.episodes = 0
+        self.episodes = 0  # episodes of unseeded collections: a seeded one does not move this counter
         self.seeding: tuple[int, int, int] | None = None  # (collect seed, task index, env index)
         self.local_episodes = 0
 
@@ -34,8 +34,8 @@ class EnvSlot:
             s = reset_seed(*self.seeding, self.local_episodes)
         else:
             s = reset_seed(self.seed, 0, 0, self.episodes)
+            self.episodes += 1
         self.local_episodes += 1
-        self.episodes += 1
         return s
 
     def begin(self, seeding: tuple[int, int, int] | None) -> None:

@@ -376,7 +376,8 @@ class _Slot:
 
     def commit_seed(self) -> None:
         self.local_episodes += 1
-        self.episodes += 1
+        if self.seeding is None:  # the slot's own counter counts the episodes of unseeded collections only,
+            self.episodes += 1    # so which slot ran a seeded pair cannot change a later unseeded collection
 
     def begin(self, seeding: tuple[int, int, int] | None) -> None:
         self.seeding = seeding
