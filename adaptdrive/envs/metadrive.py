@@ -35,11 +35,12 @@ Importing this module does not import MetaDrive (it is imported when the first e
 
 MetaDrive builds its engine once (docs/metadrive.md); closing and rebuilding it on every task switch leaks
 about 160 MB per rebuild in 0.4.3, so a task switch reconfigures the live engine instead: map,
-lanes, traffic density and obstacle probability are read from the global config when a map is
-generated, the stored maps of the old task are dropped and a new seed window renews MetaDrive's
-scenario-index bounds (:meth:`MetaDriveEnv._reconfigure`; set_task + reset takes about 0.1-0.6 s,
-memory stays flat). Between two switches MetaDrive keeps the task's map (``store_map=True``), so an
-episode reset does not generate it again (generation was ~70 % of a reset's ~0.1 s).
+lanes, traffic density and obstacle probability are read from the global config (the map when it
+is generated, traffic at every reset), and a new seed window renews MetaDrive's scenario-index
+bounds (:meth:`MetaDriveEnv._reconfigure`). MetaDrive keeps the maps it generated
+(``store_map=True``) and the process keeps those of its last :data:`MAP_CACHE` map layouts across
+task switches (:meth:`MetaDriveEnv._swap_maps`), so an episode reset, or a switch back to a task
+built before, does not generate the map again (generation was ~70 % of a reset's ~0.1 s).
 Vehicle dynamics go through the agent config at each reset. ``MetaDriveEnv.REBUILD = True``
 restores the rebuild path.
 
@@ -403,10 +404,10 @@ class MetaDriveEnv(gym.Env):
     def _reconfigure(self, sim: SimSpec) -> None:
         """Switch the live engine to ``sim`` for the next reset, without a rebuild.
 
-        Map, lanes, traffic density and obstacle probability are read from the global config when
-        a map is generated, so the maps MetaDrive stored for the old task are dropped (the current
-        one taken off the world first); a new seed window also needs MetaDrive's scenario-index
-        bounds renewed (the map manager's seed table follows them in ``clear_stored_maps``).
+        Map, lanes, traffic density and obstacle probability are read from the global config (the
+        map when it is generated), so the map manager gets the stored maps of the new layout, not
+        the old one's (:meth:`_swap_maps`); a new seed window also needs MetaDrive's
+        scenario-index bounds renewed.
         """
         md = self._md
         md.config["map_config"].update(dict(type=sim.map_type, config=sim.map_config,
