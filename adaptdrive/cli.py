@@ -276,7 +276,7 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         print(load_taskset(args.suite).to_yaml(), end="")
     elif args.tasks_command == "validate":
         ts = TaskSet.from_yaml(args.file)
-        print(f"{args.file}: valid ({len(ts.seen)} seen, {len(ts.unseen)} unseen tasks)")
+        print(f"{args.file}: valid ({len(ts.seen)} seen, {len(ts.unseen)} unseen tasks{_extra_groups(ts)})")
     elif args.tasks_command == "check":
         return _tasks_check(args)
     elif args.tasks_command == "sample":
@@ -294,11 +294,15 @@ def cmd_tasks(args: argparse.Namespace) -> int:
         ts = sample_taskset(spec, file=str(p))
         text = ts.to_yaml(args.out)
         if args.out:
-            extra = "".join(f", {len(ts.group(g))} {g}" for g in ("validation", "sampled") if ts.group(g))
-            print(f"wrote {args.out}: {len(ts.seen)} seen, {len(ts.unseen)} unseen tasks{extra}")
+            print(f"wrote {args.out}: {len(ts.seen)} seen, {len(ts.unseen)} unseen tasks{_extra_groups(ts)}")
         else:
             print(text, end="")
     return 0
+
+
+def _extra_groups(ts: Any) -> str:
+    """", 4 validation, 4 sampled": the optional groups a task set has, for the one-line summaries."""
+    return "".join(f", {len(ts.group(g))} {g}" for g in ("validation", "sampled") if ts.group(g))
 
 
 def _tasks_check(args: argparse.Namespace) -> int:
