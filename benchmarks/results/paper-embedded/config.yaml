@@ -1,0 +1,136 @@
+tasks: urban
+seed: 0
+seeds:
+- 0
+- 1
+- 2
+device: cpu
+env:
+  backend: metadrive
+  observation: state
+  speed_bar: true
+  terminate_off_road: true
+  obs_size: 64
+  frame_stack: 3
+  top_down_distance: 30.0
+  raster: metadrive
+  reward:
+    progress: 1.0
+    progress_clip: 10.0
+    speed: 0.05
+    damage: 2.0e-05
+    sidewalk: 2.0
+    opposite: 2.0
+    success: 10.0
+    collision: 5.0
+    off_road: 5.0
+  perception_effects: true
+  success_on_route_completion: 0.95
+  carla_servers:
+  - host: 127.0.0.1
+    port: 2000
+  carla_timeout: 10.0
+  carla_tm_port: 8000
+  carla_camera: false
+sampler:
+  kind: process
+  num_workers: 2
+  envs_per_task: 1
+  step_timeout: 60.0
+  max_restarts: 5
+  ray_address: null
+  lockstep: true
+  inference: worker
+  torch_threads: 0
+  learn_threads: 2
+model:
+  channels:
+  - 16
+  - 32
+  - 32
+  hidden: 128
+  mlp_hidden:
+  - 256
+  - 256
+  shared_encoder: false
+  init_log_std: -1.0
+  min_log_std: -3.0
+inner:
+  alpha: 0.1
+  omega: 0.05
+  gamma: 0.99
+  n_step: 10
+  advantage: gae
+  gae_lambda: 0.95
+  segment_steps: 256
+  steps: 1
+  fresh_data: true
+  entropy_coef: 0.0
+  normalize_delta: true
+  max_grad_norm: 10.0
+meta:
+  beta: 0.001
+  critic_lr: 0.001
+  meta_batch: 8
+  variant: second_order
+  dice: false
+  iterations: 100000
+  env_step_budget: 491520
+  max_grad_norm: 1.0
+  outer_steps: 10
+  outer_clip: 0.2
+  outer_minibatches: 4
+pretrain:
+  lr: 0.0003
+  critic_lr: 0.001
+  tasks_per_iteration: 8
+  env_step_budget: 0
+  segment_steps: 512
+  epochs: 10
+  minibatches: 16
+  clip_ratio: 0.2
+  lr_schedule: linear
+adapt:
+  steps: 10000
+  steps_per_update: 20
+  lr: 0.0078
+  critic_lr: 0.0039
+  max_kl: 0.01
+  optimizer: sgd
+  groups:
+  - unseen
+  - sampled
+  - seen
+  tasks_per_group: 4
+  seen_tasks: 0
+  few_shot_updates:
+  - 0
+  - 1
+  - 2
+  - 5
+  - 10
+  - 50
+  - 500
+  eval_at:
+  - 0
+  - 1
+  - 10
+  - 50
+  - 100
+  - 500
+  eval_episodes: 1
+  methods:
+  - meta
+  - pre
+  - pre-adam
+  - rand
+  finetune_lr: 0.0
+  finetune_critic_lr: 0.0
+run:
+  root: /work/main/runs
+  name: paper-embedded
+  checkpoint_every: 5
+  eval_every: 25
+  eval_episodes: 1
+  eval_tasks: 0
+  tensorboard: true
