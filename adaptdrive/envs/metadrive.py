@@ -278,7 +278,7 @@ def metadrive_config(cfg: EnvConfig, sim: SimSpec, dynamics: dict[str, float]) -
         use_render=False, log_level=logging.ERROR, **view,
         map_config=dict(type=sim.map_type, config=sim.map_config, lane_num=sim.lane_num, lane_width=sim.lane_width),
         # store_map: a reset of the same task loads its map instead of generating it again (map
-        # generation was about 70 % of a reset, ~75 ms); a task switch drops the stored maps
+        # generation was about 70 % of a reset, ~75 ms); a task switch puts them aside (_swap_maps)
         start_seed=sim.start_seed, num_scenarios=SEED_WINDOW, store_map=True,
         horizon=None, truncate_as_terminate=False,
         # new objects every episode instead of recycled ones: a seed replays exactly in-process too
@@ -310,6 +310,13 @@ def _default_task() -> DrivingTask:
 
 
 # ------------------------------------------------------------------------------------ the env
+def _destroy_maps(maps: dict[int, Any]) -> None:
+    """Destroy the generated maps of one stored-map table (seed -> map or None)."""
+    for m in maps.values():
+        if m is not None:
+            m.destroy()
+
+
 class MetaDriveEnv(gym.Env):
     """MetaDrive behind the adaptdrive env contract (see the module docstring).
 
@@ -436,10 +443,7 @@ class MetaDriveEnv(gym.Env):
         self._map_cache.pop(old_key, None)
         self._map_cache[old_key] = manager.maps  # most recently used last
         while len(self._map_cache) > MAP_CACHE:
-            _, maps = self._map_cache.popitem(last=False)
-            for m in maps.values():
-                if m is not None:
-                    m.destroy()
+            _destroy_maps(self._map_cache.popitem(last=False)[1])
         window = range(sim.start_seed, sim.start_seed + SEED_WINDOW)
         manager.start_seed, manager.env_num = sim.start_seed, SEED_WINDOW
         manager.maps = self._map_cache.pop(sim.map_key(), None) or {seed: None for seed in window}
@@ -448,9 +452,7 @@ class MetaDriveEnv(gym.Env):
         if self._md is not None:
             self._destroy_expert()
             for maps in self._map_cache.values():
-                for m in maps.values():
-                    if m is not None:
-                        m.destroy()
+                _destroy_maps(maps)
             self._map_cache.clear()
             self._md.close()
             self._md = None

@@ -308,8 +308,8 @@ def _own_queues(pairs: list[_Pair], tasks: Sequence[DrivingTask], held: list[Dri
     """
     n = len(held)
     loads = [len(pairs[w::n]) for w in range(n)]
-    shared = len({p.ti for p in pairs}) < len(pairs) or len(set(map(_task_key, tasks))) < len(tasks)
-    if not seeded or (not reset and shared):
+    repeats = len({p.ti for p in pairs}) < len(pairs) or any(t == u for i, t in enumerate(tasks) for u in tasks[:i])
+    if not seeded or (not reset and repeats):
         return [deque(pairs[w::n]) for w in range(n)]
     queues: list[list[_Pair]] = [[] for _ in range(n)]
     left = list(pairs)
@@ -335,10 +335,6 @@ def _take(queue: deque, tasks: Sequence[DrivingTask], held: DrivingTask | None) 
                 del queue[i]
                 return p
     return queue.popleft()
-
-
-def _task_key(task: DrivingTask) -> str:
-    return repr(task)
 
 
 class _Slot:
@@ -585,8 +581,8 @@ class ProcessSampler:
         task = self._tasks[slot.job.ti]  # type: ignore[union-attr]
         if self._reset or slot.obs is None or slot.task is None or slot.task != task:
             changed = slot.task is None or slot.task != task
-            self.stats["resets"] = self.stats.get("resets", 0) + 1
-            self.stats["task_switches"] = self.stats.get("task_switches", 0) + int(changed)
+            self.stats["resets"] += 1
+            self.stats["task_switches"] += int(changed)
             s = slot.peek_seed()
             slot.commit_seed()
             slot.task = task
