@@ -366,3 +366,42 @@ def test_outer_minibatches_split_the_meta_batch_into_steps() -> None:
     d = ml.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()
     assert ml.opt_theta.state_dict()["state"][0]["step"] == 4  # 2 passes x 2 minibatches of tasks
     assert d["meta/rejected"] == 0.0 and any(not torch.equal(before[k], ml.theta[k]) for k in before)
+
+
+@pytest.mark.parametrize("variant", ["second_order", "meta_sgd"])
+def test_tasks_on_threads_give_the_same_meta_gradient_bit_for_bit(variant: str) -> None:
+    # each task's ops run on one core either way and the gradients are summed in task order
+    nets = tiny_nets()
+    pre, val = data(nets)
+    meta = MetaConfig(variant=variant, dice=True)
+    ml = MetaLearner(nets, INNER, meta, seed=0)
+    out = {}
+    for threads in (1, 3):
+        for p in [*ml.theta.values(), *ml.phi.values(), *ml.lrs.values(), *ml.value_lrs.values()]:
+            p.grad = None
+        losses = meta_gradient(nets, ml.theta, ml.phi, pre, val, INNER, meta, ml.lrs, ml.value_lrs, threads=threads)
+        out[threads] = (losses, {k: v.grad.clone() for k, v in {**ml.theta, **ml.phi}.items()},
+                        {k: v.grad.clone() for k, v in ml.lrs.items()})
+    assert out[1][0] == out[3][0]
+    for a, b in ((out[1][1], out[3][1]), (out[1][2], out[3][2])):
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]), k
+
+
+def test_meta_iteration_with_the_tasks_on_threads_equals_one_thread() -> None:
+    nets = tiny_nets(torch.float32)
+    inner = dataclasses.replace(INNER, segment_steps=8)
+    meta = MetaConfig(beta=1e-2, outer_steps=2, outer_minibatches=1)
+    runs = []
+    for threads in (1, 2):
+        ml = MetaLearner(nets, inner, meta, seed=0)
+        torch.set_num_threads(threads)  # the learner runs the tasks of an outer step on its torch threads
+        try:
+            d = ml.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()
+        finally:
+            torch.set_num_threads(1)
+        runs.append((d, {k: v.detach().clone() for k, v in ml.theta.items()}))
+    assert runs[0][0]["meta/loss"] == pytest.approx(runs[1][0]["meta/loss"], rel=1e-6)
+    for k in runs[0][1]:
+        torch.testing.assert_close(runs[0][1][k], runs[1][1][k], rtol=1e-6, atol=1e-7)

@@ -40,9 +40,11 @@ Non-finite meta-losses or meta-gradients are rejected (:class:`MetaLearner` docs
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -151,49 +153,104 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
 
 def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Sequence[SegmentTensors],
                   val_batches: Sequence[SegmentTensors], inner: InnerConfig, meta: MetaConfig,
-                  lrs: Params | None = None, value_lrs: Params | None = None) -> dict[str, float]:
+                  lrs: Params | None = None, value_lrs: Params | None = None, threads: int = 1) -> dict[str, float]:
     """Accumulate the meta-gradient (eq. 9) into ``.grad`` of theta, phi (and the step sizes).
 
     All ``inner.steps`` inner steps run on ``pre_batches[i]`` (``fresh_data=False`` semantics):
     this is the data-given core that :class:`MetaLearner` runs with collection in between, exposed
-    for gradient checks and the benchmark. Losses are averaged over tasks; one backward per task.
+    for gradient checks and the benchmark. Losses are averaged over tasks; ``threads`` tasks at a
+    time (:func:`outer_backward`).
 
     Returns:
         ``{'loss': policy outer loss, 'critic_loss': ...}`` averaged over tasks.
     """
     spec = variant_spec(nets, meta.variant)
-    results = []
-    for batch in pre_batches:
-        th, ph, s = theta, phi, None
-        for _ in range(inner.steps):
-            res = adapt_step(nets, th, ph, batch, inner, spec, lrs, value_lrs, meta.dice)
-            th, ph = res.theta, res.phi
-            s = res.logp.mean() if s is None else s + res.logp.mean()
-        results.append((res, s))
-    return outer_backward(nets, results, val_batches, inner, meta.dice)
+
+    def job(batch: SegmentTensors) -> TaskJob:
+        def run(tn: Networks) -> tuple[InnerResult, Tensor | None]:
+            th, ph, s = theta, phi, None
+            for _ in range(inner.steps):
+                res = adapt_step(tn, th, ph, batch, inner, spec, lrs, value_lrs, meta.dice)
+                th, ph = res.theta, res.phi
+                s = res.logp.mean() if s is None else s + res.logp.mean()
+            return res, s
+        return run
+
+    leaves = [*theta.values(), *(lrs or {}).values(), *phi.values(), *(value_lrs or {}).values()]
+    return outer_backward(nets, leaves, [job(b) for b in pre_batches], val_batches, inner, meta.dice,
+                          threads=threads)
 
 
-def outer_backward(nets: Networks, results: Sequence[tuple[InnerResult, Tensor | None]],
+#: One task's part of a meta-gradient: given the networks to run on, returns its adapted
+#: parameters theta'_i, phi'_i (an :class:`~adaptdrive.learn.inner.InnerResult`) and S_i for DiCE,
+#: in the graph of theta and phi.
+TaskJob = Callable[[Networks], tuple[InnerResult, "Tensor | None"]]
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+_LOCAL = threading.local()
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)  # per OS thread (OpenMP): each task's ops run on its own core
+
+
+def thread_networks(nets: Networks) -> Networks:
+    """``nets`` in the main thread; in a pool thread, that thread's replica of them (kept for reuse)."""
+    if threading.current_thread() is threading.main_thread():
+        return nets
+    cache = getattr(_LOCAL, "nets", None)
+    if cache is None or cache[0] is not nets:
+        _LOCAL.nets = cache = (nets, nets.replica())
+    return cache[1]
+
+
+def task_pool(threads: int) -> ThreadPoolExecutor:
+    """A process-wide pool of ``threads`` threads whose torch ops are single-threaded."""
+    if threads not in _POOLS:
+        _POOLS[threads] = ThreadPoolExecutor(threads, thread_name_prefix="adaptdrive-task",
+                                             initializer=_one_thread)
+    return _POOLS[threads]
+
+
+def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[TaskJob],
                    val_batches: Sequence[SegmentTensors], inner: InnerConfig, dice: bool,
                    old_logps: Sequence[Tensor] | None = None, clip: float = 0.0,
-                   logps_out: list[Tensor] | None = None) -> dict[str, float]:
-    """Per-task outer losses, each back-propagated at once (frees its graph); grads accumulate.
+                   logps_out: list[Tensor] | None = None, threads: int = 1) -> dict[str, float]:
+    """Per-task outer losses and their gradients, accumulated into ``.grad`` of ``leaves`` in task order.
+
+    Each task's job (its inner step(s) when they are still to run, then its outer losses and
+    ``autograd.grad`` of them, which frees its graph) is independent of the others'. With
+    ``threads > 1`` the jobs run on a pool of that many threads, each running its torch ops on one
+    core: a task's small matrices (a few hundred rows) use two cores poorly, so the tasks of a
+    minibatch run side by side instead. Measured on the learning regime's 40 outer steps of 2 tasks
+    each (MLP 256 x 256, 256 + 256 transitions per task, 2-core VM): 1.65 s per iteration against
+    1.81 s with two intra-op threads and 2.4 s with one (medians of 10 repeats; the Python parts
+    hold the GIL, so two threads are not twice one). The gradients are summed in task order
+    whatever the threads, so the result does not depend on ``threads``.
 
     ``old_logps`` / ``clip``: behaviour log-probs of the validation segments for a later outer
     step (clipped surrogate); ``logps_out`` receives this step's detached log-probs per task.
     """
-    m = len(results)
+    m = len(jobs)
     weights = dice_weights(val_batches, inner.normalize_delta) if dice else [0.0] * m
-    loss_sum, critic_sum = 0.0, 0.0
-    for i, ((res, s), val, w) in enumerate(zip(results, val_batches, weights, strict=False)):
-        pl, cl, logp = task_outer_losses(nets, res, val, inner, s if dice else None, w,
+
+    def run(i: int) -> tuple[tuple[Tensor | None, ...], float, float, Tensor]:
+        tn = thread_networks(nets)
+        res, s = jobs[i](tn)
+        pl, cl, logp = task_outer_losses(tn, res, val_batches[i], inner, s if dice else None, weights[i],
                                          None if old_logps is None else old_logps[i], clip)
-        ((pl + cl) / m).backward()
-        loss_sum += float(pl.detach())
-        critic_sum += float(cl.detach())
-        if logps_out is not None:
-            logps_out.append(logp.detach())
-    return {"loss": loss_sum / m, "critic_loss": critic_sum / m}
+        grads = torch.autograd.grad((pl + cl) / m, list(leaves), allow_unused=True)
+        return grads, float(pl.detach()), float(cl.detach()), logp.detach()
+
+    outs = list(task_pool(threads).map(run, range(m))) if threads > 1 and m > 1 else [run(i) for i in range(m)]
+    for j, p in enumerate(leaves):
+        for grads, *_ in outs:
+            g = grads[j]
+            if g is not None:
+                p.grad = g if p.grad is None else p.grad + g
+    if logps_out is not None:
+        logps_out.extend(o[3] for o in outs)
+    return {"loss": sum(o[1] for o in outs) / m, "critic_loss": sum(o[2] for o in outs) / m}
 
 
 class MetaLearner(LearnerState):
@@ -344,11 +401,16 @@ class MetaLearner(LearnerState):
         The first step uses the inner results already computed (MAML's step exactly when there is
         one minibatch); every later one adapts its tasks again from the moved theta (ProMP-style)
         and uses the clipped surrogate against the validation segments' behaviour log-probs.
-        Minibatches are disjoint sets of tasks, drawn anew each epoch.
+        Minibatches are disjoint sets of tasks, drawn anew each epoch. The tasks of a minibatch
+        run side by side on the learner's torch threads (:func:`outer_backward`).
         """
         m = len(val_batches)
-        behaviour: list[Tensor] = []
+        with torch.no_grad():  # behaviour log-probs of every task, from the policies that collected the data
+            behaviour = [policy_dist(self.nets, r.theta, val.obs).log_prob(val.actions)
+                         for r, val in zip(results, val_batches, strict=True)]
         chunks_n = min(self.meta.outer_minibatches, m)
+        threads = torch.get_num_threads()
+        leaves = [*self.theta.values(), *self.lrs.values(), *self.phi.values(), *self.value_lrs.values()]
         v: dict[str, float] = {}
         step = 0
         for _ in range(self.meta.outer_steps):
@@ -356,40 +418,31 @@ class MetaLearner(LearnerState):
             for chunk in np.array_split(np.array(order), chunks_n):
                 idx = [int(i) for i in chunk]
                 if step == 0:
-                    res_c, s_c = [results[i] for i in idx], [s_pre[i] for i in idx]
+                    jobs = [(lambda _tn, r=results[i], s=s_pre[i]: (r, s)) for i in idx]
                 else:
-                    res_c, s_c = self._readapt([[b[i] for i in idx] for b in step_batches])
+                    jobs = [(lambda tn, i=i: self._readapt(tn, [b[i] for b in step_batches])) for i in idx]
                 self.opt_theta.zero_grad(set_to_none=True)
                 self.opt_phi.zero_grad(set_to_none=True)
-                if step == 0:  # behaviour log-probs of every task, from the policies that collected the data
-                    with torch.no_grad():
-                        behaviour = [policy_dist(self.nets, r.theta, val.obs).log_prob(val.actions)
-                                     for r, val in zip(results, val_batches, strict=True)]
                 first = step == 0 and chunks_n == 1
-                losses = outer_backward(self.nets, list(zip(res_c, s_c, strict=False)), [val_batches[i] for i in idx],
-                                        self.inner, self.meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
-                                        clip=0.0 if first else self.meta.outer_clip)
+                losses = outer_backward(self.nets, leaves, jobs, [val_batches[i] for i in idx], self.inner,
+                                        self.meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
+                                        clip=0.0 if first else self.meta.outer_clip, threads=threads)
                 v = self._step(losses)
                 step += 1
                 if v["meta/rejected"]:
                     return v
         return v
 
-    def _readapt(self, step_batches: Sequence[Sequence[SegmentTensors]]) -> tuple[list[InnerResult], list[Tensor]]:
-        """The k inner steps of every task again, from the current theta and phi, on the segments already collected."""
-        results: list[InnerResult] = []
-        s_pre: list[Tensor] = []
-        for i in range(len(step_batches[0])):
-            th, ph, s = self.theta, self.phi, None
-            for step in range(self.inner.steps):
-                batch = step_batches[step if self.inner.fresh_data else 0][i]
-                res = adapt_step(self.nets, th, ph, batch, self.inner, self.spec, self.lrs, self.value_lrs,
-                                 self.meta.dice)
-                th, ph = res.theta, res.phi
-                s = res.logp.mean() if s is None else s + res.logp.mean()
-            results.append(res)
-            s_pre.append(s)
-        return results, s_pre
+    def _readapt(self, nets: Networks, batches: Sequence[SegmentTensors]) -> tuple[InnerResult, Tensor | None]:
+        """One task's k inner steps again, from the current theta and phi, on its segments already collected."""
+        th, ph, s = self.theta, self.phi, None
+        for step in range(self.inner.steps):
+            batch = batches[step if self.inner.fresh_data else 0]
+            res = adapt_step(nets, th, ph, batch, self.inner, self.spec, self.lrs, self.value_lrs,
+                             self.meta.dice)
+            th, ph = res.theta, res.phi
+            s = res.logp.mean() if s is None else s + res.logp.mean()
+        return res, s
 
     def _step(self, losses: dict[str, float]) -> dict[str, float]:
         pol = list(self.theta.values()) + list(self.lrs.values())

@@ -28,6 +28,7 @@ float state vectors taken as they are (MLP encoder, ``ModelConfig.mlp_hidden``, 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -164,6 +165,15 @@ class Networks:
         phi = {k: v.detach().to(self.device, self.dtype).clone().requires_grad_(True)
                for k, v in val.named_parameters()}
         return theta, phi
+
+    def replica(self) -> "Networks":
+        """The same networks with module templates of their own.
+
+        ``functional_call`` swaps the parameters into the template module for the length of a call,
+        so two threads must not share a template: each thread that runs forward passes at the same
+        time as another uses its own replica (:func:`adaptdrive.learn.meta.outer_backward`).
+        """
+        return dataclasses.replace(self, policy=copy.deepcopy(self.policy), value=copy.deepcopy(self.value))
 
     def to_input(self, obs: np.ndarray | Tensor) -> Tensor:
         """uint8 ``(B, C, H, W)`` observations as a float tensor in [0, 1] on the device."""
