@@ -42,11 +42,6 @@ def global_norm(tensors: Sequence[Tensor | None]) -> float:
     return float(torch.sqrt(sum((t * t).sum() for t in ts)))
 
 
-def grads_finite(params: Sequence[Tensor]) -> bool:
-    """Whether every ``.grad`` that exists is finite."""
-    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
-
-
 def params_finite(params: Params) -> bool:
     """Whether every tensor of a parameter dict is finite."""
     return all(bool(torch.isfinite(v).all()) for v in params.values())

@@ -58,7 +58,6 @@ from adaptdrive.learn.common import (
     UpdateGuard,
     derive_seeds,
     global_norm,
-    grads_finite,
     load_params,
     params_finite,
     segment_summary,
@@ -450,8 +449,9 @@ class MetaLearner(LearnerState):
         gn, cgn = global_norm([p.grad for p in pol]), global_norm([p.grad for p in val])
         out = {"meta/loss": losses["loss"], "critic/loss": losses["critic_loss"], "meta/grad_norm": gn,
                "critic/grad_norm": cgn}
+        # a NaN or inf entry of any gradient makes its global norm NaN or inf
         finite = (np.isfinite(losses["loss"]) and np.isfinite(losses["critic_loss"]) and np.isfinite(gn)
-                  and np.isfinite(cgn) and grads_finite(pol) and grads_finite(val))
+                  and np.isfinite(cgn))
         if not finite:
             return self._reject(out)
         self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta, self.meta.critic_lr)
