@@ -11,7 +11,9 @@ In one run, on the same cores, interleaved so that drifting load hits every meas
   them (:class:`~adaptdrive.sampling.factory.PhaseThreads`), for each ``--inference`` mode
   (``learner``: the policy batched in the learner process; ``worker``: each worker acts itself).
 
-Per learner and mode: env steps per second of wall time, its ratio to raw, and the share of the
+Per learner and mode: env steps per second of wall time, its ratio to raw (the run's totals
+against the median raw rate, and per iteration against the mean of the raw runs just before and
+after it, whose median is robust to the machine's drifting speed), and the share of the
 wall time spent sampling, in the inner/actor-critic update and in the outer (MAML) step. The first
 iteration of each (it also builds every task's map in every worker) is not timed.
 
@@ -115,14 +117,20 @@ def main() -> int:
             rs = rows[m][ln]
             tot = {k: float(np.sum([r[k] for r in rs])) for k in rs[0]}
             sps = tot["env_steps"] / tot["wall_s"]
+            # the machine's speed drifts within a run (raw 680-1,030 steps/s in one run on the
+            # 2-core VM): each iteration is also set against the raw runs just before and after it
+            paired = [r["env_steps"] / r["wall_s"] / ((raw_rates[i] + raw_rates[i + 1]) / 2) for i, r in enumerate(rs)]
             results[f"{ln}/{m}"] = {
                 "env_steps_per_s": round(sps, 1), "ratio_to_raw": round(sps / raw_sps, 3),
+                "paired_ratios": [round(x, 3) for x in paired],
+                "paired_ratio_median": round(statistics.median(paired), 3),
                 "share": {k: round(tot[f"{k}_s"] / tot["wall_s"], 3) for k in ("sample", "inner", "outer")}
                 | {"other": round(1 - sum(tot[f"{k}_s"] for k in ("sample", "inner", "outer")) / tot["wall_s"], 3)},
                 "sampling_env_steps_per_s": round(tot["env_steps"] / tot["sample_s"], 1),
                 "wall_s_per_iteration": round(tot["wall_s"] / len(rs), 2),
                 "env_steps_per_iteration": int(tot["env_steps"] / len(rs))}
-            print(f"{ln:10s} {m:7s}: {sps:6.0f} env steps/s = {sps / raw_sps:.2f} x raw {raw_sps:.0f}; shares "
+            print(f"{ln:10s} {m:7s}: {sps:6.0f} env steps/s = {sps / raw_sps:.2f} x raw {raw_sps:.0f} (paired per "
+                  f"iteration: median {statistics.median(paired):.2f}); shares "
                   f"{results[f'{ln}/{m}']['share']}")
     data = {"config": _shown(args.config), "sets": sets,
             "meta_overrides": OVERRIDES["meta"], "backend": env_cfg.backend, "observation": env_cfg.observation,
