@@ -1,0 +1,93 @@
+"""Does the CNN learn as well on adaptdrive's raster as on MetaDrive's? Pre-RL on both, side by side.
+
+Issue 15 makes adaptdrive's top-down raster (``env.raster: adaptdrive``, numpy + OpenCV) the
+default once it is faster (``benchmarks/env_speed.py``: about 2x) *and learns at least as well*.
+This runs the learning benchmark's CNN method (``pre-cnn``: Pre-RL on the 64 px top-down view, the
+overrides of :data:`learning.OVERRIDES`) twice, once per renderer, with the same seed, tasks,
+reward and env-step budget, at the same time (so that both see the same machine), and evaluates
+both the same way (one mean-action episode per seen task every ``--eval-every`` env steps).
+
+    python benchmarks/raster_learning.py                    # 51,200 env steps each (~1 h on 2 cores)
+    python benchmarks/raster_learning.py --budget 102400    # longer; resumes the runs so far
+    python benchmarks/raster_learning.py --report-only      # JSON from the runs so far
+
+The runs live in ``--root`` (default ``runs/raster-learning``) and resume where they stopped.
+Writes ``benchmarks/results/raster_learning.json``. One seed per renderer: a difference of one or
+two of the 8 episodes of an evaluation is within what one seed shows from one evaluation to the
+next (the JSON gives every evaluation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import write_result  # noqa: E402
+from learning import CONFIG, OVERRIDES, ROOT, _stage_done, _steps_per_iteration, curves  # noqa: E402
+
+RASTERS = ("adaptdrive", "metadrive")
+
+
+def command(raster: str, root: Path, budget: int, eval_every: int) -> list[str]:
+    """``adaptdrive pretrain`` for one renderer (a resume when its run exists)."""
+    name = f"pre-cnn-{raster}"
+    run_dir = root / name
+    if (run_dir / "run.json").exists():
+        return [sys.executable, "-m", "adaptdrive.cli", "pretrain", "--resume", str(run_dir)]
+    per_iter = _steps_per_iteration("pre-cnn", "pretrain")
+    sets = [*OVERRIDES["pre-cnn"], f"env.raster={raster}", f"pretrain.env_step_budget={budget}",
+            f"run.eval_every={max(1, eval_every // per_iter)}", f"run.root={root}", f"run.name={name}"]
+    return [sys.executable, "-m", "adaptdrive.cli", "pretrain", "--config", str(CONFIG)] + \
+        [x for s in sets for x in ("--set", s)]
+
+
+def summary(curve: dict[str, list]) -> dict[str, Any]:
+    """Means over the evaluations of one run (every evaluation weighs the same)."""
+    out: dict[str, Any] = {"evaluations": len(curve["env_steps"])}
+    for k in ("success_rate", "route_completion", "reward", "off_road_rate", "collision_rate"):
+        vals = [v for v in curve[k] if v is not None]
+        out[f"mean_{k}"] = round(sum(vals) / len(vals), 4) if vals else None
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--budget", type=int, default=51_200, help="env steps per renderer")
+    ap.add_argument("--eval-every", type=int, default=12_800, help="env steps between evaluations")
+    ap.add_argument("--root", default=str(ROOT / "runs" / "raster-learning"))
+    ap.add_argument("--report-only", action="store_true", help="no training: the JSON from the runs so far")
+    args = ap.parse_args()
+    root = Path(args.root)
+    root.mkdir(parents=True, exist_ok=True)
+    wall = None
+    if not args.report_only:
+        t0 = time.time()
+        todo = [r for r in RASTERS if not _stage_done(root / f"pre-cnn-{r}", "pretrain")]
+        procs = [subprocess.Popen(command(r, root, args.budget, args.eval_every), cwd=ROOT) for r in todo]
+        codes = [p.wait() for p in procs]
+        wall = round(time.time() - t0, 1)
+        if any(codes):
+            print(f"a run failed (exit codes {codes}); start the same command again to resume", file=sys.stderr)
+            return 1
+    runs = {r: curves(root, f"pre-cnn-{r}") for r in RASTERS}
+    data: dict[str, Any] = {
+        "budget_env_steps": args.budget, "eval_every_env_steps": args.eval_every,
+        "config": str(CONFIG.relative_to(ROOT)), "overrides": OVERRIDES["pre-cnn"], "root": str(root),
+        "this_invocation_wall_s": wall, "seed": 0, "concurrent": True,
+        "runs": {r: {**c, **({"summary": summary(c["curve"])} if c.get("curve") else {})} for r, c in runs.items()}}
+    path = write_result("raster_learning", data)
+    for r, c in data["runs"].items():
+        if c.get("curve"):
+            print(f"{r:10s}: success {c['curve']['success_rate']} at {c['curve']['env_steps']}; {c['summary']}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
