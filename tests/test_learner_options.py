@@ -114,6 +114,30 @@ def test_mlp_networks_for_state_vectors() -> None:
         build_networks((5, 5), ModelConfig())
 
 
+@pytest.mark.parametrize("shared", [False, True])
+def test_mlp_forward_without_functional_call_equals_the_modules_bit_for_bit(shared: bool) -> None:
+    from torch.func import functional_call
+
+    from adaptdrive.learn.policy import _features, values
+
+    nets = build_networks((7,), ModelConfig(mlp_hidden=[16, 8], shared_encoder=shared), dtype=torch.float64)
+    theta, phi = nets.init_params(3)
+    obs = torch.randn(5, 7, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    mu, log_std = functional_call(nets.policy, theta, (obs,))
+    dist = policy_dist(nets, theta, obs)
+    assert torch.equal(dist.mean, mu)
+    x = _features(nets, theta, obs).detach() if shared else obs
+    v_ref, v = functional_call(nets.value, phi, (x,)), values(nets, phi, obs, theta)
+    assert torch.equal(v, v_ref)
+    # the gradients too (second order included: the inner step differentiates them again)
+    a = torch.randn(5, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    ref = torch.autograd.grad(torch.distributions.Normal(mu, log_std.exp()).log_prob(a).sum() + v_ref.sum(),
+                              [*theta.values(), *phi.values()], create_graph=True)
+    got = torch.autograd.grad(dist.log_prob(a).sum() + v.sum(), [*theta.values(), *phi.values()], create_graph=True)
+    for g_ref, g in zip(ref, got, strict=True):
+        assert torch.equal(g, g_ref)
+
+
 def test_state_observation_on_point_and_its_refusal_on_carla() -> None:
     env = make_gym_env("point", env={"observation": "state"})
     check_env(env.unwrapped, skip_render_check=True)

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.func import functional_call
+from torch.nn import functional as F
 
 from adaptdrive.config import ModelConfig
 from adaptdrive.errors import ConfigError
@@ -228,14 +229,47 @@ def build_networks(obs_shape: tuple[int, ...], model: ModelConfig, action_dim: i
                     value_keys=tuple(k for k, _ in val.named_parameters()))
 
 
+def _mlp_encoder(params: Params, x: Tensor, layers: int) -> Tensor:
+    """:class:`MLPEncoder` with ``params`` (its ``encoder.net.*`` entries): the module's own ops."""
+    for i in range(layers):
+        x = torch.tanh(F.linear(x, params[f"encoder.net.{2 * i}.weight"], params[f"encoder.net.{2 * i}.bias"]))
+    return x
+
+
 def _features(nets: Networks, theta: Params, x: Tensor) -> Tensor:
+    if len(nets.obs_shape) == 1:
+        return _mlp_encoder(theta, x, len(nets.model.mlp_hidden))
     enc = {k[len("encoder."):]: v for k, v in theta.items() if k.startswith("encoder.")}
     return functional_call(nets.policy.encoder, enc, (x,))
 
 
+def _policy_forward(nets: Networks, theta: Params, x: Tensor) -> tuple[Tensor, Tensor]:
+    """:class:`PolicyNet` with ``theta``: ``(tanh-bounded mean, log_std)``.
+
+    The MLP is computed here with the module's own ops (``F.linear``, ``tanh``: the same values bit
+    for bit, a test pins it) instead of through ``functional_call``, whose parameter swap into the
+    template module is Python work that holds the GIL while Meta-RL runs tasks on threads; the CNN
+    goes through ``functional_call``.
+    """
+    if len(nets.obs_shape) != 1:
+        return functional_call(nets.policy, theta, (x,))
+    return torch.tanh(F.linear(_features(nets, theta, x), theta["mu.weight"], theta["mu.bias"])), theta["log_std"]
+
+
+def _value_forward(nets: Networks, phi: Params, x: Tensor) -> Tensor:
+    """:class:`ValueNet` with ``phi`` (``x``: features with a shared encoder); direct for the MLP, as above."""
+    if nets.model.shared_encoder:
+        h = torch.relu(F.linear(x, phi["fc.weight"], phi["fc.bias"]))
+    elif len(nets.obs_shape) == 1:
+        h = _mlp_encoder(phi, x, len(nets.model.mlp_hidden))
+    else:
+        return functional_call(nets.value, phi, (x,))
+    return F.linear(h, phi["v.weight"], phi["v.bias"]).squeeze(-1)
+
+
 def policy_mean_log_std(nets: Networks, theta: Params, obs: np.ndarray | Tensor) -> tuple[Tensor, Tensor]:
     """Mean ``(B, A)`` and clamped log standard deviation ``(B, A)`` of pi_theta(.|s)."""
-    mu, log_std = functional_call(nets.policy, theta, (nets.to_input(obs),))
+    mu, log_std = _policy_forward(nets, theta, nets.to_input(obs))
     return mu, torch.clamp(log_std, min=nets.model.min_log_std).expand_as(mu)
 
 
@@ -264,7 +298,7 @@ def policy_dist(nets: Networks, theta: Params, obs: np.ndarray | Tensor) -> torc
         theta: policy parameters.
         obs: ``(B, C, H, W)`` uint8 array/tensor, or an already scaled float tensor.
     """
-    mu, log_std = functional_call(nets.policy, theta, (nets.to_input(obs),))
+    mu, log_std = _policy_forward(nets, theta, nets.to_input(obs))
     std = torch.clamp(log_std, min=nets.model.min_log_std).exp().expand_as(mu)
     return torch.distributions.Independent(torch.distributions.Normal(mu, std, validate_args=False), 1,
                                            validate_args=False)
@@ -288,7 +322,7 @@ def values(nets: Networks, phi: Params, obs: np.ndarray | Tensor, theta: Params 
         if theta is None:
             raise ConfigError("model.shared_encoder", True, "values() needs theta (the shared encoder's owner)")
         x = _features(nets, theta, x).detach()
-    return functional_call(nets.value, phi, (x,))
+    return _value_forward(nets, phi, x)
 
 
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
