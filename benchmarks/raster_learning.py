@@ -7,8 +7,7 @@ overrides of :data:`learning.OVERRIDES`) twice, once per renderer, with the same
 reward and env-step budget, at the same time (so that both see the same machine), and evaluates
 both the same way (one mean-action episode per seen task every ``--eval-every`` env steps).
 
-    python benchmarks/raster_learning.py                    # 51,200 env steps each (~1 h on 2 cores)
-    python benchmarks/raster_learning.py --budget 102400    # longer; resumes the runs so far
+    python benchmarks/raster_learning.py                    # 102,400 env steps each (~70 min on 2 cores)
     python benchmarks/raster_learning.py --report-only      # JSON from the runs so far
 
 The runs live in ``--root`` (default ``runs/raster-learning``) and resume where they stopped.
@@ -58,7 +57,7 @@ def summary(curve: dict[str, list]) -> dict[str, Any]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--budget", type=int, default=51_200, help="env steps per renderer")
+    ap.add_argument("--budget", type=int, default=102_400, help="env steps per renderer (fixed when a run starts)")
     ap.add_argument("--eval-every", type=int, default=12_800, help="env steps between evaluations")
     ap.add_argument("--root", default=str(ROOT / "runs" / "raster-learning"))
     ap.add_argument("--report-only", action="store_true", help="no training: the JSON from the runs so far")
