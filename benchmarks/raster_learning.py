@@ -31,6 +31,11 @@ from _common import write_result  # noqa: E402
 from learning import CONFIG, OVERRIDES, ROOT, _stage_done, _steps_per_iteration, curves  # noqa: E402
 
 RASTERS = ("adaptdrive", "metadrive")
+#: Fixed before the runs: one seed each, so "at least as well" is read within what one evaluation
+#: of 8 episodes resolves (one episode = 0.125).
+RULE = ("adaptdrive's raster learns at least as well when its mean mean-action success over the evaluations is at "
+        "least MetaDrive's minus 1/8 (one episode of an evaluation) and its mean route completion at least "
+        "MetaDrive's minus 0.05")
 
 
 def command(raster: str, root: Path, budget: int, eval_every: int) -> list[str]:
@@ -80,6 +85,17 @@ def main() -> int:
         "config": str(CONFIG.relative_to(ROOT)), "overrides": OVERRIDES["pre-cnn"], "root": str(root),
         "this_invocation_wall_s": wall, "seed": 0, "concurrent": True,
         "runs": {r: {**c, **({"summary": summary(c["curve"])} if c.get("curve") else {})} for r, c in runs.items()}}
+    done = {r: c["summary"] for r, c in data["runs"].items() if c.get("summary")}
+    if len(done) == 2:
+        a, m = done["adaptdrive"], done["metadrive"]
+        data["comparison"] = {
+            "rule": RULE,
+            "success_difference": round(a["mean_success_rate"] - m["mean_success_rate"], 4),
+            "route_completion_difference": round(a["mean_route_completion"] - m["mean_route_completion"], 4),
+            "reward_difference": round(a["mean_reward"] - m["mean_reward"], 2),
+            "adaptdrive_learns_at_least_as_well": bool(a["mean_success_rate"] >= m["mean_success_rate"] - 1 / 8
+                                                       and a["mean_route_completion"] >= m["mean_route_completion"] - 0.05),
+        }
     path = write_result("raster_learning", data)
     for r, c in data["runs"].items():
         if c.get("curve"):
