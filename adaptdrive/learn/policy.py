@@ -1,9 +1,10 @@
 """CNN policy pi_theta and CNN value V_phi (the paper's "NN controller"), as functional parameters.
 
 The networks are torch modules used only as *templates*: their parameters live in plain
-``dict[str, Tensor]`` (theta for the policy, phi for the value) and every forward pass goes through
-:func:`torch.func.functional_call`, so an adapted parameter set theta'_i = theta + alpha g (eq. 8)
-is just another dict whose tensors stay in the autograd graph of theta -- no deep copy of a module.
+``dict[str, Tensor]`` (theta for the policy, phi for the value) and every forward pass is a function
+of such a dict (:func:`torch.func.functional_call` for the CNN; the MLP's own ops written out, the
+same values bit for bit), so an adapted parameter set theta'_i = theta + alpha g (eq. 8) is just
+another dict whose tensors stay in the autograd graph of theta -- no deep copy of a module.
 
 Policy: a diagonal Gaussian over (steering, throttle/brake). Its mean is ``tanh``-bounded to
 [-1, 1] and its log standard deviation is a state-independent parameter (clamped below at
