@@ -8,6 +8,7 @@ reward and env-step budget, at the same time (so that both see the same machine)
 both the same way (one mean-action episode per seen task every ``--eval-every`` env steps).
 
     python benchmarks/raster_learning.py                    # 102,400 env steps each (~70 min on 2 cores)
+    python benchmarks/raster_learning.py --seed 1           # another seed (its own runs and JSON)
     python benchmarks/raster_learning.py --report-only      # JSON from the runs so far
 
 The runs live in ``--root`` (default ``runs/raster-learning``) and resume where they stopped.
@@ -19,6 +20,7 @@ next (the JSON gives every evaluation).
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 import time
@@ -28,7 +30,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import write_result  # noqa: E402
-from learning import CONFIG, OVERRIDES, ROOT, _stage_done, _steps_per_iteration, curves  # noqa: E402
+from learning import CONFIG, OVERRIDES, ROOT, _steps_per_iteration, curves  # noqa: E402
 
 RASTERS = ("adaptdrive", "metadrive")
 #: Fixed before the runs: one seed each, so "at least as well" is read within what one evaluation
@@ -38,15 +40,26 @@ RULE = ("adaptdrive's raster learns at least as well when its mean mean-action s
         "MetaDrive's minus 0.05")
 
 
-def command(raster: str, root: Path, budget: int, eval_every: int) -> list[str]:
+def run_name(raster: str, seed: int) -> str:
+    """The run directory's name of one renderer and seed."""
+    return f"pre-cnn-{raster}" + (f"-seed{seed}" if seed else "")
+
+
+def finished(run_dir: Path, seed: int) -> bool:
+    """Whether the run's pretraining stage is done (its progress file says so)."""
+    prog = run_dir / "progress.json"
+    return prog.exists() and f"pretrain/seed{seed}" in json.loads(prog.read_text())
+
+
+def command(raster: str, root: Path, budget: int, eval_every: int, seed: int) -> list[str]:
     """``adaptdrive pretrain`` for one renderer (a resume when its run exists)."""
-    name = f"pre-cnn-{raster}"
+    name = run_name(raster, seed)
     run_dir = root / name
     if (run_dir / "run.json").exists():
         return [sys.executable, "-m", "adaptdrive.cli", "pretrain", "--resume", str(run_dir)]
     per_iter = _steps_per_iteration("pre-cnn", "pretrain")
     sets = [*OVERRIDES["pre-cnn"], f"env.raster={raster}", f"pretrain.env_step_budget={budget}",
-            f"run.eval_every={max(1, eval_every // per_iter)}", f"run.root={root}", f"run.name={name}"]
+            f"run.eval_every={max(1, eval_every // per_iter)}", f"run.root={root}", f"run.name={name}", f"seed={seed}"]
     return [sys.executable, "-m", "adaptdrive.cli", "pretrain", "--config", str(CONFIG)] + \
         [x for s in sets for x in ("--set", s)]
 
@@ -64,6 +77,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--budget", type=int, default=102_400, help="env steps per renderer (fixed when a run starts)")
     ap.add_argument("--eval-every", type=int, default=12_800, help="env steps between evaluations")
+    ap.add_argument("--seed", type=int, default=0, help="seed of both runs (its own run directories and JSON)")
     ap.add_argument("--root", default=str(ROOT / "runs" / "raster-learning"))
     ap.add_argument("--report-only", action="store_true", help="no training: the JSON from the runs so far")
     args = ap.parse_args()
@@ -72,18 +86,18 @@ def main() -> int:
     wall = None
     if not args.report_only:
         t0 = time.time()
-        todo = [r for r in RASTERS if not _stage_done(root / f"pre-cnn-{r}", "pretrain")]
-        procs = [subprocess.Popen(command(r, root, args.budget, args.eval_every), cwd=ROOT) for r in todo]
+        todo = [r for r in RASTERS if not finished(root / run_name(r, args.seed), args.seed)]
+        procs = [subprocess.Popen(command(r, root, args.budget, args.eval_every, args.seed), cwd=ROOT) for r in todo]
         codes = [p.wait() for p in procs]
         wall = round(time.time() - t0, 1)
         if any(codes):
             print(f"a run failed (exit codes {codes}); start the same command again to resume", file=sys.stderr)
             return 1
-    runs = {r: curves(root, f"pre-cnn-{r}") for r in RASTERS}
+    runs = {r: curves(root, run_name(r, args.seed)) for r in RASTERS}
     data: dict[str, Any] = {
         "budget_env_steps": args.budget, "eval_every_env_steps": args.eval_every,
         "config": str(CONFIG.relative_to(ROOT)), "overrides": OVERRIDES["pre-cnn"], "root": str(root),
-        "this_invocation_wall_s": wall, "seed": 0, "concurrent": True,
+        "this_invocation_wall_s": wall, "seed": args.seed, "concurrent": True,
         "runs": {r: {**c, **({"summary": summary(c["curve"])} if c.get("curve") else {})} for r, c in runs.items()}}
     done = {r: c["summary"] for r, c in data["runs"].items() if c.get("summary")}
     if len(done) == 2:
@@ -96,7 +110,7 @@ def main() -> int:
             "adaptdrive_learns_at_least_as_well": bool(a["mean_success_rate"] >= m["mean_success_rate"] - 1 / 8
                                                        and a["mean_route_completion"] >= m["mean_route_completion"] - 0.05),
         }
-    path = write_result("raster_learning", data)
+    path = write_result("raster_learning" + (f"_seed{args.seed}" if args.seed else ""), data)
     for r, c in data["runs"].items():
         if c.get("curve"):
             print(f"{r:10s}: success {c['curve']['success_rate']} at {c['curve']['env_steps']}; {c['summary']}")
