@@ -12,7 +12,8 @@ both the same way (one mean-action episode per seen task every ``--eval-every`` 
     python benchmarks/raster_learning.py --report-only      # JSON from the runs so far
 
 The runs live in ``--root`` (default ``runs/raster-learning``) and resume where they stopped.
-Writes ``benchmarks/results/raster_learning.json``. One seed per renderer: a difference of one or
+When both runs are done, each final policy is also evaluated on the other renderer's view
+(``--cross-eval``). Writes ``benchmarks/results/raster_learning.json``. One seed per renderer: a difference of one or
 two of the 8 episodes of an evaluation is within what one seed shows from one evaluation to the
 next (the JSON gives every evaluation).
 """
@@ -64,6 +65,41 @@ def command(raster: str, root: Path, budget: int, eval_every: int, seed: int) ->
         [x for s in sets for x in ("--set", s)]
 
 
+def cross_eval(root: Path, seed: int, episodes: int) -> dict[str, dict[str, Any]]:
+    """Each run's final policy evaluated on both renderers' views (mean action, the seen tasks).
+
+    If the policy trained on one renderer drives as well on the other's frames, the two views are
+    the same to the CNN, and a gap between the learning curves is the run-to-run spread of one seed
+    (the two runs see slightly different pixels from the first step on, so their trajectories part).
+    """
+    from adaptdrive.config import load_config
+    from adaptdrive.experiment import checkpoint_config, evaluate, load_init, open_experiment
+
+    out: dict[str, dict[str, Any]] = {}
+    for trained in RASTERS:
+        run_dir = root / run_name(trained, seed)
+        ckpt = run_dir / "checkpoints" / f"pretrain-seed{seed}.pt"
+        for shown in RASTERS:
+            cfg = load_config(str(run_dir / "config.yaml"),
+                              [f"env.raster={shown}", f"run.root={root / 'cross-eval'}",
+                               f"run.name={run_name(trained, seed)}-on-{shown}"])
+            cfg, state = checkpoint_config(str(ckpt), cfg)
+            exp = open_experiment(cfg, "evaluate", quiet=True)
+            try:
+                theta, phi, _ = load_init(state, exp.networks(cfg.seed), cfg.seed)
+                rows = evaluate(exp, theta, phi, [("seen", t) for t in exp.taskset.group("seen")], episodes, cfg.seed)
+            finally:
+                exp.close()
+            n = sum(r["episodes"] for r in rows)
+            out[f"trained_{trained}_shown_{shown}"] = {
+                "episodes": n, **{k: round(sum(r[k] * r["episodes"] for r in rows) / n, 4)
+                                  for k in ("success_rate", "route_completion", "reward", "off_road_rate", "collision_rate")},
+                "tasks": rows}
+            print(f"trained on {trained:10s} shown {shown:10s}: success {out[f'trained_{trained}_shown_{shown}']['success_rate']:.3f}"
+                  f" route {out[f'trained_{trained}_shown_{shown}']['route_completion']:.3f}", flush=True)
+    return out
+
+
 def summary(curve: dict[str, list]) -> dict[str, Any]:
     """Means over the evaluations of one run (every evaluation weighs the same)."""
     out: dict[str, Any] = {"evaluations": len(curve["env_steps"])}
@@ -80,6 +116,9 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of both runs (its own run directories and JSON)")
     ap.add_argument("--root", default=str(ROOT / "runs" / "raster-learning"))
     ap.add_argument("--report-only", action="store_true", help="no training: the JSON from the runs so far")
+    ap.add_argument("--cross-eval", type=int, default=1, metavar="EPISODES",
+                    help="when both runs are done, evaluate each final policy on both renderers, EPISODES per "
+                         "seen task (0: skip)")
     args = ap.parse_args()
     root = Path(args.root)
     root.mkdir(parents=True, exist_ok=True)
@@ -110,6 +149,8 @@ def main() -> int:
             "adaptdrive_learns_at_least_as_well": bool(a["mean_success_rate"] >= m["mean_success_rate"] - 1 / 8
                                                        and a["mean_route_completion"] >= m["mean_route_completion"] - 0.05),
         }
+    if len(done) == 2 and args.cross_eval:
+        data["cross_eval"] = cross_eval(root, args.seed, args.cross_eval)
     path = write_result("raster_learning" + (f"_seed{args.seed}" if args.seed else ""), data)
     for r, c in data["runs"].items():
         if c.get("curve"):
