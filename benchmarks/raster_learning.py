@@ -13,9 +13,10 @@ both the same way (one mean-action episode per seen task every ``--eval-every`` 
 
 The runs live in ``--root`` (default ``runs/raster-learning``) and resume where they stopped.
 When both runs are done, each final policy is also evaluated on the other renderer's view
-(``--cross-eval``). Writes ``benchmarks/results/raster_learning.json``. One seed per renderer: a difference of one or
-two of the 8 episodes of an evaluation is within what one seed shows from one evaluation to the
-next (the JSON gives every evaluation).
+(``--cross-eval``). Writes ``benchmarks/results/raster_learning.json`` (``_seed{N}`` for other
+seeds). One seed per renderer and invocation: a difference of one or two of the 8 episodes of an
+evaluation is within what one seed shows from one evaluation to the next (the JSON gives every
+evaluation).
 """
 
 from __future__ import annotations
@@ -91,12 +92,12 @@ def cross_eval(root: Path, seed: int, episodes: int) -> dict[str, dict[str, Any]
             finally:
                 exp.close()
             n = sum(r["episodes"] for r in rows)
-            out[f"trained_{trained}_shown_{shown}"] = {
-                "episodes": n, **{k: round(sum(r[k] * r["episodes"] for r in rows) / n, 4)
-                                  for k in ("success_rate", "route_completion", "reward", "off_road_rate", "collision_rate")},
-                "tasks": rows}
-            print(f"trained on {trained:10s} shown {shown:10s}: success {out[f'trained_{trained}_shown_{shown}']['success_rate']:.3f}"
-                  f" route {out[f'trained_{trained}_shown_{shown}']['route_completion']:.3f}", flush=True)
+            cell = {"episodes": n, **{k: round(sum(r[k] * r["episodes"] for r in rows) / n, 4)
+                                      for k in ("success_rate", "route_completion", "reward", "off_road_rate",
+                                                "collision_rate")}, "tasks": rows}
+            out[f"trained_{trained}_shown_{shown}"] = cell
+            print(f"trained on {trained:10s} shown {shown:10s}: success {cell['success_rate']:.3f}"
+                  f" route {cell['route_completion']:.3f}", flush=True)
     return out
 
 

@@ -164,20 +164,26 @@ def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Seque
         ``{'loss': policy outer loss, 'critic_loss': ...}`` averaged over tasks.
     """
     spec = variant_spec(nets, meta.variant)
-
-    def job(batch: SegmentTensors) -> TaskJob:
-        def run(tn: Networks) -> tuple[InnerResult, Tensor | None]:
-            th, ph, s = theta, phi, None
-            for _ in range(inner.steps):
-                res = adapt_step(tn, th, ph, batch, inner, spec, lrs, value_lrs, meta.dice)
-                th, ph = res.theta, res.phi
-                s = res.logp.mean() if s is None else s + res.logp.mean()
-            return res, s
-        return run
-
+    jobs = [(lambda tn, b=b: adapt_task(tn, theta, phi, [b] * inner.steps, inner, spec, lrs, value_lrs, meta.dice))
+            for b in pre_batches]
     leaves = [*theta.values(), *(lrs or {}).values(), *phi.values(), *(value_lrs or {}).values()]
-    return outer_backward(nets, leaves, [job(b) for b in pre_batches], val_batches, inner, meta.dice,
-                          threads=threads)
+    return outer_backward(nets, leaves, jobs, val_batches, inner, meta.dice, threads=threads)
+
+
+def adapt_task(nets: Networks, theta: Params, phi: Params, batches: Sequence[SegmentTensors], inner: InnerConfig,
+               spec: VariantSpec, lrs: Params | None, value_lrs: Params | None,
+               dice: bool) -> tuple[InnerResult, Tensor | None]:
+    """One task's ``inner.steps`` inner steps from (theta, phi), step j on ``batches[j]``.
+
+    Returns the last step's result (theta'_i, phi'_i) and S_i, the sum over the steps of the mean
+    pre-update log-prob (for DiCE).
+    """
+    th, ph, s = theta, phi, None
+    for step in range(inner.steps):
+        res = adapt_step(nets, th, ph, batches[step], inner, spec, lrs, value_lrs, dice)
+        th, ph = res.theta, res.phi
+        s = res.logp.mean() if s is None else s + res.logp.mean()
+    return res, s
 
 
 #: One task's part of a meta-gradient: given the networks to run on, returns its adapted
@@ -419,7 +425,11 @@ class MetaLearner(LearnerState):
                 if step == 0:
                     jobs = [(lambda _tn, r=results[i], s=s_pre[i]: (r, s)) for i in idx]
                 else:
-                    jobs = [(lambda tn, i=i: self._readapt(tn, [b[i] for b in step_batches])) for i in idx]
+                    # the k inner steps again from the moved theta and phi, on the segments already
+                    # collected (step_batches holds one entry per inner step)
+                    jobs = [(lambda tn, i=i: adapt_task(tn, self.theta, self.phi, [b[i] for b in step_batches],
+                                                        self.inner, self.spec, self.lrs, self.value_lrs,
+                                                        self.meta.dice)) for i in idx]
                 self.opt_theta.zero_grad(set_to_none=True)
                 self.opt_phi.zero_grad(set_to_none=True)
                 first = step == 0 and chunks_n == 1
@@ -431,17 +441,6 @@ class MetaLearner(LearnerState):
                 if v["meta/rejected"]:
                     return v
         return v
-
-    def _readapt(self, nets: Networks, batches: Sequence[SegmentTensors]) -> tuple[InnerResult, Tensor | None]:
-        """One task's k inner steps again, from the current theta and phi, on its segments already collected."""
-        th, ph, s = self.theta, self.phi, None
-        for step in range(self.inner.steps):
-            batch = batches[step if self.inner.fresh_data else 0]
-            res = adapt_step(nets, th, ph, batch, self.inner, self.spec, self.lrs, self.value_lrs,
-                             self.meta.dice)
-            th, ph = res.theta, res.phi
-            s = res.logp.mean() if s is None else s + res.logp.mean()
-        return res, s
 
     def _step(self, losses: dict[str, float]) -> dict[str, float]:
         pol = list(self.theta.values()) + list(self.lrs.values())
