@@ -8,15 +8,17 @@ Load with :func:`load_config` (a YAML file and ``--set key.sub=value`` overrides
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import yaml
 
 from adaptdrive.envs.base import EnvConfig
 from adaptdrive.errors import ConfigError
-from adaptdrive.schema import field, from_dict, set_path, to_dict
+from adaptdrive.schema import convert, field, from_dict, set_path, to_dict
 
 MetaVariant = Literal["second_order", "first_order", "head_only", "meta_sgd"]
 
@@ -108,17 +110,40 @@ class PretrainConfig:
         "constant", doc="step sizes over the env-step budget: constant, or linear (decayed to 0 at the budget)")
 
 
+#: The AdaptConfig keys that make up a test-time update rule (``adapt.method_rules`` and selections set only these).
+RULE_KEYS: tuple[str, ...] = ("rule", "steps_per_update", "optimizer", "lr", "critic_lr", "max_kl", "epochs",
+                              "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps", "optimizer_state")
+AdaptMethod = Literal["meta", "pre", "pre-ft", "pre-adam", "rand"]
+
+
 @dataclass
 class AdaptConfig:
-    """Test-time adaptation: the same procedure for Meta-RL, Pre-RL and Rand-RL initialisations."""
+    """Test-time adaptation: the same procedure and the same menu of update rules for every initialisation."""
 
     steps: int = field(10000, doc="env steps of adaptation per task (paper: 10,000)", ge=1)
-    steps_per_update: int = field(20, doc="env steps between two updates (paper: 20, so 10,000 steps = 500 updates)", ge=1)
-    lr: float = field(0.0, doc="policy step size at test time (0: inner.alpha)", ge=0)
-    critic_lr: float = field(0.0, doc="critic step size at test time (0: inner.omega)", ge=0)
-    max_kl: float = field(0.0, doc="trust region: largest mean KL(pi_old || pi_new) on the segment per test-time "
-                                   "update, the policy step is shrunk to meet it (0: off)", ge=0)
-    optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
+    rule: Literal["nn-controller", "ppo"] = field(
+        "nn-controller", doc="test-time update rule (learn/rules.py): nn-controller (the paper's n-step TD "
+                             "actor-critic step, eq. 5-8) or ppo (Pre-RL's own PPO-style update on each batch)")
+    steps_per_update: int = field(20, doc="batch size: env steps per update (paper: 20, so 10,000 steps = 500 "
+                                          "updates; ppo: e.g. 1,000-2,000)", ge=1)
+    lr: float = field(0.0, doc="policy step size at test time (0: inner.alpha for nn-controller; ppo needs one > 0)",
+                      ge=0)
+    critic_lr: float = field(0.0, doc="critic step size at test time (0: inner.omega for nn-controller; ppo needs "
+                                      "one > 0)", ge=0)
+    max_kl: float = field(0.0, doc="trust region of any rule: largest mean KL(pi_old || pi_new) on the batch per "
+                                   "update, the policy step is shrunk to meet it (0: off; no default bound)", ge=0)
+    optimizer: Literal["sgd", "adam"] = field("sgd", doc="nn-controller's optimizer (sgd: the inner-loop rule "
+                                                         "itself); ppo always runs Adam")
+    epochs: int = field(10, doc="ppo: passes over each batch", ge=1, le=100)
+    minibatches: int = field(16, doc="ppo: minibatches per pass (each one Adam step)", ge=1, le=1024)
+    clip_ratio: float = field(0.2, doc="ppo: ratio clip of the surrogate objective", ge=0, le=10)
+    target_kl: float = field(0.0, doc="ppo: stop a batch's epochs at a minibatch whose approximate KL to the "
+                                      "batch's policy exceeds 1.5 x this (0: no early stop)", ge=0)
+    critic_warmup_steps: int = field(0, doc="any rule: the first N adaptation env steps update only the critic "
+                                            "(0: none)", ge=0)
+    optimizer_state: Literal["fresh", "checkpoint"] = field(
+        "fresh", doc="Adam rules: a fresh Adam, or the checkpoint's Adam state (Meta-RL's outer, Pre-RL's own), "
+                     "both at adapt.lr / adapt.critic_lr")
     groups: list[Literal["unseen", "seen", "validation", "sampled"]] = field(
         doc="task groups to adapt on (validation: the task set's validation tasks, for choosing hyperparameters "
             "on tasks of neither evaluated group; sampled: its second unseen group, drawn by 'tasks sample')",
@@ -130,14 +155,68 @@ class AdaptConfig:
     eval_at: list[int] = field(doc="updates after which each stream's policy drives mean-action evaluation episodes "
                                    "on its task, in separate envs so the stream goes on undisturbed (e.g. "
                                    "[0, 1, 10, 50, 100, 500]; empty: none)", factory=list)
-    eval_episodes: int = field(1, doc="mean-action evaluation episodes per stream at each adapt.eval_at point",
-                               ge=1, le=100)
-    methods: list[Literal["meta", "pre", "pre-adam", "rand"]] = field(
-        doc="initialisations compare adapts: meta, pre, rand, and pre-adam (the Pre-RL policy fine-tuned with "
-            "Adam at Pre-RL's own step sizes, adapt.finetune_lr / finetune_critic_lr, the trust region as the others)",
+    eval_steps: list[int] = field(doc="adaptation env steps after which each stream's policy drives mean-action "
+                                      "evaluation episodes (e.g. [0, 1000, 2000, 5000, 10000]; instead of eval_at, "
+                                      "comparable across rules of different batch sizes; empty: none)", factory=list)
+    eval_episodes: int = field(1, doc="mean-action evaluation episodes per stream at each evaluation point (each "
+                                      "its own env and reset seed; >= 20 for the adaptation benchmark)", ge=1, le=100)
+    methods: list[AdaptMethod] = field(
+        doc="initialisations compare adapts: meta, pre, rand; pre-ft (the Pre-RL policy with a fine-tuning rule: "
+            "ppo unless adapt.method_rules['pre-ft'] says otherwise); pre-adam (the paper run's v3 baseline: "
+            "nn-controller with Adam at adapt.finetune_lr / finetune_critic_lr)",
         factory=lambda: ["meta", "pre", "rand"])
     finetune_lr: float = field(0.0, doc="pre-adam: policy step size of its Adam (0: pretrain.lr)", ge=0)
     finetune_critic_lr: float = field(0.0, doc="pre-adam: critic step size of its Adam (0: pretrain.critic_lr)", ge=0)
+    method_rules: dict[str, dict[str, Any]] = field(
+        doc="per-method rule settings over the ones above, e.g. {pre-ft: {rule: ppo, steps_per_update: 2000, "
+            "lr: 3.0e-5, critic_lr: 1.0e-4}} (keys: meta, pre, pre-ft, pre-adam, rand; values: rule keys)",
+        factory=dict)
+    selection: str | None = field(None, doc="selection.json of a selection run on the validation tasks: its "
+                                            "per-method rules replace the ones above, unchanged (None: none)")
+
+    def validate(self, path: str = "adapt") -> None:
+        """Cross-field checks: one kind of evaluation point, per-method rules that name methods and rule keys.
+
+        Raises:
+            ConfigError: naming the offending key.
+        """
+        path = path or "adapt"
+        if self.eval_at and self.eval_steps:
+            raise ConfigError(f"{path}.eval_steps", self.eval_steps, "cannot be combined with adapt.eval_at "
+                                                                     "(updates); set one of them")
+        for method, overrides in self.method_rules.items():
+            if method not in get_args(AdaptMethod):
+                raise ConfigError(f"{path}.method_rules.{method}", overrides,
+                                  "unknown method; allowed: " + ", ".join(get_args(AdaptMethod)))
+            self.with_rule(overrides, f"{path}.method_rules.{method}")
+
+    def with_rule(self, overrides: dict[str, Any], path: str = "adapt") -> "AdaptConfig":
+        """This config with some rule keys (:data:`RULE_KEYS`) replaced, each type- and range-checked.
+
+        Raises:
+            ConfigError: a key that is not a rule key, or a value of the wrong type or range.
+        """
+        if not isinstance(overrides, dict):
+            raise ConfigError(path, overrides, "must be a mapping of rule keys (" + ", ".join(RULE_KEYS) + ")")
+        hints = typing.get_type_hints(AdaptConfig)
+        meta = {f.name: f.metadata for f in dataclasses.fields(AdaptConfig)}
+        values = {}
+        for key, value in overrides.items():
+            if key not in RULE_KEYS:
+                raise ConfigError(f"{path}.{key}", value, "not a rule key; allowed: " + ", ".join(RULE_KEYS))
+            values[key] = convert(hints[key], value, f"{path}.{key}", meta[key])
+        return dataclasses.replace(self, **values)
+
+    def for_method(self, method: str) -> "AdaptConfig":
+        """The rule settings of ``method``: these, ``ppo`` for ``pre-ft``, then ``method_rules[method]``."""
+        cfg = self.with_rule({"rule": "ppo"}) if method == "pre-ft" else self
+        if method in self.method_rules:
+            cfg = cfg.with_rule(self.method_rules[method], f"adapt.method_rules.{method}")
+        return cfg
+
+    def rule_dict(self) -> dict[str, Any]:
+        """The rule keys of this config as plain data (what a selection records)."""
+        return {k: getattr(self, k) for k in RULE_KEYS}
 
 
 @dataclass

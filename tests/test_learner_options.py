@@ -223,10 +223,10 @@ def test_evaluate_policy_runs_one_mean_action_episode_per_task() -> None:
 
 def test_trust_region_steps_shrunk_to_nothing_count_as_rejected(monkeypatch) -> None:
     from adaptdrive.config import AdaptConfig
-    from adaptdrive.learn import adapt, adapt_on_task
+    from adaptdrive.learn import adapt_on_task, rules
 
     # the trust region's last resort: no shrunk step met the bound, the old policy is kept
-    monkeypatch.setattr(adapt, "trust_region_step", lambda nets, old, new, obs, max_kl: (dict(old), 0.0, 0.0))
+    monkeypatch.setattr(rules, "trust_region_step", lambda nets, old, new, obs, max_kl: (dict(old), 0.0, 0.0))
 
     cfg = EnvConfig(backend="point", observation="state")
     sampler = InlineSampler(cfg, 1, seed=0)

@@ -4,7 +4,10 @@ With ``PretrainConfig.epochs`` / ``minibatches`` above 1 (and ``clip_ratio``) ea
 batch is reused PPO-style: advantages and value targets are computed once, then every minibatch
 takes one Adam step on the critic loss (eq. 5-6 against the fixed targets) and the clipped-ratio
 policy objective (eq. 7-8 at its first step; :func:`~adaptdrive.learn.inner.policy_objective`).
-With 1 and 1 (the default) it is the plain n-step TD actor-critic step below.
+With 1 and 1 (the default) it is the plain n-step TD actor-critic step below. Both updates are
+written once, in :mod:`adaptdrive.learn.rules` (:func:`~adaptdrive.learn.rules.actor_critic_backward`,
+:func:`~adaptdrive.learn.rules.ppo_epochs`), where test-time adaptation's ``nn-controller`` (Adam)
+and ``ppo`` rules run them too; Pre-RL adds its task draw, its step-size schedule and its guard.
 
 ``PretrainConfig.lr_schedule: linear`` decays both Adam step sizes linearly to 0 over the
 env-step budget (the trainer reports the fraction done with :meth:`PretrainLearner.set_progress`
@@ -25,7 +28,6 @@ segments, hence between episodes), then does one update on all of them.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -41,16 +43,9 @@ from adaptdrive.learn.common import (
     global_norm,
     segment_summary,
 )
-from adaptdrive.learn.inner import (
-    SegmentTensors,
-    actor_critic_losses,
-    advantages,
-    critic_loss,
-    policy_objective,
-    segment_tensors,
-    td_errors,
-)
-from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist, values
+from adaptdrive.learn.inner import SegmentTensors, segment_tensors
+from adaptdrive.learn.policy import Networks, Params, make_act_fn
+from adaptdrive.learn.rules import FlatBatch, actor_critic_backward, flatten_for_epochs, ppo_epochs
 from adaptdrive.sampling.base import Sampler
 from adaptdrive.tasks import DrivingTask
 
@@ -61,33 +56,6 @@ PretrainStats = IterationStats
 def random_init(nets: Networks, seed: int) -> tuple[Params, Params]:
     """Rand-RL: a fresh random initialisation (theta, phi) from ``seed``."""
     return nets.init_params(seed)
-
-
-@dataclass
-class FlatBatch:
-    """The segments of one Pre-RL iteration as rows, with what the epochs keep fixed."""
-
-    obs: torch.Tensor
-    actions: torch.Tensor
-    adv: torch.Tensor
-    targets: torch.Tensor
-    old_logp: torch.Tensor
-
-    @property
-    def rows(self) -> int:
-        return int(self.adv.shape[0])
-
-
-def flatten_for_epochs(nets: Networks, theta: Params, phi: Params, batches: Sequence[SegmentTensors],
-                       inner: InnerConfig) -> FlatBatch:
-    """Advantages, value targets (eq. 6 or GAE) and behaviour log-probs, computed once before the epochs."""
-    with torch.no_grad():
-        parts = []
-        for b in batches:
-            targets, deltas = td_errors(nets, phi, b, inner, theta)
-            parts.append((b.obs, b.actions, advantages(deltas, inner), targets.reshape(-1),
-                          policy_dist(nets, theta, b.obs).log_prob(b.actions)))
-    return FlatBatch(*(torch.cat([p[i] for p in parts], 0) for i in range(5)))
 
 
 class PretrainLearner(LearnerState):
@@ -172,39 +140,19 @@ class PretrainLearner(LearnerState):
         return stats
 
     def _one_step(self, batches: Sequence[SegmentTensors]) -> dict[str, float]:
-        """The n-step TD actor-critic step (eq. 5-8) on all segments, averaged over tasks, with Adam."""
+        """The n-step TD actor-critic step (eq. 5-8) on all segments, averaged over tasks, with Adam.
+
+        The NN controller's loss (:func:`~adaptdrive.learn.rules.actor_critic_backward`), one Adam step.
+        """
         self._zero_grad()
-        pl_sum, cl_sum = 0.0, 0.0
-        for b in batches:
-            loss = actor_critic_losses(self.nets, self.theta, self.phi, b, self.inner)
-            ((loss.critic - loss.objective) / len(batches)).backward()
-            pl_sum += float(-loss.objective.detach())
-            cl_sum += float(loss.critic.detach())
-        return self._step(pl_sum / len(batches), cl_sum / len(batches))
+        return self._step(*actor_critic_backward(self.nets, self.theta, self.phi, batches, self.inner))
 
     def _epochs(self, flat: FlatBatch) -> dict[str, float]:
-        """PPO-style reuse of one batch: epochs x minibatches Adam steps (see the module docstring)."""
+        """PPO-style reuse of one batch: epochs x minibatches Adam steps (:func:`~adaptdrive.learn.rules.ppo_epochs`)."""
         cfg = self.pretrain
-        out: dict[str, float] = {}
-        kls: list[float] = []
-        clipped: list[float] = []
-        for _ in range(cfg.epochs):
-            perm = torch.randperm(flat.rows, generator=self.generator, device=flat.adv.device)
-            for idx in torch.chunk(perm, cfg.minibatches):
-                self._zero_grad()
-                v = values(self.nets, self.phi, flat.obs[idx], self.theta)
-                cl = critic_loss(flat.targets[idx] - v)
-                obj, logp = policy_objective(self.nets, self.theta, flat.obs[idx], flat.actions[idx], flat.adv[idx],
-                                             self.inner.entropy_coef, flat.old_logp[idx], cfg.clip_ratio)
-                (cl - obj).backward()
-                with torch.no_grad():
-                    log_ratio = logp.detach() - flat.old_logp[idx]
-                    kls.append(float(((log_ratio.exp() - 1) - log_ratio).mean()))
-                    clipped.append(float(((log_ratio.exp() - 1).abs() > cfg.clip_ratio).float().mean()))
-                out = self._step(float(-obj.detach()), float(cl.detach()))
-        out["train/approx_kl"] = float(np.mean(kls))
-        out["train/clip_fraction"] = float(np.mean(clipped))
-        return out
+        return ppo_epochs(self.nets, self.theta, self.phi, flat, self.inner, epochs=cfg.epochs,
+                          minibatches=cfg.minibatches, clip=cfg.clip_ratio, generator=self.generator,
+                          zero_grad=self._zero_grad, step=self._step)
 
     def _zero_grad(self) -> None:
         self.opt_theta.zero_grad(set_to_none=True)

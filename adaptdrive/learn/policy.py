@@ -278,7 +278,7 @@ def gaussian_kl(nets: Networks, theta_old: Params, theta_new: Params, obs: np.nd
     """Mean over the rows of ``obs`` of KL(pi_old(.|s) || pi_new(.|s)), summed over action dims.
 
     For diagonal Gaussians: log(s_n / s_o) + (s_o^2 + (m_o - m_n)^2) / (2 s_n^2) - 1/2 per dim.
-    The test-time trust region (:func:`adaptdrive.learn.adapt.trust_region_step`) bounds it.
+    The test-time trust region (:func:`adaptdrive.learn.rules.trust_region_step`) bounds it.
     """
     x = nets.to_input(obs)
     return gaussian_kl_of(*policy_mean_log_std(nets, theta_old, x), *policy_mean_log_std(nets, theta_new, x))
