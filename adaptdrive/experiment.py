@@ -16,6 +16,7 @@ same parameters as an uninterrupted one on CPU.
 from __future__ import annotations
 
 import dataclasses
+import json
 import random
 import sys
 import time
@@ -61,6 +62,7 @@ class Experiment:
     taskset: TaskSet = field(init=False)
     _sampler: Any = field(default=None, init=False)
     _eval_sampler: Any = field(default=None, init=False)
+    _selection: dict[str, dict[str, Any]] | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self.taskset = load_taskset(self.cfg.tasks)
@@ -261,16 +263,21 @@ class Experiment:
             for task in tasks[: n or len(tasks)]:
                 yield group, task
 
-    def adapt(self, inits: dict[str, tuple[dict, dict]], seed: int) -> None:
+    def adapt(self, inits: dict[str, tuple[dict, dict]], seed: int, rules: dict[str, AdaptConfig] | None = None,
+              opt_states: dict[str, tuple[dict, dict]] | None = None) -> None:
         """Test-time adaptation of each initialisation on every (group, task); logs episode rows.
 
         Units (method, group, task) run as parallel streams, as many at once as the sampler has
         envs (:func:`adaptdrive.learn.adapt.adapt_streams`); a chunk of units is one stage for
         ``--resume`` (chunks are laid out from the full unit list, so a resumed run replays them).
+        ``rules`` gives a method (any label of ``inits``) its rule (default :meth:`adapt_rule`);
+        ``opt_states`` a checkpoint's Adam states, for rules with ``optimizer_state: checkpoint``.
         """
         from adaptdrive.learn.adapt import adapt_streams
+        from adaptdrive.learn.rules import describe_rule
 
         nets = self.networks(seed)
+        rule_of = {m: (rules or {}).get(m) or self.adapt_rule(m) for m in inits}
         units = [(m, g, t) for g, t in self.adapt_tasks() for m in inits]
         width = max(1, min(len(units), int(getattr(self.sampler, "num_envs", 1))))
         for ci in range(0, len(units), width):
@@ -291,39 +298,106 @@ class Experiment:
 
             def on_update(i: int, row: dict, bar: Any = bar) -> None:
                 if i == 0:
-                    bar.update(self.cfg.adapt.steps_per_update)
+                    bar.update(row["env_steps"] - bar.n)
 
             def on_eval(i: int, row: dict, chunk: list = chunk) -> None:
                 m, g, _ = chunk[i]
                 self.run.log({"kind": "adapt-eval", "phase": "adapt", "method": m, "seed": seed, "group": g, **row})
 
+            evals = bool(self.cfg.adapt.eval_at or self.cfg.adapt.eval_steps)
             try:
                 results = adapt_streams(nets, [inits[m] for m, _, _ in chunk], self.sampler, [t for _, _, t in chunk],
                                         self.cfg.inner, self.cfg.adapt, seed=derive_seed(seed, ci, 99),
                                         on_episode=on_episode, on_update=on_update, device=self.device,
-                                        eval_sampler=self.eval_sampler if self.cfg.adapt.eval_at else None,
-                                        on_eval=on_eval, rules=[self.adapt_rule(m) for m, _, _ in chunk])
+                                        eval_sampler=self.eval_sampler if evals else None,
+                                        on_eval=on_eval, rules=[rule_of[m] for m, _, _ in chunk],
+                                        opt_states=[(opt_states or {}).get(m) for m, _, _ in chunk])
             except WorkerError as err:
                 raise UserError(f"adaptation stopped ({names}): {err}; continue with --resume") from None
             finally:
                 bar.close()
             for (m, g, task), res in zip(chunk, results, strict=True):
                 self.run.log({"kind": "adapt-stream", "phase": "adapt", "method": m, "seed": seed, "group": g,
-                              "task": task.name, **_stream_summary(res)})
+                              "task": task.name, "rule": describe_rule(rule_of[m], self.cfg.inner),
+                              **_stream_summary(res)})
             self.run.add_compute("adapt", time.perf_counter() - t0, sum(r.env_steps for r in results))
             self.run.mark_done(*stages)
 
     def adapt_rule(self, method: str) -> AdaptConfig:
         """The test-time update rule of ``method``.
 
-        ``adapt`` as configured; for ``pre-adam``, Adam at Pre-RL's own step sizes
-        (``adapt.finetune_lr`` / ``finetune_critic_lr`` where set).
+        ``adapt`` as configured, then for ``pre-ft`` the ``ppo`` rule, then
+        ``adapt.method_rules[method]``, then the rule ``adapt.selection`` chose for it, unchanged
+        (:meth:`~adaptdrive.config.AdaptConfig.for_method`). ``pre-adam`` (the v3 baseline) is
+        the NN controller with Adam at Pre-RL's own step sizes (``adapt.finetune_lr`` /
+        ``finetune_critic_lr`` where set).
         """
         a = self.cfg.adapt
-        if method != "pre-adam":
-            return a
-        return dataclasses.replace(a, optimizer="adam", lr=a.finetune_lr or self.cfg.pretrain.lr,
-                                   critic_lr=a.finetune_critic_lr or self.cfg.pretrain.critic_lr)
+        if method == "pre-adam":
+            a = dataclasses.replace(a, optimizer="adam", lr=a.finetune_lr or self.cfg.pretrain.lr,
+                                    critic_lr=a.finetune_critic_lr or self.cfg.pretrain.critic_lr)
+        rule = a.for_method(method)
+        chosen = self.selection().get(method)
+        return rule if chosen is None else rule.with_rule(chosen, f"adapt.selection[{method}]")
+
+    def selection(self) -> dict[str, dict[str, Any]]:
+        """The rules ``adapt.selection`` chose per method ({} without one); read once."""
+        if self._selection is None:
+            from adaptdrive.selection import read_selection
+
+            self._selection = read_selection(self.cfg.adapt.selection) if self.cfg.adapt.selection else {}
+        return self._selection
+
+    def select_rules(self, inits: dict[str, tuple[dict, dict]], grid: dict[str, dict[str, Any]],
+                     seeds: Sequence[int], zero_shot: dict[tuple[str, str], float] | None = None,
+                     opt_states: dict[str, tuple[dict, dict]] | None = None) -> dict[str, Any]:
+        """Run every (method, grid rule) on the validation tasks, choose per method by success AUC, write the choice.
+
+        The streams are labelled ``method@rule`` (:func:`adaptdrive.selection.cell`); every method
+        gets the same grid, budget (``adapt.steps``), evaluation points (``adapt.eval_steps``) and
+        seeds. Resumable like :meth:`adapt`. The choice goes to ``selection.json`` in the run
+        directory (:func:`adaptdrive.selection.write_selection`).
+
+        Args:
+            inits: (theta, phi) per method.
+            grid: rule keys per grid label.
+            seeds: adaptation seeds.
+            zero_shot: success at 0 env steps per (method, task), where ``adapt.eval_steps`` leaves 0 out.
+            opt_states: a checkpoint's Adam states per method.
+
+        Returns:
+            The selection as written.
+
+        Raises:
+            UserError: ``adapt.groups`` is not ``[validation]`` or ``adapt.eval_steps`` is empty.
+        """
+        from adaptdrive import selection as sel
+        from adaptdrive.report.load import load_rows
+
+        if list(self.cfg.adapt.groups) != ["validation"]:
+            raise UserError(f"a selection runs on the validation tasks only: adapt.groups is "
+                            f"{self.cfg.adapt.groups}, set it to [validation]")
+        if not self.cfg.adapt.eval_steps:
+            raise UserError("a selection scores mean-action evaluations: set adapt.eval_steps (e.g. [1000, 2000, "
+                            "5000, 10000])")
+        labels = {sel.cell(m, r): (m, r) for r in grid for m in inits}
+        rules = {lab: self.cfg.adapt.with_rule(grid[r], f"grid.{r}") for lab, (_, r) in labels.items()}
+        for seed in seeds:
+            self.adapt({lab: inits[m] for lab, (m, _) in labels.items()}, seed, rules=rules,
+                       opt_states={lab: (opt_states or {})[m] for lab, (m, _) in labels.items()
+                                   if m in (opt_states or {})})
+        curves = sel.eval_curves(load_rows(self.run.path), upto=self.cfg.adapt.steps)
+        scores = sel.score_grid(curves, list(inits), list(grid), zero_shot)
+        chosen = sel.choose(scores, list(grid))
+        tasks = [t.name for _, t in self.adapt_tasks()]
+        budget = {"steps": self.cfg.adapt.steps, "eval_steps": list(self.cfg.adapt.eval_steps),
+                  "eval_episodes": self.cfg.adapt.eval_episodes}
+        full = {r: self.cfg.adapt.with_rule(grid[r]).rule_dict() for r in grid}
+        path = sel.write_selection(self.run.path / "selection.json", grid=grid, rules=full, chosen=chosen, scores=scores,
+                                   tasks=tasks, seeds=seeds, budget=budget,
+                                   extra={"zero_shot": {f"{m}/{t}": v for (m, t), v in (zero_shot or {}).items()}})
+        self.run.update_info(selection=str(path))
+        return json.loads(path.read_text())
 
     # ------------------------------------------------------------------ commands
     def compare(self) -> Path:
@@ -331,6 +405,7 @@ class Experiment:
         from adaptdrive.learn.baselines import random_init
 
         methods = self.cfg.adapt.methods
+        pre_methods = ("pre", "pre-adam", "pre-ft")
         for seed in self.cfg.seeds:
             inits: dict[str, tuple[dict, dict]] = {}
             if "meta" in methods:
@@ -338,16 +413,26 @@ class Experiment:
                 inits["meta"] = (theta_m, phi_m)
             else:
                 steps = 0
-            if {"pre", "pre-adam"} & set(methods):
+            if set(pre_methods) & set(methods):
                 budget = self.cfg.pretrain.env_step_budget or steps
                 if not budget:
                     raise UserError("adapt.methods has Pre-RL without Meta-RL: set pretrain.env_step_budget")
                 theta_p, phi_p, _ = self.train("pretrain", seed, budget_steps=budget)
-                inits.update({m: (theta_p, phi_p) for m in ("pre", "pre-adam") if m in methods})
+                inits.update({m: (theta_p, phi_p) for m in pre_methods if m in methods})
             if "rand" in methods:
                 inits["rand"] = random_init(self.networks(seed), seed)
-            self.adapt({m: inits[m] for m in methods}, seed)
+            self.adapt({m: inits[m] for m in methods}, seed, opt_states=self._opt_states(methods, seed))
         return self.finish()
+
+    def _opt_states(self, methods: Sequence[str], seed: int) -> dict[str, tuple[dict, dict]]:
+        """The trained checkpoints' Adam states of the methods whose rule asks for them (``optimizer_state``)."""
+        out = {}
+        for m in methods:
+            if m != "rand" and self.adapt_rule(m).optimizer_state == "checkpoint":
+                state = checkpoint_opt_state(self.run.load_checkpoint("meta-train" if m == "meta" else "pretrain", seed))
+                if state is not None:
+                    out[m] = state
+        return out
 
     def finish(self) -> Path:
         """Write the report and mark the run finished."""
@@ -469,6 +554,13 @@ def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict,
     learner.load_state_dict(state["learner"])
     theta, phi = learner.params()
     return theta, phi, "meta" if state["phase"] == "meta-train" else "pre"
+
+
+def checkpoint_opt_state(state: dict[str, Any] | None) -> tuple[dict, dict] | None:
+    """The (theta, phi) Adam states of a loaded checkpoint's learner (None without a checkpoint)."""
+    if state is None:
+        return None
+    return state["learner"]["opt_theta"], state["learner"]["opt_phi"]
 
 
 def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str, DrivingTask]], episodes: int,

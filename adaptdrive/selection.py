@@ -1,0 +1,190 @@
+"""Choosing each method's test-time rule on the validation tasks, then freezing the choice.
+
+The protocol (issue 23): every method (Meta-RL, Pre-RL, Rand-RL) runs every rule of the same
+small grid with the same budget on the *validation* tasks only; each (method, rule) is scored by
+its mean-action success AUC over the adaptation env steps (:func:`success_auc`, the trapezoid
+under success vs env steps, divided by the last point, so 1.0 = success at every point), averaged
+over (task, seed) pairs; the highest score wins per method (ties: the earlier grid entry). The
+choice is written as ``selection.json`` (:func:`write_selection`) and an evaluation on the unseen
+(or seen) tasks reads it unchanged (``adapt.selection``, :func:`read_selection`).
+
+Everything here is pure (rows in, a choice out); the runs themselves are
+:meth:`adaptdrive.experiment.Experiment.select_rules`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+from adaptdrive.errors import UserError
+
+FORMAT = "adaptdrive-selection/1"
+
+#: The default grid: rule keys (``adapt.method_rules`` form) per label, the same for every method.
+#: The paper's rule (SGD on 20 env steps, alpha and omega scaled by the batch ratio 20 / 256 as in v3,
+#: no trust region), the NN controller with Adam on a larger batch, and PPO fine-tuning (Pre-RL's own
+#: update) on 1,000- and 2,000-step batches at step sizes 10-30x below Pre-RL's peak, one with a critic
+#: warm-up. Sized for the benchmark's budget (benchmarks/adaptation.py; docs/adaptation.md says why).
+DEFAULT_GRID: dict[str, dict[str, Any]] = {
+    "nn-sgd20": {"rule": "nn-controller", "steps_per_update": 20, "optimizer": "sgd", "lr": 0.0078,
+                 "critic_lr": 0.0039},
+    "nn-adam500": {"rule": "nn-controller", "steps_per_update": 500, "optimizer": "adam", "lr": 1.0e-5,
+                   "critic_lr": 1.0e-4},
+    "ppo1k": {"rule": "ppo", "steps_per_update": 1000, "lr": 1.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
+              "minibatches": 8, "target_kl": 0.01},
+    "ppo2k-warm": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
+                   "minibatches": 16, "target_kl": 0.02, "critic_warmup_steps": 2000},
+}
+
+#: A stream label ``method@rule`` names one grid cell (``pre@ppo1k``).
+SEP = "@"
+
+
+def cell(method: str, rule: str) -> str:
+    """The stream label of (method, grid rule)."""
+    return f"{method}{SEP}{rule}"
+
+
+def split_cell(label: str) -> tuple[str, str | None]:
+    """(method, rule) of a stream label; rule None for a plain method name."""
+    method, _, rule = label.partition(SEP)
+    return method, (rule or None)
+
+
+def success_auc(curve: Mapping[int, float]) -> float:
+    """Trapezoid area under success vs env steps divided by the last point (a success rate in [0, 1]).
+
+    ``curve`` maps env-step points to a success rate; a curve of one point is that point's value.
+    """
+    pts = sorted(curve)
+    if not pts:
+        return math.nan
+    if len(pts) == 1 or pts[-1] == pts[0]:
+        return float(curve[pts[0]])
+    area = sum((b - a) * (curve[a] + curve[b]) / 2 for a, b in zip(pts, pts[1:], strict=False))
+    return float(area / (pts[-1] - pts[0]))
+
+
+def eval_curves(rows: Iterable[Mapping[str, Any]], upto: int | None = None
+                ) -> dict[tuple[str, str, str, int], dict[int, float]]:
+    """Mean success per env-step point of every (stream label, group, task, seed) from ``adapt-eval`` rows.
+
+    Only rows with ``at_steps`` (``adapt.eval_steps``) count; with ``upto``, points above it are left out.
+    """
+    acc: dict[tuple[str, str, str, int], dict[int, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        if r.get("kind") != "adapt-eval" or r.get("at_steps") is None:
+            continue
+        p = int(r["at_steps"])
+        if upto is not None and p > upto:
+            continue
+        acc[(str(r["method"]), str(r["group"]), str(r["task"]), int(r["seed"]))][p].append(float(bool(r.get("success"))))
+    return {k: {p: sum(v) / len(v) for p, v in c.items()} for k, c in acc.items()}
+
+
+def score_grid(curves: Mapping[tuple[str, str, str, int], Mapping[int, float]], methods: Sequence[str],
+               rules: Sequence[str], zero_shot: Mapping[tuple[str, str], float] | None = None,
+               group: str = "validation") -> dict[str, dict[str, dict[str, Any]]]:
+    """Success AUC of every (method, rule) over its (task, seed) pairs of ``group``.
+
+    ``zero_shot[(method, task)]`` is the success at 0 env steps where the streams were not evaluated
+    there (one evaluation shared by every rule and seed: the initialisation is the same).
+
+    Returns:
+        ``{method: {rule: {"auc": mean over pairs, "n": pairs, "pairs": {"task/seed": auc}}}}``.
+    """
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for m in methods:
+        for r in rules:
+            per: dict[str, float] = {}
+            for (label, g, task, seed), curve in curves.items():
+                if label != cell(m, r) or g != group:
+                    continue
+                c = dict(curve)
+                if zero_shot is not None and 0 not in c and (m, task) in zero_shot:
+                    c[0] = float(zero_shot[(m, task)])
+                per[f"{task}/{seed}"] = success_auc(c)
+            vals = [v for v in per.values() if math.isfinite(v)]
+            out.setdefault(m, {})[r] = {"auc": sum(vals) / len(vals) if vals else math.nan, "n": len(vals),
+                                        "pairs": per}
+    return out
+
+
+def choose(scores: Mapping[str, Mapping[str, Mapping[str, Any]]], rules: Sequence[str]) -> dict[str, str]:
+    """The rule of highest AUC per method (ties and NaN: the earlier rule of ``rules``).
+
+    Raises:
+        UserError: a method with no scored rule (no evaluation rows for it).
+    """
+    chosen: dict[str, str] = {}
+    for m, by_rule in scores.items():
+        best, best_auc = None, -math.inf
+        for r in rules:
+            auc = by_rule.get(r, {}).get("auc", math.nan)
+            if isinstance(auc, float) and math.isfinite(auc) and auc > best_auc:
+                best, best_auc = r, auc
+        if best is None:
+            raise UserError(f"selection: method {m!r} has no validation evaluations to choose from; were the "
+                            "streams run with adapt.eval_steps?")
+        chosen[m] = best
+    return chosen
+
+
+def write_selection(path: str | Path, *, grid: Mapping[str, Mapping[str, Any]], rules: Mapping[str, Mapping[str, Any]],
+                    chosen: Mapping[str, str], scores: Mapping[str, Any], tasks: Sequence[str], seeds: Sequence[int],
+                    budget: Mapping[str, Any], extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``selection.json``: the grid, the scores, and per method the chosen rule, every rule key of it.
+
+    Args:
+        path: the file.
+        grid: the grid as given (rule keys per label).
+        rules: every rule key of each label's rule as it ran (``AdaptConfig.rule_dict``), so the
+            evaluation that reads the choice runs exactly that rule whatever its own defaults.
+        chosen: the label chosen per method.
+        scores: :func:`score_grid`'s table.
+        tasks: the validation tasks the selection ran on.
+        seeds: its adaptation seeds.
+        budget: its env steps, evaluation points and episodes.
+        extra: more fields to record.
+
+    Returns:
+        The path written.
+    """
+    data = {"format": FORMAT, "group": "validation", "tasks": list(tasks), "seeds": list(seeds),
+            "budget": dict(budget), "grid": {k: dict(v) for k, v in grid.items()},
+            "scores": scores, "chosen": {m: {"label": r, "rule": dict(rules[r])} for m, r in chosen.items()},
+            **dict(extra or {})}
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_plain) + "\n")
+    tmp.replace(p)
+    return p
+
+
+def read_selection(path: str | Path) -> dict[str, dict[str, Any]]:
+    """Per method the rule keys a selection chose (``{method: {rule keys}}``), exactly as written.
+
+    Raises:
+        UserError: a missing or unreadable file, or one that is not a selection.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"adapt.selection = {str(path)!r}: no such file (a selection run writes selection.json)")
+    try:
+        data = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise UserError(f"adapt.selection = {str(path)!r}: not valid JSON ({err})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT or not isinstance(data.get("chosen"), dict):
+        raise UserError(f"adapt.selection = {str(path)!r}: not a selection file (format {FORMAT!r} with 'chosen')")
+    return {m: dict(c["rule"]) for m, c in data["chosen"].items()}
+
+
+def _plain(obj: Any) -> Any:
+    if hasattr(obj, "item"):
+        return obj.item()
+    return str(obj)

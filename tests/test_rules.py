@@ -1,0 +1,434 @@
+"""The update rules (learn/rules.py), per-batch streams, env-step evaluations and the selection on validation.
+
+Hand computations use a tiny MLP whose forward pass is written out here (tanh layer, tanh-bounded
+Gaussian mean, linear value) and the n-step TD errors of eq. 6 written out per step, independent
+of the project's own functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from adaptdrive.config import AdaptConfig, InnerConfig, ModelConfig, PretrainConfig, load_config
+from adaptdrive.envs.base import EnvConfig
+from adaptdrive.errors import ConfigError, UserError
+from adaptdrive.learn.adapt import adapt_streams, join_segments
+from adaptdrive.learn.baselines import PretrainLearner
+from adaptdrive.learn.inner import segment_tensors
+from adaptdrive.learn.policy import build_networks
+from adaptdrive.learn.rules import NNControllerRule, PPORule, make_rule
+from adaptdrive.sampling.base import Segment, reset_seed
+from adaptdrive.sampling.inline import InlineSampler
+from adaptdrive.tasks import load_taskset
+
+GAMMA, N = 0.9, 2
+INNER = InnerConfig(gamma=GAMMA, n_step=N, normalize_delta=False, max_grad_norm=0.0, entropy_coef=0.0)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_thread(one_thread):
+    yield
+
+
+def tiny() -> tuple[Any, dict, dict, Segment]:
+    """Networks with one hidden layer of 3, and a 4-step segment whose episode terminates at step 1."""
+    cfg = EnvConfig(backend="point", observation="state")
+    nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[3], init_log_std=-0.7), seed=0)
+    theta, phi = nets.init_params(3)
+    rng = np.random.default_rng(0)
+    T = 4
+    seg = Segment(task=load_taskset("point").seen[0], obs=rng.uniform(0, 1, (T, 1, 5)).astype(np.float32),
+                  actions=rng.normal(0, 0.5, (T, 1, 2)).astype(np.float32),
+                  rewards=np.array([[1.0], [-0.5], [2.0], [0.25]], np.float32),
+                  terminated=np.array([[False], [True], [False], [False]]),
+                  truncated=np.zeros((T, 1), bool), last_obs=rng.uniform(0, 1, (1, 5)).astype(np.float32))
+    return nets, theta, phi, seg
+
+
+def hand_value(phi: dict, s: torch.Tensor) -> torch.Tensor:
+    h = torch.tanh(s @ phi["encoder.net.0.weight"].T + phi["encoder.net.0.bias"])
+    return (h @ phi["v.weight"].T + phi["v.bias"]).squeeze(-1)
+
+
+def hand_log_prob(theta: dict, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    h = torch.tanh(s @ theta["encoder.net.0.weight"].T + theta["encoder.net.0.bias"])
+    mu = torch.tanh(h @ theta["mu.weight"].T + theta["mu.bias"])
+    log_std = torch.clamp(theta["log_std"], min=-3.0)
+    return (-0.5 * ((a - mu) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def hand_gradients(theta: dict, phi: dict, seg: Segment) -> tuple[dict, dict]:
+    """grad_theta J (eq. 7-8) and grad_phi L_V (eq. 5-6) on the segment, with eq. 6 written out per step."""
+    th = {k: v.detach().clone().requires_grad_(True) for k, v in theta.items()}
+    ph = {k: v.detach().clone().requires_grad_(True) for k, v in phi.items()}
+    s = torch.as_tensor(seg.obs[:, 0])
+    v = hand_value(ph, s)
+    vl = hand_value(ph, torch.as_tensor(seg.last_obs))[0].detach()
+    r = [float(x) for x in seg.rewards[:, 0]]
+    vd = v.detach()
+    g = GAMMA
+    targets = torch.stack([
+        torch.tensor(r[0] + g * r[1]),  # terminated at step 1: no bootstrap
+        torch.tensor(r[1]),
+        r[2] + g * r[3] + g * g * vl,  # n = 2 steps, then V(last_obs) (the segment's end)
+        r[3] + g * vl,  # the segment ends: a 1-step return
+    ])
+    delta = targets - v
+    critic = 0.5 * (delta ** 2).mean()
+    objective = (hand_log_prob(th, s, torch.as_tensor(seg.actions[:, 0])) * delta.detach()).mean()
+    del vd
+    g_phi = dict(zip(ph, torch.autograd.grad(critic, list(ph.values())), strict=True))
+    g_theta = dict(zip(th, torch.autograd.grad(objective, list(th.values())), strict=True))
+    return g_theta, g_phi
+
+
+def test_nn_controller_sgd_step_is_eq_5_to_8_by_hand() -> None:
+    nets, theta, phi, seg = tiny()
+    alpha, omega = 0.3, 0.2
+    rule = NNControllerRule(nets, theta, phi, INNER, AdaptConfig(), lr=alpha, critic_lr=omega)
+    info = rule.update(segment_tensors(seg, nets))
+    g_theta, g_phi = hand_gradients(theta, phi, seg)
+    assert info is not None
+    for k in theta:
+        torch.testing.assert_close(rule.theta[k].detach(), theta[k] + alpha * g_theta[k], rtol=1e-5, atol=1e-6)
+    for k in phi:
+        torch.testing.assert_close(rule.phi[k].detach(), phi[k] - omega * g_phi[k], rtol=1e-5, atol=1e-6)
+    assert any(float(g.abs().max()) > 1e-3 for g in g_theta.values())  # the step is not trivially zero
+
+
+def _first_adam_step(p: torch.Tensor, g: torch.Tensor, lr: float) -> torch.Tensor:
+    """Adam's first step from a fresh state on gradient g of a loss: p - lr * g / (|g| + eps)."""
+    return p - lr * g / (g.abs() + 1e-8)
+
+
+@pytest.mark.parametrize("rule_name", ["nn-controller", "ppo"])
+def test_adam_rules_first_step_by_hand(rule_name: str) -> None:
+    """nn-controller with Adam, and ppo with 1 epoch of 1 minibatch (ratio 1: eq. 7's gradient), one Adam step."""
+    nets, theta, phi, seg = tiny()
+    lr, critic_lr = 1e-3, 3e-3
+    cfg = AdaptConfig(rule=rule_name, optimizer="adam", lr=lr, critic_lr=critic_lr, epochs=1, minibatches=1)
+    rule = make_rule(nets, theta, phi, INNER, cfg, seed=0)
+    assert isinstance(rule, PPORule if rule_name == "ppo" else NNControllerRule)
+    assert rule.update(segment_tensors(seg, nets)) is not None
+    g_theta, g_phi = hand_gradients(theta, phi, seg)
+    for k in theta:  # descent on L_V - J: the policy gradient of the loss is -grad J
+        torch.testing.assert_close(rule.theta[k].detach(), _first_adam_step(theta[k], -g_theta[k], lr),
+                                   rtol=1e-4, atol=1e-6)
+    for k in phi:
+        torch.testing.assert_close(rule.phi[k].detach(), _first_adam_step(phi[k], g_phi[k], critic_lr),
+                                   rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("cfg", [
+    AdaptConfig(),
+    AdaptConfig(optimizer="adam"),
+    AdaptConfig(max_kl=0.01),
+    AdaptConfig(rule="ppo", lr=1.0, critic_lr=1.0, epochs=3, minibatches=2, max_kl=0.01),
+], ids=["sgd", "adam", "sgd-kl", "ppo-kl"])
+def test_a_zero_step_size_leaves_the_parameters_bit_identical(cfg: AdaptConfig) -> None:
+    nets, theta, phi, seg = tiny()
+    cls = PPORule if cfg.rule == "ppo" else NNControllerRule
+    rule = cls(nets, theta, phi, INNER, cfg, lr=0.0, critic_lr=0.0)
+    for _ in range(3):
+        assert rule.update(segment_tensors(seg, nets)) is not None
+    assert all(torch.equal(rule.theta[k].detach(), theta[k]) for k in theta)
+    assert all(torch.equal(rule.phi[k].detach(), phi[k]) for k in phi)
+
+
+def test_ppo_kl_early_stop_trust_region_and_critic_warmup() -> None:
+    nets, theta, phi, seg = tiny()
+    b = segment_tensors(seg, nets)
+    # a tiny target KL: the second epoch's first minibatch is past 1.5 x target, so only one step is taken
+    one = PPORule(nets, theta, phi, INNER, AdaptConfig(rule="ppo", epochs=1, minibatches=1), lr=0.05, critic_lr=0.05)
+    stop = PPORule(nets, theta, phi, INNER, AdaptConfig(rule="ppo", epochs=5, minibatches=1, target_kl=1e-9),
+                   lr=0.05, critic_lr=0.05)
+    one.update(b)
+    info = stop.update(b)
+    assert info is not None and info["train/kl_stopped"] == 1.0
+    assert all(torch.equal(one.theta[k], stop.theta[k]) for k in theta)
+    # the trust region bounds the batch's whole policy step
+    big = PPORule(nets, theta, phi, INNER, AdaptConfig(rule="ppo", epochs=4, minibatches=2, max_kl=1e-4),
+                  lr=0.3, critic_lr=0.05)
+    info = big.update(b)
+    assert info is not None and info["kl"] <= 1e-4 and info["step_scale"] < 1.0
+    # the critic warm-up: the first 4 env steps (one batch) move only the critic
+    for cls, extra in ((PPORule, {"rule": "ppo"}), (NNControllerRule, {})):
+        warm = cls(nets, theta, phi, INNER, AdaptConfig(critic_warmup_steps=4, **extra), lr=0.05, critic_lr=0.05)
+        warm.update(b)
+        assert all(torch.equal(warm.theta[k].detach(), theta[k]) for k in theta)
+        assert any(not torch.equal(warm.phi[k].detach(), phi[k]) for k in phi)
+        warm.update(b)
+        assert any(not torch.equal(warm.theta[k].detach(), theta[k]) for k in theta)
+
+
+def test_rule_settings_are_refused_with_the_field_named() -> None:
+    nets, theta, phi, _ = tiny()
+    with pytest.raises(ConfigError, match="adapt.lr"):
+        make_rule(nets, theta, phi, INNER, AdaptConfig(rule="ppo"))
+    with pytest.raises(ConfigError, match="adapt.optimizer_state"):
+        make_rule(nets, theta, phi, INNER, AdaptConfig(optimizer="adam", optimizer_state="checkpoint"))
+    with pytest.raises(ConfigError, match="adapt.method_rules.pre.lrr"):
+        load_config(overrides=["adapt.method_rules={pre: {lrr: 1}}"])
+    with pytest.raises(ConfigError, match="adapt.method_rules.pre-x"):
+        load_config(overrides=["adapt.method_rules={pre-x: {lr: 1}}"])
+    with pytest.raises(ConfigError, match="adapt.eval_steps"):
+        load_config(overrides=["adapt.eval_steps=[0]", "adapt.eval_at=[0]"])
+    cfg = load_config(overrides=["adapt.method_rules={pre-ft: {lr: 1.0e-4, critic_lr: 3.0e-4}}"]).adapt
+    assert cfg.for_method("pre-ft").rule == "ppo" and cfg.for_method("pre-ft").lr == 1e-4
+    assert cfg.for_method("pre") is cfg
+
+
+def test_adam_state_from_a_checkpoint_is_loaded_at_the_chosen_step_size() -> None:
+    nets, theta, phi, seg = tiny()
+    donor = PPORule(nets, theta, phi, INNER, AdaptConfig(rule="ppo", epochs=1, minibatches=1), lr=1e-3,
+                    critic_lr=1e-3)
+    donor.update(segment_tensors(seg, nets))
+    state = (donor.opts[0].state_dict(), donor.opts[1].state_dict())
+    cfg = AdaptConfig(rule="ppo", lr=2e-5, critic_lr=4e-5, optimizer_state="checkpoint")
+    rule = make_rule(nets, theta, phi, INNER, cfg, opt_state=state)
+    assert rule.opts[0].param_groups[0]["lr"] == 2e-5 and rule.opts[1].param_groups[0]["lr"] == 4e-5
+    assert int(rule.opts[0].state_dict()["state"][0]["step"]) == 1  # the checkpoint's moments came along
+
+
+# ---------------------------------------------------------------------------- Pre-RL before vs after
+def _reference_one_step(self: PretrainLearner, batches: list) -> dict:
+    """Pre-RL's single actor-critic step as it was before learn/rules.py (commit 34f6994)."""
+    from adaptdrive.learn.inner import actor_critic_losses
+
+    self._zero_grad()
+    pl_sum, cl_sum = 0.0, 0.0
+    for b in batches:
+        loss = actor_critic_losses(self.nets, self.theta, self.phi, b, self.inner)
+        ((loss.critic - loss.objective) / len(batches)).backward()
+        pl_sum += float(-loss.objective.detach())
+        cl_sum += float(loss.critic.detach())
+    return self._step(pl_sum / len(batches), cl_sum / len(batches))
+
+
+def _reference_epochs(self: PretrainLearner, flat: Any) -> dict:
+    """Pre-RL's PPO-style epochs as they were before learn/rules.py (commit 34f6994)."""
+    from adaptdrive.learn.inner import critic_loss, policy_objective
+    from adaptdrive.learn.policy import values
+
+    cfg = self.pretrain
+    out: dict = {}
+    kls, clipped = [], []
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(flat.rows, generator=self.generator, device=flat.adv.device)
+        for idx in torch.chunk(perm, cfg.minibatches):
+            self._zero_grad()
+            v = values(self.nets, self.phi, flat.obs[idx], self.theta)
+            cl = critic_loss(flat.targets[idx] - v)
+            obj, logp = policy_objective(self.nets, self.theta, flat.obs[idx], flat.actions[idx], flat.adv[idx],
+                                         self.inner.entropy_coef, flat.old_logp[idx], cfg.clip_ratio)
+            (cl - obj).backward()
+            with torch.no_grad():
+                log_ratio = logp.detach() - flat.old_logp[idx]
+                kls.append(float(((log_ratio.exp() - 1) - log_ratio).mean()))
+                clipped.append(float(((log_ratio.exp() - 1).abs() > cfg.clip_ratio).float().mean()))
+            out = self._step(float(-obj.detach()), float(cl.detach()))
+    out["train/approx_kl"] = float(np.mean(kls))
+    out["train/clip_fraction"] = float(np.mean(clipped))
+    return out
+
+
+@pytest.mark.parametrize("pc", [PretrainConfig(tasks_per_iteration=2),
+                                PretrainConfig(tasks_per_iteration=2, epochs=3, minibatches=4, lr_schedule="linear")],
+                         ids=["one-step", "epochs"])
+def test_pretraining_is_bit_identical_to_before_the_rules_module(pc: PretrainConfig, monkeypatch) -> None:
+    cfg = EnvConfig(backend="point", observation="state")
+    nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[16, 16]), seed=0)
+    inner = InnerConfig(segment_steps=15, n_step=5, advantage="gae", entropy_coef=0.01)
+    seen = load_taskset("point").seen
+
+    def train(reference: bool) -> tuple[dict, list]:
+        pl = PretrainLearner(nets, inner, pc, seed=1)
+        if reference:
+            monkeypatch.setattr(pl, "_one_step", _reference_one_step.__get__(pl))
+            monkeypatch.setattr(pl, "_epochs", _reference_epochs.__get__(pl))
+        sampler = InlineSampler(cfg, num_envs=2, seed=0)
+        vals = []
+        for it in range(3):
+            pl.set_progress(it / 5)
+            d = pl.iteration(sampler, seen, seed=it).as_dict()
+            vals.append({k: v for k, v in d.items() if not k.startswith("time/")})
+        return pl.state_dict(), vals
+
+    new, new_vals = train(False)
+    ref, ref_vals = train(True)
+    assert new_vals == ref_vals
+    for part in ("theta", "phi"):
+        assert all(torch.equal(new[part][k], ref[part][k]) for k in new[part])
+    for opt in ("opt_theta", "opt_phi"):
+        for i, st in new[opt]["state"].items():
+            assert all(torch.equal(st[k], ref[opt]["state"][i][k]) for k in ("exp_avg", "exp_avg_sq"))
+    assert any(not torch.equal(new["theta"][k], nets.init_params(1)[0][k]) for k in new["theta"])  # it learned
+
+
+# ---------------------------------------------------------------------------- streams
+def point_setup(n_envs: int = 2) -> tuple[Any, Any, dict, dict, list]:
+    cfg = EnvConfig(backend="point", observation="state")
+    nets = build_networks(cfg.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
+    theta, phi = nets.init_params(0)
+    tasks = [dataclasses.replace(t, horizon=30) for t in load_taskset("point").unseen[:n_envs]]
+    return cfg, nets, theta, phi, tasks
+
+
+class Recorder:
+    """A sampler that records the tasks and seeds of every collection it runs."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner, self.num_envs, self.calls = inner, inner.num_envs, []
+
+    def collect(self, act: Any, tasks: Any, steps: int, envs_per_task: int = 1, reset: bool = True,
+                seed: int | None = None) -> Any:
+        self.calls.append({"tasks": [t.name for t in tasks], "steps": steps, "seed": seed})
+        return self.inner.collect(act, tasks, steps, envs_per_task=envs_per_task, reset=reset, seed=seed)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def test_streams_update_per_batch_of_their_own_size_and_evaluate_in_env_steps() -> None:
+    cfg, nets, theta, phi, tasks = point_setup()
+    inner = InnerConfig(segment_steps=15, n_step=5)
+    adapt = AdaptConfig(steps=120, eval_steps=[0, 40, 100], eval_episodes=3)
+    rules = [dataclasses.replace(adapt, steps_per_update=20),
+             dataclasses.replace(adapt, rule="ppo", steps_per_update=60, lr=1e-3, critic_lr=1e-3, epochs=2,
+                                 minibatches=2)]
+    ev = Recorder(InlineSampler(cfg, num_envs=2, seed=9))
+    stream = Recorder(InlineSampler(cfg, num_envs=2, seed=0))
+    res = adapt_streams(nets, [(theta, phi)] * 2, stream, tasks, inner, adapt, seed=1, rules=rules,
+                        eval_sampler=ev)
+    assert {c["steps"] for c in stream.calls} == {20}  # the gcd of the batch sizes
+    assert [r["env_steps"] for r in res[0].updates_log] == [20, 40, 60, 80, 100, 120]
+    assert [r["env_steps"] for r in res[1].updates_log] == [60, 120]
+    assert res[1].updates == 2 and any(not torch.equal(res[1].theta[k], theta[k]) for k in theta)
+    for r in res:
+        assert [e["at_steps"] for e in r.evaluations] == [0] * 3 + [40] * 3 + [100] * 3
+        assert [e["env_steps"] for e in r.evaluations][3::3] == [40, 100]
+    # 3 episodes per stream and point, each in its own env with its own reset seed
+    assert [len(c["tasks"]) for c in ev.calls] == [6, 6, 6]
+    seeds = {reset_seed(c["seed"], i, 0, 0) for c in ev.calls for i in range(len(c["tasks"]))}
+    assert len(seeds) == 18
+    assert len({e["reward"] for e in res[0].evaluations[:3]}) == 3  # distinct starts: distinct episodes
+
+
+def test_joined_segments_bootstrap_like_one_long_segment() -> None:
+    cfg, nets, theta, phi, tasks = point_setup(1)
+    from adaptdrive.learn.policy import make_act_fn
+
+    sampler = InlineSampler(cfg, num_envs=1, seed=0)
+    act = make_act_fn(nets, [theta], deterministic=True)
+    long = sampler.collect(act, tasks, 50, reset=True)[0]  # unseeded: the slots' own reset-seed counters
+    sampler2 = InlineSampler(cfg, num_envs=1, seed=0)
+    parts = [sampler2.collect(act, tasks, 25, reset=(i == 0))[0] for i in range(2)]
+    joined = join_segments(parts)
+    for name in ("obs", "actions", "rewards", "terminated", "truncated", "last_obs"):
+        np.testing.assert_allclose(getattr(joined, name), getattr(long, name), err_msg=name)
+    assert joined.final_obs.keys() == long.final_obs.keys()
+    assert len(joined.episodes) == len(long.episodes) >= 1 and long.dones.any()
+
+
+# ---------------------------------------------------------------------------- selection
+def _suite_with_validation(tmp: Path) -> Path:
+    """The point suite with a validation group (two more hidden-target tasks)."""
+    import yaml
+
+    data = yaml.safe_load((Path(__file__).resolve().parent.parent / "adaptdrive/suites/point.yaml").read_text())
+    data["validation"] = [{"name": "p-val-0", "map": {"seed": 20}, "route": {"kind": "left"}},
+                          {"name": "p-val-1", "map": {"seed": 21}, "route": {"kind": "right"}}]
+    path = tmp / "point-val.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _experiment(tmp: Path, name: str, extra: list[str]) -> Any:
+    from adaptdrive.experiment import open_experiment
+
+    cfg = load_config(overrides=[f"tasks={_suite_with_validation(tmp)}", "env.backend=point", "env.observation=state",
+                                 "sampler.kind=inline", "sampler.num_workers=2", "model.mlp_hidden=[16]",
+                                 "inner.segment_steps=15", "inner.n_step=5", f"run.root={tmp}", f"run.name={name}",
+                                 "run.tensorboard=false", *extra])
+    exp = open_experiment(cfg, name, quiet=True)
+    exp._sampler = Recorder(InlineSampler(cfg.env, num_envs=2, seed=0))
+    exp._eval_sampler = Recorder(InlineSampler(cfg.env, num_envs=2, seed=7))
+    return exp
+
+
+def test_the_selection_touches_only_validation_tasks_and_the_evaluation_reads_its_choice(tmp_path: Path) -> None:
+    grid = {"sgd": {"rule": "nn-controller", "lr": 0.01, "critic_lr": 0.01},
+            "ppo": {"rule": "ppo", "steps_per_update": 40, "lr": 1.0e-3, "critic_lr": 1.0e-3, "epochs": 2,
+                    "minibatches": 2}}
+    exp = _experiment(tmp_path, "select", ["adapt.groups=[validation]", "adapt.steps=80",
+                                           "adapt.eval_steps=[40, 80]", "adapt.eval_episodes=2"])
+    nets = exp.networks(0)
+    inits = {"pre": nets.init_params(1), "rand": nets.init_params(2)}
+    try:
+        with pytest.raises(UserError, match="eval_steps"):
+            dataclasses.replace(exp, cfg=dataclasses.replace(
+                exp.cfg, adapt=dataclasses.replace(exp.cfg.adapt, eval_steps=[]))).select_rules(inits, grid, [0])
+        out = exp.select_rules(inits, grid, [0, 1], zero_shot={("pre", "p-val-0"): 0.0})
+        touched = {t for s in (exp._sampler, exp._eval_sampler) for c in s.calls for t in c["tasks"]}
+    finally:
+        exp.close()
+    validation = {"p-val-0", "p-val-1"}
+    assert touched == validation  # never an unseen or a seen task
+    assert set(out["chosen"]) == {"pre", "rand"} and out["tasks"] == sorted(validation)
+    assert set(out["scores"]["pre"]) == {"sgd", "ppo"} and out["scores"]["pre"]["ppo"]["n"] == 4  # 2 tasks x 2 seeds
+    for m, c in out["chosen"].items():
+        best = max(out["scores"][m], key=lambda r: out["scores"][m][r]["auc"])
+        assert out["scores"][m][c["label"]]["auc"] == out["scores"][m][best]["auc"]
+    saved = json.loads((tmp_path / "select" / "selection.json").read_text())
+    assert saved["chosen"] == out["chosen"]
+    # the evaluation reads the choice unchanged
+    ev = _experiment(tmp_path, "unseen", ["adapt.groups=[unseen]", f"adapt.selection={tmp_path / 'select'}/selection.json"])
+    try:
+        for m, c in out["chosen"].items():
+            assert ev.adapt_rule(m).rule_dict() == c["rule"]
+    finally:
+        ev.close()
+    wrong = _experiment(tmp_path, "wrong", ["adapt.groups=[validation, unseen]", "adapt.eval_steps=[40]"])
+    try:
+        with pytest.raises(UserError, match="validation tasks only"):
+            wrong.select_rules(inits, grid, [0])
+        assert not wrong._sampler.calls
+    finally:
+        wrong.close()
+
+
+def test_success_auc_and_choice() -> None:
+    from adaptdrive.selection import choose, success_auc
+
+    assert success_auc({0: 0.0, 1000: 1.0}) == 0.5
+    assert success_auc({0: 0.0, 1000: 0.0, 2000: 1.0}) == 0.25
+    scores = {"pre": {"a": {"auc": 0.3}, "b": {"auc": 0.3}, "c": {"auc": float("nan")}}}
+    assert choose(scores, ["a", "b", "c"]) == {"pre": "a"}  # ties: the earlier rule
+    with pytest.raises(UserError, match="no validation evaluations"):
+        choose({"meta": {"a": {"auc": float("nan")}}}, ["a"])
+
+
+def test_cli_adapt_with_the_ppo_rule_and_env_step_evaluations(tmp_path: Path) -> None:
+    from adaptdrive.cli import main
+    from adaptdrive.report.load import load_rows
+
+    argv = ["adapt", "--quiet", "--set", "tasks=point", "--set", "env.backend=point", "--set", "env.observation=state",
+            "--set", "sampler.kind=inline", "--set", "sampler.num_workers=1", "--set", "model.mlp_hidden=[16]",
+            "--set", f"run.root={tmp_path}", "--set", "run.name=ppo", "--set", "adapt.groups=[unseen]",
+            "--set", "adapt.tasks_per_group=1", "--set", "adapt.steps=120", "--set", "adapt.rule=ppo",
+            "--set", "adapt.steps_per_update=60", "--set", "adapt.lr=0.001", "--set", "adapt.critic_lr=0.001",
+            "--set", "adapt.eval_steps=[0,60,120]", "--set", "adapt.eval_episodes=2"]
+    assert main(argv) == 0
+    rows = load_rows(tmp_path / "ppo")
+    stream = [r for r in rows if r.get("kind") == "adapt-stream"]
+    assert stream[0]["rule"]["rule"] == "ppo" and stream[0]["updates"] == 2.0
+    assert sorted({r["at_steps"] for r in rows if r.get("kind") == "adapt-eval"}) == [0, 60, 120]
+    assert main(argv[:-4] + ["--set", "adapt.lr=0", "--set", "run.name=bad"]) == 2  # ppo needs a chosen step size
