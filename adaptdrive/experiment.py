@@ -386,8 +386,10 @@ class Experiment:
             self.adapt({lab: inits[m] for lab, (m, _) in labels.items()}, seed, rules=rules,
                        opt_states={lab: (opt_states or {})[m] for lab, (m, _) in labels.items()
                                    if m in (opt_states or {})})
-        curves = sel.eval_curves(load_rows(self.run.path), upto=self.cfg.adapt.steps)
-        scores = sel.score_grid(curves, list(inits), list(grid), zero_shot)
+        rows = load_rows(self.run.path)
+        curves = sel.eval_curves(rows, upto=self.cfg.adapt.steps)
+        route = sel.eval_curves(rows, upto=self.cfg.adapt.steps, metric="route_completion")
+        scores = sel.score_grid(curves, list(inits), list(grid), zero_shot, route=route)
         chosen = sel.choose(scores, list(grid))
         tasks = [t.name for _, t in self.adapt_tasks()]
         budget = {"steps": self.cfg.adapt.steps, "eval_steps": list(self.cfg.adapt.eval_steps),

@@ -4,7 +4,8 @@ The protocol (issue 23): every method (Meta-RL, Pre-RL, Rand-RL) runs every rule
 small grid with the same budget on the *validation* tasks only; each (method, rule) is scored by
 its mean-action success AUC over the adaptation env steps (:func:`success_auc`, the trapezoid
 under success vs env steps, divided by the last point, so 1.0 = success at every point), averaged
-over (task, seed) pairs; the highest score wins per method (ties: the earlier grid entry). The
+over (task, seed) pairs; the highest score wins per method (equal scores: the higher route-completion
+AUC, then the earlier grid entry). The
 choice is written as ``selection.json`` (:func:`write_selection`) and an evaluation on the unseen
 (or seen) tasks reads it unchanged (``adapt.selection``, :func:`read_selection`).
 
@@ -25,19 +26,23 @@ from adaptdrive.errors import UserError
 FORMAT = "adaptdrive-selection/1"
 
 #: The default grid: rule keys (``adapt.method_rules`` form) per label, the same for every method.
-#: The paper's rule (SGD on 20 env steps, alpha and omega scaled by the batch ratio 20 / 256 as in v3,
-#: no trust region), the NN controller with Adam on a larger batch, and PPO fine-tuning (Pre-RL's own
-#: update) on 1,000- and 2,000-step batches at step sizes 10-30x below Pre-RL's peak, one with a critic
-#: warm-up. Sized for the benchmark's budget (benchmarks/adaptation.py; docs/adaptation.md says why).
+#: ``nn-sgd250``: the NN controller with the step meta-training's inner loop takes (SGD, alpha 0.1 and
+#: omega 0.05 on ~256 transitions: configs/paper-embedded.yaml), 250 env steps per update; PPO
+#: fine-tuning (Pre-RL's own update) on 1,000- and 2,000-step batches at step sizes from 10x below
+#: Pre-RL's peak (3e-5) to its peak (3e-4, with a critic warm-up of one batch). A pilot on one
+#: validation task (docs/adaptation.md) moved Pre-RL's mean-action route completion from 0.12 to
+#: 0.69 with PPO at 1e-4 on 2,000-step batches within 2,000 steps and not at all with the NN
+#: controller + Adam at 1e-5; the batch sizes share a divisor of 250 so that streams of different
+#: rules still collect 250 steps per call. Sized for the benchmark's budget (benchmarks/adaptation.py).
 DEFAULT_GRID: dict[str, dict[str, Any]] = {
-    "nn-sgd20": {"rule": "nn-controller", "steps_per_update": 20, "optimizer": "sgd", "lr": 0.0078,
-                 "critic_lr": 0.0039},
-    "nn-adam500": {"rule": "nn-controller", "steps_per_update": 500, "optimizer": "adam", "lr": 1.0e-5,
-                   "critic_lr": 1.0e-4},
-    "ppo1k": {"rule": "ppo", "steps_per_update": 1000, "lr": 1.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
-              "minibatches": 8, "target_kl": 0.01},
-    "ppo2k-warm": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
-                   "minibatches": 16, "target_kl": 0.02, "critic_warmup_steps": 2000},
+    "nn-sgd250": {"rule": "nn-controller", "steps_per_update": 250, "optimizer": "sgd", "lr": 0.1,
+                  "critic_lr": 0.05},
+    "ppo1k-3e-5": {"rule": "ppo", "steps_per_update": 1000, "lr": 3.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
+                   "minibatches": 8, "target_kl": 0.02},
+    "ppo2k-1e-4": {"rule": "ppo", "steps_per_update": 2000, "lr": 1.0e-4, "critic_lr": 3.0e-4, "epochs": 10,
+                   "minibatches": 16, "target_kl": 0.02},
+    "ppo2k-3e-4-warm": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-4, "critic_lr": 1.0e-3, "epochs": 10,
+                        "minibatches": 16, "target_kl": 0.02, "critic_warmup_steps": 2000},
 }
 
 #: A stream label ``method@rule`` names one grid cell (``pre@ppo1k``).
@@ -69,9 +74,9 @@ def success_auc(curve: Mapping[int, float]) -> float:
     return float(area / (pts[-1] - pts[0]))
 
 
-def eval_curves(rows: Iterable[Mapping[str, Any]], upto: int | None = None
+def eval_curves(rows: Iterable[Mapping[str, Any]], upto: int | None = None, metric: str = "success"
                 ) -> dict[tuple[str, str, str, int], dict[int, float]]:
-    """Mean success per env-step point of every (stream label, group, task, seed) from ``adapt-eval`` rows.
+    """Mean ``metric`` per env-step point of every (stream label, group, task, seed) from ``adapt-eval`` rows.
 
     Only rows with ``at_steps`` (``adapt.eval_steps``) count; with ``upto``, points above it are left out.
     """
@@ -82,51 +87,67 @@ def eval_curves(rows: Iterable[Mapping[str, Any]], upto: int | None = None
         p = int(r["at_steps"])
         if upto is not None and p > upto:
             continue
-        acc[(str(r["method"]), str(r["group"]), str(r["task"]), int(r["seed"]))][p].append(float(bool(r.get("success"))))
+        value = float(bool(r.get("success"))) if metric == "success" else float(r.get(metric) or 0.0)
+        acc[(str(r["method"]), str(r["group"]), str(r["task"]), int(r["seed"]))][p].append(value)
     return {k: {p: sum(v) / len(v) for p, v in c.items()} for k, c in acc.items()}
 
 
 def score_grid(curves: Mapping[tuple[str, str, str, int], Mapping[int, float]], methods: Sequence[str],
                rules: Sequence[str], zero_shot: Mapping[tuple[str, str], float] | None = None,
-               group: str = "validation") -> dict[str, dict[str, dict[str, Any]]]:
-    """Success AUC of every (method, rule) over its (task, seed) pairs of ``group``.
+               group: str = "validation",
+               route: Mapping[tuple[str, str, str, int], Mapping[int, float]] | None = None
+               ) -> dict[str, dict[str, dict[str, Any]]]:
+    """Success AUC of every (method, rule) over its (task, seed) pairs of ``group`` (and route completion's).
 
     ``zero_shot[(method, task)]`` is the success at 0 env steps where the streams were not evaluated
-    there (one evaluation shared by every rule and seed: the initialisation is the same).
+    there (one evaluation shared by every rule and seed: the initialisation is the same, so it adds
+    the same to every rule of a method). ``route`` (:func:`eval_curves` of ``route_completion``)
+    gives ``route_auc``, the tie-break where success does not tell the rules apart (e.g. no rule
+    finishes a route yet); over the evaluated points only.
 
     Returns:
-        ``{method: {rule: {"auc": mean over pairs, "n": pairs, "pairs": {"task/seed": auc}}}}``.
+        ``{method: {rule: {"auc", "route_auc", "n": pairs, "pairs": {"task/seed": auc}}}}``.
     """
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for m in methods:
         for r in rules:
             per: dict[str, float] = {}
-            for (label, g, task, seed), curve in curves.items():
+            per_route: list[float] = []
+            for key, curve in curves.items():
+                label, g, task, seed = key
                 if label != cell(m, r) or g != group:
                     continue
                 c = dict(curve)
                 if zero_shot is not None and 0 not in c and (m, task) in zero_shot:
                     c[0] = float(zero_shot[(m, task)])
                 per[f"{task}/{seed}"] = success_auc(c)
-            vals = [v for v in per.values() if math.isfinite(v)]
-            out.setdefault(m, {})[r] = {"auc": sum(vals) / len(vals) if vals else math.nan, "n": len(vals),
-                                        "pairs": per}
+                if route is not None and key in route:
+                    per_route.append(success_auc(route[key]))
+            out.setdefault(m, {})[r] = {"auc": _mean(per.values()), "route_auc": _mean(per_route),
+                                        "n": sum(math.isfinite(v) for v in per.values()), "pairs": per}
     return out
 
 
+def _mean(values: Iterable[float]) -> float:
+    vals = [v for v in values if math.isfinite(v)]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
 def choose(scores: Mapping[str, Mapping[str, Mapping[str, Any]]], rules: Sequence[str]) -> dict[str, str]:
-    """The rule of highest AUC per method (ties and NaN: the earlier rule of ``rules``).
+    """The rule of highest success AUC per method; equal AUCs: the higher route-completion AUC, then the earlier rule.
 
     Raises:
         UserError: a method with no scored rule (no evaluation rows for it).
     """
     chosen: dict[str, str] = {}
     for m, by_rule in scores.items():
-        best, best_auc = None, -math.inf
+        best, best_key = None, (-math.inf, -math.inf)
         for r in rules:
             auc = by_rule.get(r, {}).get("auc", math.nan)
-            if isinstance(auc, float) and math.isfinite(auc) and auc > best_auc:
-                best, best_auc = r, auc
+            route = by_rule.get(r, {}).get("route_auc", math.nan)
+            key = (auc, route if isinstance(route, float) and math.isfinite(route) else -math.inf)
+            if isinstance(auc, float) and math.isfinite(auc) and key > best_key:
+                best, best_key = r, key
         if best is None:
             raise UserError(f"selection: method {m!r} has no validation evaluations to choose from; were the "
                             "streams run with adapt.eval_steps?")

@@ -63,7 +63,9 @@ GAIN_TARGET, HARM_LIMIT = 0.2, 0.05
 METHOD_ORDER = ("meta", "pre", "rand")
 LABELS = {"meta": "Meta-RL", "pre": "Pre-RL", "rand": "Rand-RL"}
 COLORS = {"meta": "#d62728", "pre": "#1f77b4", "rand": "#2ca02c"}
-QUICK_GRID = {k: sel.DEFAULT_GRID[k] for k in ("nn-sgd20", "ppo1k")}
+PHASES = ("zero-shot", "select", "unseen", "seen")
+QUICK_GRID = {"nn-sgd250": sel.DEFAULT_GRID["nn-sgd250"],
+              "ppo500": {**sel.DEFAULT_GRID["ppo1k-3e-5"], "steps_per_update": 500, "lr": 1.0e-4, "critic_lr": 3.0e-4}}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -81,7 +83,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--tasks", default=None, help="task suite or file (default: the config's, urban)")
     ap.add_argument("--grid", default=None, help="YAML {label: {rule keys}} (default: adaptdrive.selection.DEFAULT_GRID)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="adaptation seeds (default 0 1 2)")
-    ap.add_argument("--select-seeds", type=int, nargs="+", default=None, help="selection seeds (default: --seeds)")
+    ap.add_argument("--select-seeds", type=int, nargs="+", default=[0, 1], help="selection seeds (default 0 1)")
     ap.add_argument("--val-tasks", type=int, default=2, help="validation tasks in the selection (default 2)")
     ap.add_argument("--unseen-tasks", type=int, default=4, help="unseen tasks (default 4)")
     ap.add_argument("--seen-tasks", type=int, default=2, help="seen tasks of the do-no-harm check (default 2)")
@@ -93,22 +95,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/adaptation[_quick].json)")
     ap.add_argument("--quick", action="store_true", help="every part at toy scale (a few minutes)")
     ap.add_argument("--report-only", action="store_true", help="no running: statistics and figure from --root")
+    ap.add_argument("--phases", nargs="+", default=list(PHASES), choices=PHASES,
+                    help="phases to run (default all; each needs the ones before it done)")
     args = ap.parse_args(argv)
     if args.quick:
         args.seeds, args.select_seeds = [0], [0]
         args.val_tasks = args.unseen_tasks = args.seen_tasks = 1
-        args.select_steps = args.steps = args.seen_steps = 2000
+        args.select_steps = args.steps = args.seen_steps = 1000
         args.episodes = min(args.episodes, 2)
         if args.root == str(ROOT / "runs" / "adaptation"):
             args.root = str(ROOT / "runs" / "adaptation-quick")
-    args.select_seeds = args.select_seeds or args.seeds
     return args
 
 
 def points(upto: int, quick: bool, select: bool = False) -> list[int]:
     """Evaluation points in env steps up to ``upto`` (0 comes from the zero-shot phase)."""
     if quick:
-        return [1000, 2000]
+        return [500, 1000]
     return [p for p in (SELECT_POINTS if select else EVAL_POINTS) if p <= upto]
 
 
@@ -119,7 +122,8 @@ def base_config(args: argparse.Namespace) -> Any:
     from adaptdrive.errors import UserError
     from adaptdrive.experiment import checkpoint_config
 
-    over = list(args.overrides) + ([f"tasks={args.tasks}"] if args.tasks else [])
+    # the workers act themselves (sampler.inference: worker): no pipe round trip per step
+    over = ["sampler.inference=worker", *args.overrides] + ([f"tasks={args.tasks}"] if args.tasks else [])
     cfg = load_config(args.config, over)
     ckpts = [c for c in (args.pre, args.meta) if c]
     if not ckpts:
@@ -160,14 +164,40 @@ def methods_of(args: argparse.Namespace) -> list[str]:
     return [m for m in METHOD_ORDER if m == "rand" or getattr(args, m)]
 
 
-def open_phase(root: Path, name: str, cfg: Any) -> Any:
-    """The run directory of one phase: created, or opened to continue (its own saved config then wins)."""
-    from adaptdrive.experiment import open_experiment
+class Pool:
+    """One pair of samplers (the streams' envs, the evaluations' envs) shared by every phase: workers start once.
 
-    path = root / name
-    cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, root=str(root), name=name, tensorboard=False))
-    resume = str(path) if (path / "run.json").exists() else None
-    return open_experiment(cfg, f"adaptation-{name}", resume=resume, quiet=True)
+    Every collection of a phase is seeded, so sharing the envs changes no result.
+    """
+
+    def __init__(self) -> None:
+        self.sampler: Any = None
+        self.eval_sampler: Any = None
+
+    def open(self, root: Path, name: str, cfg: Any) -> Any:
+        """The run directory of one phase: created, or opened to continue (its own saved config then wins)."""
+        from adaptdrive.experiment import open_experiment
+
+        path = root / name
+        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, root=str(root), name=name, tensorboard=False))
+        resume = str(path) if (path / "run.json").exists() else None
+        exp = open_experiment(cfg, f"adaptation-{name}", resume=resume, quiet=True)
+        if self.sampler is None:
+            self.sampler, self.eval_sampler = exp.sampler, exp.eval_sampler
+        exp._sampler, exp._eval_sampler = self.sampler, self.eval_sampler
+        return exp
+
+    @staticmethod
+    def release(exp: Any) -> None:
+        """Close a phase's run directory, not the shared samplers."""
+        exp._sampler = exp._eval_sampler = None
+        exp.close()
+
+    def close(self) -> None:
+        for s in (self.sampler, self.eval_sampler):
+            if s is not None:
+                s.close()
+        self.sampler = self.eval_sampler = None
 
 
 def finished(root: Path, name: str) -> bool:
@@ -183,7 +213,8 @@ def phase_config(cfg: Any, group: str, n_tasks: int, steps: int, pts: list[int],
 
 
 # ---------------------------------------------------------------------------- phases
-def zero_shot(args: argparse.Namespace, cfg: Any, inits: dict, groups: dict[str, int]) -> dict[tuple[str, str], float]:
+def zero_shot(args: argparse.Namespace, cfg: Any, inits: dict, groups: dict[str, int],
+              pool: Pool) -> dict[tuple[str, str], float]:
     """Phase 1: mean-action success per (method, task), ``--episodes`` episodes, cached in zero-shot/zero_shot.jsonl."""
     from adaptdrive.experiment import derive_seed, evaluate
 
@@ -198,7 +229,7 @@ def zero_shot(args: argparse.Namespace, cfg: Any, inits: dict, groups: dict[str,
                     if (m, task.name) in done:
                         continue
                     if exp is None:
-                        exp = open_phase(root, "zero-shot", cfg)
+                        exp = pool.open(root, "zero-shot", cfg)
                     t0 = time.perf_counter()
                     row = evaluate(exp, theta, phi, [(g, task)], args.episodes, derive_seed(ti, 5, 0))[0]
                     row.update(method=m, wall_s=round(time.perf_counter() - t0, 1))
@@ -209,12 +240,12 @@ def zero_shot(args: argparse.Namespace, cfg: Any, inits: dict, groups: dict[str,
                           flush=True)
     finally:
         if exp is not None:
-            exp.close()
+            pool.release(exp)
     return {k: float(v["success_rate"]) for k, v in done.items()}
 
 
 def run_selection(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, grid: dict,
-                  zero: dict) -> dict[str, Any]:
+                  zero: dict, pool: Pool) -> dict[str, Any]:
     """Phase 2: the grid on the validation tasks; returns selection.json's content."""
     root = Path(args.root)
     path = root / "select" / "selection.json"
@@ -222,27 +253,28 @@ def run_selection(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, g
         return json.loads(path.read_text())
     pcfg = phase_config(cfg, "validation", args.val_tasks, args.select_steps,
                         points(args.select_steps, args.quick, select=True), args.episodes)
-    exp = open_phase(root, "select", pcfg)
+    exp = pool.open(root, "select", pcfg)
     try:
         t0 = time.perf_counter()
-        out = exp.select_rules(inits, grid, args.select_seeds, zero_shot=zero, opt_states=opts)
+        out = exp.select_rules(inits, grid, args.select_seeds, zero_shot=zero,
+                               opt_states={m: s for m, s in opts.items() if s is not None})
         exp.run.update_info(finished=True)
         print(f"selection ({time.perf_counter() - t0:.0f} s): "
               + ", ".join(f"{m} -> {c['label']}" for m, c in out["chosen"].items()), flush=True)
     finally:
-        exp.close()
+        pool.release(exp)
     return out
 
 
 def run_evaluation(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, name: str, group: str,
-                   n_tasks: int, steps: int) -> None:
+                   n_tasks: int, steps: int, pool: Pool) -> None:
     """Phases 3-4: the chosen rules (read from selection.json unchanged) on ``group``."""
     root = Path(args.root)
     if finished(root, name):
         return
     pcfg = phase_config(cfg, group, n_tasks, steps, points(steps, args.quick), args.episodes,
                         selection=str(root / "select" / "selection.json"))
-    exp = open_phase(root, name, pcfg)
+    exp = pool.open(root, name, pcfg)
     try:
         t0 = time.perf_counter()
         for seed in args.seeds:
@@ -250,7 +282,7 @@ def run_evaluation(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, 
         exp.run.update_info(finished=True)
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
     finally:
-        exp.close()
+        pool.release(exp)
 
 
 def _group_tasks(cfg: Any, group: str, n: int) -> list[Any]:
@@ -273,27 +305,34 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------- statistics
-def curves_of(rows: list[dict], group: str, zero: dict[tuple[str, str], float], methods: list[str]
-              ) -> dict[str, dict[str, Any]]:
-    """Per method: success and gain per point over (task, seed) pairs, with 95 % intervals."""
+def curves_of(rows: list[dict], group: str, zero: dict[tuple[str, str], dict[str, float]], methods: list[str],
+              by_rule: bool = False) -> dict[str, dict[str, Any]]:
+    """Per method (or ``method@rule``): success, route completion and gain per point over (task, seed) pairs, 95 % CIs.
+
+    ``zero[(method, task)]`` holds the zero-shot ``success_rate`` and ``route_completion`` (point 0).
+    """
     curves = sel.eval_curves(rows)
+    route = sel.eval_curves(rows, metric="route_completion")
     out: dict[str, dict[str, Any]] = {}
-    for m in methods:
-        pairs = {(task, seed): c for (label, g, task, seed), c in curves.items()
-                 if sel.split_cell(label)[0] == m and g == group}
-        if not pairs:
+    labels = sorted({k[0] for k in curves}) if by_rule else methods
+    for name in labels:
+        m = sel.split_cell(name)[0]
+        keys = [k for k in curves if k[1] == group and (k[0] == name if by_rule else sel.split_cell(k[0])[0] == m)]
+        if not keys:
             continue
-        pts = sorted({0} | {p for c in pairs.values() for p in c})
-        succ, gain = {}, {}
-        for p in pts:
-            vals = [(zero.get((m, t), math.nan) if p == 0 else c.get(p, math.nan), zero.get((m, t), math.nan))
-                    for (t, _), c in pairs.items()]
-            succ[p] = mean_ci([v for v, _ in vals], (0.0, 1.0))
-            gain[p] = mean_ci([v - z for v, z in vals])
-        auc = mean_ci([sel.success_auc({0: zero.get((m, t), math.nan), **c}) for (t, _), c in pairs.items()])
-        out[m] = {"points": pts, "success": {str(p): v for p, v in succ.items()},
-                  "gain": {str(p): v for p, v in gain.items()}, "success_auc": auc,
-                  "pairs": sorted(f"{t}/{s}" for t, s in pairs)}
+        pts = sorted({0} | {p for k in keys for p in curves[k]})
+        z = {k: zero.get((m, k[2]), {}) for k in keys}
+        succ = {p: [z[k].get("success_rate", math.nan) if p == 0 else curves[k].get(p, math.nan) for k in keys]
+                for p in pts}
+        rc = {p: [z[k].get("route_completion", math.nan) if p == 0 else route[k].get(p, math.nan) for k in keys]
+              for p in pts}
+        z0 = [z[k].get("success_rate", math.nan) for k in keys]
+        out[name] = {"points": pts,
+                     "success": {str(p): mean_ci(v, (0.0, 1.0)) for p, v in succ.items()},
+                     "route_completion": {str(p): mean_ci(v, (0.0, 1.0)) for p, v in rc.items()},
+                     "gain": {str(p): mean_ci([a - b for a, b in zip(v, z0, strict=True)]) for p, v in succ.items()},
+                     "success_auc": mean_ci([sel.success_auc({p: succ[p][i] for p in pts}) for i in range(len(keys))]),
+                     "pairs": sorted(f"{k[2]}/{k[3]}" for k in keys)}
     return out
 
 
@@ -346,7 +385,7 @@ def figure(stats: dict[str, dict[str, Any]], path: Path, title: str) -> None:
         ax.set_xlabel("adaptation env steps")
         ax.set_ylabel("mean-action success")
         ax.set_ylim(-0.03, 1.03)
-        ax.set_xscale("symlog", linthresh=1000)
+        ax.set_xscale("symlog", linthresh=min(p for s in stats[g].values() for p in s["points"] if p > 0))
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
@@ -355,30 +394,86 @@ def figure(stats: dict[str, dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def grid_figure(grid_stats: dict[str, dict[str, Any]], path: Path) -> None:
+    """The selection's grid on the validation tasks: success and route completion per rule, one column per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = [m for m in METHOD_ORDER if any(sel.split_cell(k)[0] == m for k in grid_stats)]
+    fig, axes = plt.subplots(2, len(methods), figsize=(5 * len(methods), 6.4), squeeze=False)
+    for col, m in enumerate(methods):
+        for row, metric in enumerate(("success", "route_completion")):
+            ax = axes[row][col]
+            for label, s in grid_stats.items():
+                if sel.split_cell(label)[0] != m:
+                    continue
+                xs = np.array(s["points"], dtype=float)
+                ax.plot(xs, [s[metric][str(p)]["mean"] for p in s["points"]], "o-", label=sel.split_cell(label)[1])
+            ax.set_title(f"{LABELS.get(m, m)}: {metric.replace('_', ' ')}", fontsize=9)
+            ax.set_xlabel("adaptation env steps")
+            ax.set_ylim(-0.03, 1.03)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.suptitle("selection grid on the validation tasks (mean over task-seed pairs)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def summarise(args: argparse.Namespace, grid: dict, wall: dict[str, float]) -> dict[str, Any]:
     root = Path(args.root)
-    zero = {(r["method"], r["task"]): float(r["success_rate"])
-            for r in _read_jsonl(root / "zero-shot" / "zero_shot.jsonl")}
+    zero = {(r["method"], r["task"]): r for r in _read_jsonl(root / "zero-shot" / "zero_shot.jsonl")}
     selection = json.loads((root / "select" / "selection.json").read_text()) \
         if (root / "select" / "selection.json").exists() else {}
     chosen = {m: c["label"] for m, c in selection.get("chosen", {}).items()}
     methods = [m for m in METHOD_ORDER if m in chosen or any(k[0] == m for k in zero)]
     stats: dict[str, dict[str, Any]] = {}
+    grid_stats: dict[str, Any] = {}
     if (root / "select" / "metrics.jsonl").exists():
-        rows = [r for r in load_rows(root / "select")
+        all_rows = load_rows(root / "select")
+        rows = [r for r in all_rows
                 if sel.split_cell(str(r.get("method")))[1] == chosen.get(sel.split_cell(str(r.get("method")))[0])]
         stats["validation"] = curves_of(rows, "validation", zero, methods)
+        grid_stats = curves_of(all_rows, "validation", zero, methods, by_rule=True)
     for name, group in (("unseen", "unseen"), ("seen", "seen")):
         if (root / name / "metrics.jsonl").exists():
             stats[group] = curves_of(load_rows(root / name), group, zero, methods)
     for g in stats.values():
         for m, s in g.items():
             s["rule"] = chosen.get(m)
+    phases = {}
+    for name in PHASES:
+        info = root / name / "run.json"
+        if info.exists():
+            d = json.loads(info.read_text())
+            phases[name] = {k: d.get(k) for k in ("command", "date", "git_commit", "compute", "finished")}
     return {"root": str(root), "quick": args.quick, "grid": grid, "selection": selection, "zero_shot":
-            {f"{m}/{t}": v for (m, t), v in sorted(zero.items())}, "stats": stats, "targets": targets(stats),
+            {f"{m}/{t}": v for (m, t), v in sorted(zero.items())}, "stats": stats, "grid_stats": grid_stats,
+            "targets": targets(stats), "phases": phases,
             "wall_s": wall, "settings": {k: getattr(args, k) for k in (
                 "seeds", "select_seeds", "val_tasks", "unseen_tasks", "seen_tasks", "select_steps", "steps",
                 "seen_steps", "episodes", "pre", "meta", "rand_seed", "config", "tasks")}}
+
+
+def run_phases(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, grid: dict, pool: Pool,
+               wall: dict[str, float]) -> None:
+    """The phases named in ``--phases``, in order; wall seconds of each into ``wall``."""
+    t0 = time.perf_counter()
+    groups = {g: n for g, n, phase in (("validation", args.val_tasks, "select"), ("unseen", args.unseen_tasks, "unseen"),
+                                       ("seen", args.seen_tasks, "seen")) if phase in args.phases}
+    zero = zero_shot(args, cfg, inits, groups, pool) if "zero-shot" in args.phases else {}
+    wall["zero_shot"] = time.perf_counter() - t0
+    if "select" in args.phases:
+        t0 = time.perf_counter()
+        run_selection(args, cfg, inits, opts, grid, zero, pool)
+        wall["select"] = time.perf_counter() - t0
+    for name, n, steps in (("unseen", args.unseen_tasks, args.steps), ("seen", args.seen_tasks, args.seen_steps)):
+        if name in args.phases:
+            t0 = time.perf_counter()
+            run_evaluation(args, cfg, inits, opts, name, name, n, steps, pool)
+            wall[name] = time.perf_counter() - t0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -392,31 +487,27 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
         cfg = base_config(args)
         inits, opts = initialisations(args, cfg)
-        t0 = time.perf_counter()
-        zero = zero_shot(args, cfg, inits, {"validation": args.val_tasks, "unseen": args.unseen_tasks,
-                                            "seen": args.seen_tasks})
-        wall["zero_shot"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        run_selection(args, cfg, inits, opts, grid, zero)
-        wall["select"] = time.perf_counter() - t0
-        for name, group, n, steps in (("unseen", "unseen", args.unseen_tasks, args.steps),
-                                      ("seen", "seen", args.seen_tasks, args.seen_steps)):
-            t0 = time.perf_counter()
-            run_evaluation(args, cfg, inits, opts, name, group, n, steps)
-            wall[name] = time.perf_counter() - t0
+        pool = Pool()
+        try:
+            run_phases(args, cfg, inits, opts, grid, pool, wall)
+        finally:
+            pool.close()
     data = summarise(args, grid, wall)
     stem = "adaptation_quick" if args.quick else "adaptation"
     out = write_result(stem, data, args.out)
     fig = out.with_suffix(".png")
     if data["stats"]:
         figure(data["stats"], fig, f"test-time adaptation, chosen rules ({Path(args.root).name})")
+    if data["grid_stats"]:
+        grid_figure(data["grid_stats"], out.with_name(out.stem + "_grid.png"))
     print(f"wrote {out}" + (f" and {fig}" if data["stats"] else ""))
     for g, by in data["stats"].items():
         for m, s in by.items():
             last = str(s["points"][-1])
             print(f"  {g:10s} {m:5s} rule {s['rule']}: success {s['success']['0']['mean']:.2f} -> "
                   f"{s['success'][last]['mean']:.2f} at {last}; gain {s['gain'][last]['mean']:+.2f} "
-                  f"[{s['gain'][last]['lo']:+.2f}, {s['gain'][last]['hi']:+.2f}]")
+                  f"[{s['gain'][last]['lo']:+.2f}, {s['gain'][last]['hi']:+.2f}]; route "
+                  f"{s['route_completion']['0']['mean']:.2f} -> {s['route_completion'][last]['mean']:.2f}")
     print("targets:", json.dumps(data["targets"], default=str))
     return 0
 

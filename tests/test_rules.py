@@ -20,12 +20,12 @@ import torch
 from adaptdrive.config import AdaptConfig, InnerConfig, ModelConfig, PretrainConfig, load_config
 from adaptdrive.envs.base import EnvConfig
 from adaptdrive.errors import ConfigError, UserError
-from adaptdrive.learn.adapt import adapt_streams, join_segments
+from adaptdrive.learn.adapt import adapt_streams
 from adaptdrive.learn.baselines import PretrainLearner
 from adaptdrive.learn.inner import segment_tensors
 from adaptdrive.learn.policy import build_networks
 from adaptdrive.learn.rules import NNControllerRule, PPORule, make_rule
-from adaptdrive.sampling.base import Segment, reset_seed
+from adaptdrive.sampling.base import Segment, join_in_time, reset_seed
 from adaptdrive.sampling.inline import InlineSampler
 from adaptdrive.tasks import load_taskset
 
@@ -331,7 +331,7 @@ def test_joined_segments_bootstrap_like_one_long_segment() -> None:
     long = sampler.collect(act, tasks, 50, reset=True)[0]  # unseeded: the slots' own reset-seed counters
     sampler2 = InlineSampler(cfg, num_envs=1, seed=0)
     parts = [sampler2.collect(act, tasks, 25, reset=(i == 0))[0] for i in range(2)]
-    joined = join_segments(parts)
+    joined = join_in_time(parts)
     for name in ("obs", "actions", "rewards", "terminated", "truncated", "last_obs"):
         np.testing.assert_allclose(getattr(joined, name), getattr(long, name), err_msg=name)
     assert joined.final_obs.keys() == long.final_obs.keys()

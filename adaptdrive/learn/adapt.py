@@ -40,7 +40,7 @@ from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.learn.rules import UpdateRule, make_rule
 from adaptdrive.learn.rules import trust_region_step as trust_region_step  # its home before learn/rules.py
-from adaptdrive.sampling.base import Sampler, Segment
+from adaptdrive.sampling.base import Sampler, Segment, join_in_time
 from adaptdrive.tasks import DrivingTask
 
 
@@ -109,8 +109,8 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
                   opt_states: Sequence[tuple[dict, dict] | None] | None = None) -> list[AdaptResult]:
     """:func:`adapt_on_task` for several independent streams at once (one env each, in lockstep).
 
-    Stream ``i`` adapts ``inits[i]`` on ``tasks[i]`` exactly as :func:`adapt_on_task` would; the
-    streams only share the sampler calls, so every worker is busy (e.g. Meta-RL, Pre-RL and Rand-RL
+    Stream ``i`` adapts ``inits[i]`` on ``tasks[i]`` exactly as :func:`adapt_on_task` would with
+    the same collection length (below); the streams only share the sampler calls, so every worker is busy (e.g. Meta-RL, Pre-RL and Rand-RL
     on the same task, or one method on several tasks). There must be no more streams than the
     sampler has envs, or a stream could not continue its episode between segments.
 
@@ -118,7 +118,7 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     ``steps_per_update``, step sizes, trust region, ...; default ``adapt`` for all); ``adapt``
     gives the stream layout (``steps``, evaluation points). The streams collect segments of the
     greatest common divisor of their batch sizes and each updates when it has a whole batch (the
-    segments joined in time) and once more with what is left at the end. ``opt_states[i]`` is the
+    segments joined in time, :func:`~adaptdrive.sampling.base.join_in_time`) and once more with what is left at the end. ``opt_states[i]`` is the
     checkpoint's Adam state for a rule with ``optimizer_state: checkpoint``.
 
     With ``adapt.eval_at`` (updates) or ``adapt.eval_steps`` (env steps), ``eval_sampler`` runs the
@@ -173,7 +173,7 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
             res.env_steps += seg.steps
             pending[i].append(seg)
             if sum(p.steps for p in pending[i]) >= cfgs[i].steps_per_update or u == n_seg - 1:
-                row = _update(nets, upds[i], guards[i], res, join_segments(pending[i]))
+                row = _update(nets, upds[i], guards[i], res, join_in_time(pending[i]))
                 pending[i] = []
                 if on_update is not None:
                     on_update(i, row)
@@ -206,30 +206,6 @@ def _update(nets: Networks, upd: UpdateRule, guard: UpdateGuard, res: AdaptResul
            "no_step": float(no_step), **info}
     res.updates_log.append(row)
     return row
-
-
-def join_segments(segs: Sequence[Segment]) -> Segment:
-    """Consecutive segments of the same envs (a continuing stream) as one segment, joined in time.
-
-    A segment's ``last_obs`` is the next one's first observation (``reset=False``), so the joined
-    segment bootstraps only where the last one ended; final observations keep their steps.
-    """
-    if len(segs) == 1:
-        return segs[0]
-    finals: dict[tuple[int, int], np.ndarray] = {}
-    offset = 0
-    for s in segs:
-        for (t, e), v in s.final_obs.items():
-            finals[(t + offset, e)] = v
-        offset += s.obs.shape[0]
-    return Segment(task=segs[0].task, obs=np.concatenate([s.obs for s in segs], 0),
-                   actions=np.concatenate([s.actions for s in segs], 0),
-                   rewards=np.concatenate([s.rewards for s in segs], 0),
-                   terminated=np.concatenate([s.terminated for s in segs], 0),
-                   truncated=np.concatenate([s.truncated for s in segs], 0),
-                   last_obs=segs[-1].last_obs, final_obs=finals,
-                   extras={k: np.concatenate([s.extras[k] for s in segs], 0) for k in segs[0].extras},
-                   episodes=[ep for s in segs for ep in s.episodes])
 
 
 class _Evaluator:

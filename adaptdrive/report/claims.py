@@ -32,7 +32,7 @@ RULE = ("shown only when the 95% t interval of the paired difference excludes 0 
 #: (name, statistic of a group's summary): the first decides a claim, the others are reported with it.
 CLAIM_METRICS: tuple[tuple[str, str], ...] = (("reward", "auc"), ("success", "success_auc"))
 #: The baselines claim 1 compares Meta-RL with, in report order.
-BASELINES: tuple[str, ...] = ("pre", "rand", "pre-adam")
+BASELINES: tuple[str, ...] = ("pre", "rand", "pre-ft", "pre-adam")
 
 
 def decide(diff: Mapping[str, Any]) -> bool | None:

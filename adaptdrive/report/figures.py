@@ -16,7 +16,8 @@ import numpy as np
 from adaptdrive.report.load import GROUPS, METHODS, Key, label, ordered
 from adaptdrive.report.stats import adaptation_curves
 
-COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "pre-adam": "#9467bd", "rand": "#2ca02c"}
+COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "pre-ft": "#17becf", "pre-adam": "#9467bd",
+                          "rand": "#2ca02c"}
 GROUP_STYLES: dict[str, str] = {"seen": "-", "unseen": "--", "sampled": ":"}
 ZOOM_FRACTION = 0.1  # Figure 1 zoom panel: the first 10% of the adaptation window
 

@@ -17,8 +17,9 @@ from typing import Any, Iterable, Mapping, Sequence
 from adaptdrive.errors import UserError
 
 # The names rows use for initialisations and task groups, in the order tables and figures list them.
-METHODS: tuple[str, ...] = ("meta", "pre", "pre-adam", "rand")
-LABELS: dict[str, str] = {"meta": "Meta-RL", "pre": "Pre-RL", "pre-adam": "Pre-RL + Adam", "rand": "Rand-RL"}
+METHODS: tuple[str, ...] = ("meta", "pre", "pre-ft", "pre-adam", "rand")
+LABELS: dict[str, str] = {"meta": "Meta-RL", "pre": "Pre-RL", "pre-ft": "Pre-RL + fine-tuning", "pre-adam": "Pre-RL + Adam",
+                         "rand": "Rand-RL"}
 GROUPS: tuple[str, ...] = ("unseen", "sampled", "seen", "validation")
 Pair = tuple[str, int]  # (task, seed)
 Key = tuple[str, str]  # (method, group)

@@ -243,6 +243,8 @@ def _few_shot_md(summary: Mapping[str, Any]) -> list[str]:
 
 def _evaluations_md(summary: Mapping[str, Any]) -> list[str]:
     evals = summary.get("evaluations") or {}
+    if summary.get("evaluation_unit") == "env_steps":
+        return _evaluations_steps_md(evals)
     lines = ["## Mean-action success after k updates", ""]
     if not evals:
         return lines + ["No `adapt-eval` rows (set `adapt.eval_at`, e.g. [0, 1, 10, 50, 100, 500], to evaluate "
@@ -257,6 +259,18 @@ def _evaluations_md(summary: Mapping[str, Any]) -> list[str]:
                      "'final' is a stream's last policy when it ended short of the largest k (rejected updates "
                      "do not count).", ""]
             + _table(["Method", "Group", *[f"k={k}" for k in ks]], body) + [""])
+
+
+def _evaluations_steps_md(evals: Mapping[str, Any]) -> list[str]:
+    """The table of :func:`_evaluations_md` for points in adaptation env steps (``adapt.eval_steps``)."""
+    ks = sorted({k for groups in evals.values() for cells in groups.values() for k in cells}, key=eval_point_key)
+    body = [[label(m), g, *[_fmt_ci(cells[k]["success"], 100, 0, "%") if k in cells else "–" for k in ks]]
+            for m, groups in evals.items() for g, cells in groups.items()]
+    return (["## Mean-action success after k adaptation env steps", "",
+             "Success rate of mean-action evaluation episodes (separate envs; the stream goes on undisturbed) "
+             "after k env steps of adaptation, mean over (task, seed) pairs with its 95% interval; 'final' is a "
+             "stream's last policy when it ended short of the largest k.", ""]
+            + _table(["Method", "Group", *[f"{k} steps" if k != "final" else k for k in ks]], body) + [""])
 
 
 def _fmt_duration(seconds: float | None) -> str:

@@ -196,7 +196,7 @@ def eval_point_key(k: str) -> tuple[bool, int]:
 
 
 def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
-    """Mean-action success after k test-time updates (``adapt.eval_at``), per method, group and k.
+    """Mean-action success after k test-time updates (``adapt.eval_at``) or env steps (``adapt.eval_steps``), per method, group and k.
 
     Args:
         rows: Rows from :func:`load_rows`; the ``adapt-eval`` rows (one per evaluation episode of a
@@ -211,7 +211,8 @@ def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, di
     for row in rows:
         if row.get("kind") != "adapt-eval" or row.get("method") is None or row.get("group") is None:
             continue
-        k = "final" if row.get("final") else str(int(row.get("updates", 0)))
+        at = row.get("at_steps")  # adapt.eval_steps: the point in env steps (comparable across batch sizes)
+        k = "final" if row.get("final") else str(int(row.get("updates", 0) if at is None else at))
         by[(str(row["method"]), str(row["group"]), k)][(row.get("task"), row.get("seed"))].append(row)
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for m in ordered({m for m, _, _ in by}, METHODS):
@@ -274,7 +275,10 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
             "generalization_gap": gaps,
             "few_shot": few_shot(rows, cfg["few_shot_updates"]),
             "training": training, "compute": _compute(run_info, training, episodes),
-            "updates": update_counts(rows), "evaluations": evaluations_after_updates(rows), "claims": claims}
+            "updates": update_counts(rows), "evaluations": evaluations_after_updates(rows),
+            "evaluation_unit": "env_steps" if any(r.get("at_steps") is not None for r in rows
+                                                  if r.get("kind") == "adapt-eval") else "updates",
+            "claims": claims}
 
 
 def json_safe(obj: Any) -> Any:

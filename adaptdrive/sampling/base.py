@@ -105,19 +105,34 @@ def assemble(task: DrivingTask, obs: list, acts: list, rews: list, terms: list, 
 
 def merge_envs(segs: list[Segment]) -> Segment:
     """Concatenate segments of one task along the env axis."""
+    return _concat(segs, axis=1)
+
+
+def join_in_time(segs: Sequence[Segment]) -> Segment:
+    """Consecutive segments of the same envs (a continuing stream, ``reset=False``) as one, joined in time.
+
+    A segment's ``last_obs`` is the next one's first observation, so the joined segment
+    bootstraps only where the last one ends; final observations keep their steps.
+    """
+    return _concat(segs, axis=0)
+
+
+def _concat(segs: Sequence[Segment], axis: int) -> Segment:
+    """Segments of one task concatenated along time (``axis`` 0) or envs (1)."""
     if len(segs) == 1:
         return segs[0]
     finals: dict[tuple[int, int], np.ndarray] = {}
     offset = 0
     for s in segs:
         for (t, e), v in s.final_obs.items():
-            finals[(t, e + offset)] = v
-        offset += s.obs.shape[1]
-    return Segment(task=segs[0].task, obs=np.concatenate([s.obs for s in segs], 1),
-                   actions=np.concatenate([s.actions for s in segs], 1),
-                   rewards=np.concatenate([s.rewards for s in segs], 1),
-                   terminated=np.concatenate([s.terminated for s in segs], 1),
-                   truncated=np.concatenate([s.truncated for s in segs], 1),
-                   last_obs=np.concatenate([s.last_obs for s in segs], 0), final_obs=finals,
-                   extras={k: np.concatenate([s.extras[k] for s in segs], 1) for k in segs[0].extras},
+            finals[(t + offset, e) if axis == 0 else (t, e + offset)] = v
+        offset += s.obs.shape[axis]
+    last = segs[-1].last_obs if axis == 0 else np.concatenate([s.last_obs for s in segs], 0)
+    return Segment(task=segs[0].task, obs=np.concatenate([s.obs for s in segs], axis),
+                   actions=np.concatenate([s.actions for s in segs], axis),
+                   rewards=np.concatenate([s.rewards for s in segs], axis),
+                   terminated=np.concatenate([s.terminated for s in segs], axis),
+                   truncated=np.concatenate([s.truncated for s in segs], axis),
+                   last_obs=last, final_obs=finals,
+                   extras={k: np.concatenate([s.extras[k] for s in segs], axis) for k in segs[0].extras},
                    episodes=[ep for s in segs for ep in s.episodes])
