@@ -206,7 +206,13 @@ def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, 
 def cmd_adapt(args: argparse.Namespace) -> int:
     exp, theta, phi, method = _init_from_args(args, "adapt")
     try:
-        exp.adapt({method: (theta, phi)}, exp.cfg.seed)
+        opt = None
+        if args.checkpoint and exp.adapt_rule(method).optimizer_state == "checkpoint":
+            from adaptdrive.experiment import checkpoint_opt_state
+            from adaptdrive.rundir import load_checkpoint_file
+
+            opt = {method: checkpoint_opt_state(load_checkpoint_file(args.checkpoint))}
+        exp.adapt({method: (theta, phi)}, exp.cfg.seed, opt_states=opt)
         report = exp.finish()
     finally:
         exp.close()

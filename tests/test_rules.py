@@ -432,3 +432,22 @@ def test_cli_adapt_with_the_ppo_rule_and_env_step_evaluations(tmp_path: Path) ->
     assert stream[0]["rule"]["rule"] == "ppo" and stream[0]["updates"] == 2.0
     assert sorted({r["at_steps"] for r in rows if r.get("kind") == "adapt-eval"}) == [0, 60, 120]
     assert main(argv[:-4] + ["--set", "adapt.lr=0", "--set", "run.name=bad"]) == 2  # ppo needs a chosen step size
+
+
+def test_cli_adapt_starts_from_the_checkpoints_adam_state(tmp_path: Path) -> None:
+    from adaptdrive.cli import main
+    from adaptdrive.report.load import load_rows
+
+    common = ["--quiet", "--set", "tasks=point", "--set", "env.backend=point", "--set", "env.observation=state",
+              "--set", "sampler.kind=inline", "--set", "sampler.num_workers=1", "--set", "model.mlp_hidden=[16]",
+              "--set", f"run.root={tmp_path}", "--set", "inner.segment_steps=20"]
+    assert main(["pretrain", *common, "--set", "run.name=pre", "--set", "pretrain.env_step_budget=160",
+                 "--set", "pretrain.tasks_per_iteration=2"]) == 0
+    ckpt = tmp_path / "pre" / "checkpoints" / "pretrain-seed0.pt"
+    argv = ["adapt", *common, "--checkpoint", str(ckpt), "--set", "run.name=ft", "--set", "adapt.groups=[unseen]",
+            "--set", "adapt.tasks_per_group=1", "--set", "adapt.steps=80", "--set", "adapt.rule=ppo",
+            "--set", "adapt.steps_per_update=40", "--set", "adapt.lr=0.0001", "--set", "adapt.critic_lr=0.0001",
+            "--set", "adapt.optimizer_state=checkpoint", "--set", "adapt.epochs=1", "--set", "adapt.minibatches=1"]
+    assert main(argv) == 0
+    stream = [r for r in load_rows(tmp_path / "ft") if r.get("kind") == "adapt-stream"][0]
+    assert stream["method"] == "pre" and stream["rule"]["optimizer_state"] == "checkpoint" and stream["updates"] == 2
