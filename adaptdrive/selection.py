@@ -28,19 +28,17 @@ FORMAT = "adaptdrive-selection/1"
 #: The default grid: rule keys (``adapt.method_rules`` form) per label, the same for every method.
 #: ``nn-sgd250``: the NN controller with the step meta-training's inner loop takes (SGD, alpha 0.1 and
 #: omega 0.05 on ~256 transitions: configs/paper-embedded.yaml), 250 env steps per update; PPO
-#: fine-tuning (Pre-RL's own update) on 1,000- and 2,000-step batches at step sizes from 10x below
-#: Pre-RL's peak (3e-5) to its peak (3e-4, with a critic warm-up of one batch). A pilot on one
-#: validation task (docs/adaptation.md) moved Pre-RL's mean-action route completion from 0.12 to
-#: 0.69 with PPO at 1e-4 on 2,000-step batches within 2,000 steps and not at all with the NN
-#: controller + Adam at 1e-5; the batch sizes share a divisor of 250 so that streams of different
-#: rules still collect 250 steps per call. Sized for the benchmark's budget (benchmarks/adaptation.py).
+#: fine-tuning (Pre-RL's own update) at 1e-4 on 2,000-step batches and at Pre-RL's peak step size
+#: (3e-4) on 1,000-step batches and on 2,000-step batches after a critic warm-up of one batch. Chosen
+#: by pilots on validation tasks only (docs/adaptation.md, "The default grid"); the batch sizes share
+#: a divisor of 250 so that streams of different rules still collect 250 steps per call.
 DEFAULT_GRID: dict[str, dict[str, Any]] = {
     "nn-sgd250": {"rule": "nn-controller", "steps_per_update": 250, "optimizer": "sgd", "lr": 0.1,
                   "critic_lr": 0.05},
-    "ppo1k-3e-5": {"rule": "ppo", "steps_per_update": 1000, "lr": 3.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
-                   "minibatches": 8, "target_kl": 0.02},
     "ppo2k-1e-4": {"rule": "ppo", "steps_per_update": 2000, "lr": 1.0e-4, "critic_lr": 3.0e-4, "epochs": 10,
                    "minibatches": 16, "target_kl": 0.02},
+    "ppo1k-3e-4": {"rule": "ppo", "steps_per_update": 1000, "lr": 3.0e-4, "critic_lr": 1.0e-3, "epochs": 10,
+                   "minibatches": 8, "target_kl": 0.02},
     "ppo2k-3e-4-warm": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-4, "critic_lr": 1.0e-3, "epochs": 10,
                         "minibatches": 16, "target_kl": 0.02, "critic_warmup_steps": 2000},
 }

@@ -65,7 +65,7 @@ LABELS = {"meta": "Meta-RL", "pre": "Pre-RL", "rand": "Rand-RL"}
 COLORS = {"meta": "#d62728", "pre": "#1f77b4", "rand": "#2ca02c"}
 PHASES = ("zero-shot", "select", "unseen", "seen")
 QUICK_GRID = {"nn-sgd250": sel.DEFAULT_GRID["nn-sgd250"],
-              "ppo500": {**sel.DEFAULT_GRID["ppo1k-3e-5"], "steps_per_update": 500, "lr": 1.0e-4, "critic_lr": 3.0e-4}}
+              "ppo500": {**sel.DEFAULT_GRID["ppo2k-1e-4"], "steps_per_update": 500, "minibatches": 8}}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -117,7 +117,7 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     ``rules`` gives stream ``i`` its own update rule (``AdaptConfig`` rule keys: rule, batch size
     ``steps_per_update``, step sizes, trust region, ...; default ``adapt`` for all); ``adapt``
     gives the stream layout (``steps``, evaluation points). The streams collect segments of the
-    greatest common divisor of their batch sizes and each updates when it has a whole batch (the
+    greatest common divisor of their batch sizes (and of the ``eval_steps`` points) and each updates when it has a whole batch (the
     segments joined in time, :func:`~adaptdrive.sampling.base.join_in_time`) and once more with what is left at the end. ``opt_states[i]`` is the
     checkpoint's Adam state for a rule with ``optimizer_state: checkpoint``.
 
@@ -142,7 +142,8 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
         if per is not None and len(per) != len(inits):
             raise ConfigError(name, len(per), f"need one per stream ({len(inits)})")
     cfgs = list(rules) if rules is not None else [adapt] * len(inits)
-    chunk = math.gcd(*[c.steps_per_update for c in cfgs])
+    # a collection never jumps over an env-step evaluation point: each is evaluated where it is
+    chunk = math.gcd(*[c.steps_per_update for c in cfgs], *[p for p in adapt.eval_steps if p > 0])
     n_seg = -(-adapt.steps // chunk)
     seeds = derive_seeds(seed, n_seg + 1)
     rule_seeds = derive_seeds(seeds[-1] + 1, len(tasks))  # the PPO rules' minibatch splits
