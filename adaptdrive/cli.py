@@ -68,15 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
     cmd("meta-train", "MAML meta-training (eq. 5-9) on the seen tasks; writes a checkpoint.", resume=True)
     cmd("pretrain", "Pre-RL: the same actor-critic trained across the seen tasks (needs pretrain.env_step_budget).", resume=True)
     p = cmd("adapt", "Test-time adaptation of a checkpoint (or of a random init) on a task group; adaptation curves.")
-    p.add_argument("--checkpoint", default=None, help="meta-train or pretrain checkpoint (default: random init = Rand-RL)")
+    p.add_argument("--checkpoint", default=None, help="meta-train or pretrain checkpoint, or zoo:NAME for a shipped agent "
+                                                      "(adaptdrive zoo list; default: random init = Rand-RL)")
     cmd("compare", "Meta-train + pretrain + random on the same budget, adapt all three on unseen and seen tasks, report.", resume=True)
     p = cmd("evaluate", "No learning: success rate, reward and infractions of a checkpoint per task.")
-    p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate (default: random init)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate, or zoo:NAME (default: random init)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per task (default: 3)")
-    p.add_argument("--group", choices=["seen", "unseen", "all"], default="all", help="task group (default: all)")
+    p.add_argument("--group", choices=["seen", "unseen", "validation", "sampled", "all"], default="all",
+                   help="task group (default: all = seen and unseen)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean (default: mean)")
     p = cmd("record", "Record an episode as an animated GIF (or MP4) of the top-down view with reward terms overlaid.")
-    p.add_argument("--checkpoint", default=None, help="checkpoint to drive with (default: random init)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint to drive with, or zoo:NAME (default: random init)")
     p.add_argument("--task", default=None, help="task name (default: the first unseen task)")
     p.add_argument("--out", default="episode.gif", help="output file, .gif or .mp4 (default: episode.gif)")
     p.add_argument("--max-steps", type=int, default=300, help="stop after this many steps (default: 300)")
@@ -84,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Rebuild figures, tables and report.md from a run directory.")
     p.add_argument("run_dir", help="run directory")
     p.add_argument("--out", default=None, help="output folder (default: RUN_DIR/report)")
-    cmd("demo", "Small end-to-end compare on the embedded default (MetaDrive): meta-train, pretrain, adapt, report.", resume=True)
+    cmd("demo", "A shipped agent on a condition it never trained on: GIF before, test-time adaptation of Meta-RL, "
+                "Pre-RL and Rand-RL, GIF after, report (adaptdrive/configs/demo.yaml).")
+    _add_zoo_parser(sub)
 
     t = sub.add_parser("tasks", help="Task suites: list, show, validate, sample, check.")
     tsub = t.add_subparsers(dest="tasks_command", metavar="ACTION", required=True)
@@ -102,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_check_parser(tsub)
     sub.add_parser("config", help="list every config key with its doc and default")
     return parser
+
+
+def _add_zoo_parser(sub: Any) -> None:
+    z = sub.add_parser("zoo", help="Trained agents shipped with adaptdrive: list, show (use with --checkpoint zoo:NAME).")
+    zsub = z.add_subparsers(dest="zoo_command", metavar="ACTION", required=True)
+    zsub.add_parser("list", help="the agents with their measured success per group")
+    s = zsub.add_parser("show", help="an agent's model card")
+    s.add_argument("name", help="agent name (from adaptdrive zoo list)")
 
 
 def _add_check_parser(tsub: Any) -> None:

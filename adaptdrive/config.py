@@ -155,6 +155,19 @@ class RunConfig:
 
 
 @dataclass
+class DemoConfig:
+    """``adaptdrive demo``: a shipped agent on a condition it never trained on, before and after adaptation."""
+
+    task: str = field("unseen-ice-fog", doc="the condition: a task of `tasks` outside its seen group")
+    meta_agent: str = field("zoo:meta-urban", doc="Meta-RL agent (zoo:NAME or a checkpoint; empty: none); a "
+                                                  "zoo name the zoo lacks is reported as missing, not replaced")
+    pre_agent: str = field("zoo:pre-urban", doc="Pre-RL agent (zoo:NAME or a checkpoint; empty: none)")
+    show: list[Literal["meta", "pre", "rand"]] = field(
+        doc="the first of these with an agent is recorded before and after adaptation",
+        factory=lambda: ["meta", "pre"])
+
+
+@dataclass
 class ExperimentConfig:
     """Everything a run needs. See ``adaptdrive config`` for every key with its default."""
 
@@ -170,6 +183,7 @@ class ExperimentConfig:
     pretrain: PretrainConfig = field(doc="Pre-RL baseline", factory=PretrainConfig)
     adapt: AdaptConfig = field(doc="test-time adaptation", factory=AdaptConfig)
     run: RunConfig = field(doc="run directory", factory=RunConfig)
+    demo: DemoConfig = field(doc="adaptdrive demo", factory=DemoConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return to_dict(self)

@@ -261,17 +261,24 @@ class Experiment:
             for task in tasks[: n or len(tasks)]:
                 yield group, task
 
-    def adapt(self, inits: dict[str, tuple[dict, dict]], seed: int) -> None:
+    def adapt(self, inits: dict[str, tuple[dict, dict]], seed: int,
+              tasks: Sequence[tuple[str, DrivingTask]] | None = None) -> dict[tuple[str, str, str], Any]:
         """Test-time adaptation of each initialisation on every (group, task); logs episode rows.
 
         Units (method, group, task) run as parallel streams, as many at once as the sampler has
         envs (:func:`adaptdrive.learn.adapt.adapt_streams`); a chunk of units is one stage for
         ``--resume`` (chunks are laid out from the full unit list, so a resumed run replays them).
+        ``tasks`` (default: :meth:`adapt_tasks`) are the (group, task) pairs to adapt on.
+
+        Returns:
+            The :class:`~adaptdrive.learn.adapt.AdaptResult` of each unit this call ran, by
+            (method, group, task name); units a resumed run had done are not in it.
         """
         from adaptdrive.learn.adapt import adapt_streams
 
         nets = self.networks(seed)
-        units = [(m, g, t) for g, t in self.adapt_tasks() for m in inits]
+        units = [(m, g, t) for g, t in (self.adapt_tasks() if tasks is None else tasks) for m in inits]
+        done: dict[tuple[str, str, str], Any] = {}
         width = max(1, min(len(units), int(getattr(self.sampler, "num_envs", 1))))
         for ci in range(0, len(units), width):
             chunk = units[ci: ci + width]
@@ -310,8 +317,10 @@ class Experiment:
             for (m, g, task), res in zip(chunk, results, strict=True):
                 self.run.log({"kind": "adapt-stream", "phase": "adapt", "method": m, "seed": seed, "group": g,
                               "task": task.name, **_stream_summary(res)})
+                done[(m, g, task.name)] = res
             self.run.add_compute("adapt", time.perf_counter() - t0, sum(r.env_steps for r in results))
             self.run.mark_done(*stages)
+        return done
 
     def adapt_rule(self, method: str) -> AdaptConfig:
         """The test-time update rule of ``method``.

@@ -122,6 +122,18 @@ def _overlay(img: np.ndarray, lines: list[str]) -> np.ndarray:
 def record_episode(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out: Path, *, max_steps: int = 300,
                    seed: int = 0) -> Path:
     """Drive one episode of ``task`` in a child process and write it to ``out`` (.gif or .mp4)."""
+    return record_with_outcome(cfg, model_cfg, theta, task, out, max_steps=max_steps, seed=seed)[0]
+
+
+def record_with_outcome(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out: Path, *,
+                        max_steps: int = 300, seed: int = 0) -> tuple[Path, dict[str, Any]]:
+    """:func:`record_episode`, and how the recorded episode went.
+
+    Returns:
+        The file written and ``{"steps", "reward", "ended", "success", "collision", "off_road"}``;
+        ``ended`` is ``arrived``, ``collision``, ``off_road``, ``truncated`` (the task's horizon) or
+        ``max_steps`` (the recording stopped first).
+    """
     import imageio.v2 as imageio
 
     if out.suffix.lower() not in (".gif", ".mp4"):
@@ -145,4 +157,22 @@ def record_episode(cfg: Any, model_cfg: Any, theta: dict, task: DrivingTask, out
             imageio.mimsave(out, pictures, fps=10)
         except Exception as err:  # noqa: BLE001 - imageio raises various errors without an mp4 writer
             raise UserError(f"cannot write MP4 here ({err}); use --out episode.gif") from None
-    return out
+    return out, _outcome(frames, max_steps)
+
+
+_END_FLAGS = ("success", "collision", "off_road")
+
+
+def _outcome(frames: list[tuple[np.ndarray, dict[str, float], float]], max_steps: int) -> dict[str, Any]:
+    """How a recorded episode ended, from its frames (the last one carries the end flags when it ended)."""
+    last = frames[-1][1] if frames else {}
+    ended = set(last) == set(_END_FLAGS)  # a step's reward terms have more keys than the end frame's flags
+    steps = len(frames) - 1 if ended else len(frames)
+    reward = frames[-1][2] if ended else float(sum(r for _, _, r in frames))
+    flags = {k: bool(last.get(k, 0.0)) if ended else False for k in _END_FLAGS}
+    if not ended:
+        how = "max_steps" if steps >= max_steps else "truncated"
+    else:
+        how = "arrived" if flags["success"] else "collision" if flags["collision"] else \
+            "off_road" if flags["off_road"] else "truncated"
+    return {"steps": steps, "reward": float(reward), "ended": how, **flags}

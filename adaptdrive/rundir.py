@@ -238,10 +238,16 @@ class RunDir:
 
 
 def load_checkpoint_file(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint written by :meth:`RunDir.save_checkpoint`, with clear errors."""
+    """Load a checkpoint written by :meth:`RunDir.save_checkpoint`, with clear errors.
+
+    ``path`` may name a shipped agent, ``zoo:NAME`` (:func:`adaptdrive.zoo.resolve_checkpoint`):
+    every checkpoint is read here, so every ``--checkpoint`` takes zoo names.
+    """
     import torch
 
-    p = Path(path)
+    from adaptdrive.zoo import resolve_checkpoint
+
+    p = resolve_checkpoint(path)
     if not p.exists():
         raise UserError(f"checkpoint {p} does not exist")
     try:

@@ -190,7 +190,7 @@ def test_only_seen_group_and_bad_run_json(tmp_path: Path) -> None:
     run = write_run(tmp_path / "seen-only", rows)
     (run / "run.json").write_text("{not json")
     text = build_report(run).read_text()
-    assert "on seen tasks" in text and "run.json unreadable" in text
+    assert "one panel per group: seen (" in text and "run.json unreadable" in text
     assert (run / "report" / "fig1_reward.png").exists() and not (run / "report" / "fig2_seen_unseen.png").exists()
 
 

@@ -1,12 +1,24 @@
 """The report's figures (matplotlib, Agg canvas, no pyplot state).
 
-Figure 1 (``fig1_reward.png``, ``fig1_success.png``): adaptation curves on unseen tasks, full run and
-zoom. Figure 2 (``fig2_seen_unseen.png``): seen vs unseen per method. Also the few-shot figure and
-the training curves.
+Every figure is titled with what it shows and the n behind it:
+
+* ``fig1_success.png``, ``fig1_reward.png``: adaptation curves, success rate and episode reward
+  against adaptation env steps, each stream's rolling mean over its last W episodes
+  (:func:`~adaptdrive.report.stats.rolling_curves`), the mean over (task, seed) pairs with a light
+  95 % band, one panel per task group;
+* ``fig2_seen_unseen.png``: seen vs unseen (and sampled) as bars with 95 % intervals per method:
+  success AUC, reward AUC and, where the run evaluated it, mean-action success after the last k;
+* ``fewshot.png``: the few-shot table as heat maps (success of the first episode after k updates;
+  mean-action success after k updates where evaluated);
+* ``training.png``: training curves per seed (return, and mean-action success on the seen tasks).
+
+The bar and heat-map figures read only the summary (:func:`~adaptdrive.report.summary.summarize`,
+or a ``results.json`` loaded back), the curves read the rows.
 """
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -14,11 +26,13 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from adaptdrive.report.load import GROUPS, METHODS, Key, label, ordered
-from adaptdrive.report.stats import adaptation_curves
+from adaptdrive.report.stats import rolling_curves
 
 COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "pre-adam": "#9467bd", "rand": "#2ca02c"}
-GROUP_STYLES: dict[str, str] = {"seen": "-", "unseen": "--", "sampled": ":"}
-ZOOM_FRACTION = 0.1  # Figure 1 zoom panel: the first 10% of the adaptation window
+GROUP_COLORS: dict[str, str] = {"seen": "#4c72b0", "unseen": "#dd8452", "sampled": "#8172b3", "validation": "#55a868"}
+SEED_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b")
+BAND_ALPHA = 0.12
+TRAIN_SMOOTH = 5  # iterations in the training figure's rolling mean
 
 
 def color(method: str) -> str:
@@ -26,164 +40,289 @@ def color(method: str) -> str:
     return COLORS.get(method, "#7f7f7f")
 
 
-def _new_figure(ncols: int, nrows: int = 1, width: float = 5.5, height: float = 3.8,
+def _new_figure(ncols: int, nrows: int = 1, width: float = 4.8, height: float = 3.6,
                 sharey: bool | str = False) -> tuple[Any, Any]:
     """A pyplot-free Agg figure (safe alongside other code using pyplot) and its axes array."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width * ncols, height * nrows), layout="constrained")
+    fig = Figure(figsize=(width * ncols, height * nrows + 0.5), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, squeeze=False, sharey=sharey)
     return fig, axes
 
 
-def _plot_band(ax: Any, curve: Mapping[str, Any], *, upto: float | None = None, band_alpha: float = 0.18,
-               **style: Any) -> None:
-    """Mean line and (where defined) the 95% band of a curve, optionally only up to a step."""
-    grid = curve["grid"]
-    sel = np.ones(len(grid), bool) if upto is None else grid <= upto
-    # The value at grid point s holds for (s - grid_step, s]: a "pre" step drawing.
-    ax.plot(grid[sel], curve["mean"][sel], drawstyle="steps-pre", **style)
-    lo, hi = curve["lo"][sel], curve["hi"][sel]
-    if np.isfinite(lo).any():
-        ax.fill_between(grid[sel], lo, hi, step="pre", color=style.get("color"), alpha=band_alpha,
-                        linewidth=0)
+def _num(x: Any) -> float:
+    """A float from a summary value (None and non-numbers -> NaN; results.json writes NaN as null)."""
+    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else math.nan
 
 
-def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], group: str, ylabel: str, path: Path,
-                    adapt_steps: int, percent: bool = False) -> None:
-    """Figure 1: mean curve per method on one group, full run and zoom on the first steps."""
-    fig, axes = _new_figure(2)
-    zoom = adapt_steps * ZOOM_FRACTION
-    for method in ordered({m for m, g in curves if g == group}, METHODS):
-        c = curves[(method, group)]
-        c = {**c, **{k: c[k] * 100 for k in ("mean", "lo", "hi")}} if percent else c
-        lab = f"{label(method)} (n={c['n_pairs']})"
-        for ax, upto in ((axes[0, 0], None), (axes[0, 1], zoom)):
-            _plot_band(ax, c, upto=upto, color=color(method), label=lab, linewidth=1.6)
-    for ax, title in ((axes[0, 0], f"{group} tasks: test-time adaptation"),
-                      (axes[0, 1], f"zoom: first {zoom:,.0f} env steps")):
+# ---------------------------------------------------------------------------- adaptation curves
+def _window_text(curves: Mapping[Key, Mapping[str, Any]]) -> str:
+    ws = sorted({int(c["window"]) for c in curves.values()})
+    return str(ws[0]) if len(ws) == 1 else f"{ws[0]}-{ws[-1]}"
+
+
+def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], ylabel: str, scale: float, what: str,
+                    path: Path) -> None:
+    """One panel per group; per method the mean rolling curve over pairs and its light 95 % band."""
+    groups = ordered({g for _, g in curves}, GROUPS)
+    fig, axes = _new_figure(len(groups), sharey=True)
+    for ax, group in zip(axes[0], groups, strict=True):
+        for method in ordered({m for m, g in curves if g == group}, METHODS):
+            c = curves[(method, group)]
+            ax.plot(c["grid"], c["mean"] * scale, color=color(method), linewidth=1.8,
+                    label=f"{label(method)} (n={c['n_pairs']})")
+            if np.isfinite(c["lo"]).any():
+                ax.fill_between(c["grid"], c["lo"] * scale, c["hi"] * scale, color=color(method), alpha=BAND_ALPHA,
+                                linewidth=0)
+        ax.set_title(f"{group} tasks")
         ax.set_xlabel("adaptation env steps")
-        ax.set_ylabel(ylabel)
-        ax.set_title(title)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, title="method (n = task-seed pairs)", title_fontsize=7)
+    axes[0, 0].set_ylabel(ylabel)
+    if scale == 100.0:
+        axes[0, 0].set_ylim(-2, 102)
+    fig.suptitle(f"{what} during test-time adaptation: each stream's rolling mean over its last "
+                 f"{_window_text(curves)} episodes, mean over (task, seed) pairs, 95 % band", fontsize=10)
     fig.savefig(path, dpi=110)
 
 
-def _fig_seen_unseen(reward: Mapping[Key, Any], success: Mapping[Key, Any], methods: Sequence[str],
-                     path: Path) -> None:
-    """Figure 2: per method (columns), seen vs unseen reward (top) and success rate (bottom)."""
-    fig, axes = _new_figure(len(methods), 2, width=5.0, height=3.4, sharey="row")
-    for col, method in enumerate(methods):
-        for row, (curves, ylabel, scale) in enumerate(((reward, "mean episodic reward", 1.0),
-                                                       (success, "success rate (%)", 100.0))):
-            ax = axes[row, col]
-            for group in ordered({g for m, g in curves if m == method}, ("seen", "unseen", "sampled")):
-                c = curves[(method, group)]
-                c = {**c, **{k: c[k] * scale for k in ("mean", "lo", "hi")}}
-                _plot_band(ax, c, color=color(method), linestyle=GROUP_STYLES.get(group, ":"),
-                           band_alpha=0.25 if group == "seen" else 0.1,
-                           label=f"{group} (n={c['n_pairs']})", linewidth=1.6)
-            ax.set_title(f"{label(method)}")
-            ax.set_xlabel("adaptation env steps")
-            ax.set_ylabel(ylabel)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
-    fig.savefig(path, dpi=110)
-
-
-def _fig_few_shot(table: Mapping[str, Mapping[str, Mapping[int, Any]]], path: Path) -> None:
-    """Reward and success of the first episode after k updates, vs k (symlog x)."""
-    fig, axes = _new_figure(2)
-    series = [(m, g) for m in ordered(table, METHODS) for g in ordered(table[m], GROUPS)]
-    for j, (method, group) in enumerate(series):
-        cells = [(k, c) for k, c in sorted(table[method][group].items()) if c is not None]
+# ---------------------------------------------------------------------------- seen vs unseen bars
+def _bar_panels(summary: Mapping[str, Any]) -> list[tuple[str, str, float, dict[Key, Mapping[str, Any]]]]:
+    """(title, y label, scale, {(method, group): {mean, lo, hi, n}}) of each bar panel the summary allows."""
+    adaptation = summary.get("adaptation") or {}
+    window = (summary.get("settings") or {}).get("auc_window", "the adaptation window")
+    panels = [(f"success rate over the {window}\n(sampled actions: success AUC)", "success (%)", 100.0, "success_auc"),
+              (f"mean episode reward over the {window}\n(reward AUC)", "reward", 1.0, "auc")]
+    out = []
+    for title, ylabel, scale, key in panels:
+        cells = {(m, g): st["pooled"][key] for m, gs in adaptation.items() for g, st in gs.items()
+                 if (st.get("pooled") or {}).get(key)}
         if cells:
-            shift = j - (len(series) - 1) / 2  # spread the error bars of the series apart
-            ks = np.array([k * 10 ** (0.015 * shift) if k > 0 else 0.03 * shift for k, _ in cells], float)
-            for ax, name, scale in ((axes[0, 0], "reward", 1.0), (axes[0, 1], "success", 100.0)):
-                _few_shot_series(ax, ks, cells, name, scale, color=color(method),
-                                 linestyle=GROUP_STYLES.get(group, ":"), label=f"{label(method)} {group}")
-    for ax, ylabel in ((axes[0, 0], "reward of first episode after k updates"),
-                       (axes[0, 1], "success rate after k updates (%)")):
-        ax.set_xscale("symlog", linthresh=1)
-        ax.set_xlabel("adaptation updates k")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.savefig(path, dpi=110)
+            out.append((title, ylabel, scale, cells))
+    evals = summary.get("evaluations") or {}
+    ks = sorted({int(k) for gs in evals.values() for cells in gs.values() for k in cells if k != "final"})
+    if ks:
+        k = str(ks[-1])
+        cells = {(m, g): c[k]["success"] for m, gs in evals.items() for g, c in gs.items() if k in c}
+        out.append((f"mean-action success after {k} updates\n(separate evaluation envs)", "success (%)", 100.0, cells))
+    return out
 
 
-def _few_shot_series(ax: Any, ks: np.ndarray, cells: Sequence[tuple[int, Mapping[str, Any]]], name: str,
-                     scale: float, **style: Any) -> None:
-    """One method/group line of the few-shot figure with its CI error bars."""
-    y = np.array([c[name] for _, c in cells], float) * scale
-    lo = np.array([c[f"{name}_lo"] for _, c in cells], float) * scale
-    hi = np.array([c[f"{name}_hi"] for _, c in cells], float) * scale
-    err = np.nan_to_num(np.vstack([y - lo, hi - y]), nan=0.0)
-    ax.errorbar(ks, y, yerr=err, marker="o", markersize=4, capsize=3, linewidth=1.3, **style)
-
-
-_TRAIN_KEYS = ("meta/pre_adapt_return", "meta/post_adapt_return", "train/return")
-
-
-def _fig_training(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
-    """Training returns vs env steps, one panel per phase; False when nothing to plot."""
-    by: dict[str, dict[Any, list]] = defaultdict(lambda: defaultdict(list))
-    for row in rows:
-        if row.get("kind") == "iteration" and row.get("phase") and row.get("env_steps") is not None:
-            by[row["phase"]][row.get("seed", 0)].append(row)
-    if not by:
+def _fig_seen_unseen(summary: Mapping[str, Any], path: Path) -> bool:
+    """Bars per method, one per group, with 95 % intervals; False when the run has one group only."""
+    panels = _bar_panels(summary)
+    groups = ordered({g for *_, cells in panels for _, g in cells}, GROUPS)
+    if len(groups) < 2 or not panels:
         return False
-    phases = sorted(by)
-    fig, axes = _new_figure(len(phases))
-    for ax, phase in zip(axes[0], phases, strict=True):
-        _training_panel(ax, phase, by[phase])
+    methods = ordered({m for *_, cells in panels for m, _ in cells}, METHODS)
+    fig, axes = _new_figure(len(panels), width=max(4.2, 1.3 * len(methods) + 1.5))
+    width = 0.8 / len(groups)
+    for ax, (title, ylabel, scale, cells) in zip(axes[0], panels, strict=True):
+        for j, group in enumerate(groups):
+            x = np.arange(len(methods)) + (j - (len(groups) - 1) / 2) * width
+            vals = [cells.get((m, group)) or {} for m in methods]
+            mean = np.array([_num(v.get("mean")) for v in vals]) * scale
+            lo = np.array([_num(v.get("lo")) for v in vals]) * scale
+            hi = np.array([_num(v.get("hi")) for v in vals]) * scale
+            err = np.nan_to_num(np.vstack([mean - lo, hi - mean]), nan=0.0)
+            ax.bar(x, np.nan_to_num(mean), width * 0.95, color=GROUP_COLORS.get(group, "#999999"), label=group,
+                   yerr=err, capsize=3, error_kw={"linewidth": 1, "ecolor": "#333333"})
+            for xi, v, top in zip(x, vals, np.nan_to_num(np.fmax(hi, mean)), strict=True):
+                if v.get("n"):
+                    ax.annotate(f"n={v['n']}", (xi, top), ha="center", va="bottom", fontsize=6,
+                                xytext=(0, 2), textcoords="offset points")
+        ax.set_xticks(np.arange(len(methods)), [label(m) for m in methods], fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7, title="group", title_fontsize=7)
+    fig.suptitle("Seen vs unseen tasks, per method: mean over (task, seed) pairs with 95 % intervals "
+                 "(n = pairs per bar)", fontsize=10)
     fig.savefig(path, dpi=110)
     return True
 
 
-def _training_panel(ax: Any, phase: str, seeds: Mapping[Any, Sequence[Mapping[str, Any]]]) -> None:
-    """One phase of the training figure: each return statistic vs env steps, one line per seed."""
-    palette = ("#d62728", "#ff7f0e", "#1f77b4", "#9467bd", "#8c564b")
-    rows = [r for its in seeds.values() for r in its]
-    keys = [k for k in _TRAIN_KEYS if any(k in r for r in rows)]
-    keys = keys or sorted({k for r in rows for k in r if "return" in k and isinstance(r[k], (int, float))})[:4]
-    for j, key in enumerate(keys):
-        for i, its in enumerate(its for _, its in sorted(seeds.items(), key=lambda kv: str(kv[0]))):
-            pts = sorted((r["env_steps"], r[key]) for r in its if isinstance(r.get(key), (int, float)))
+# ---------------------------------------------------------------------------- few-shot heat map
+def _heat_rows(table: Mapping[str, Mapping[str, Mapping[Any, Any]]], value: Any
+               ) -> tuple[list[str], list[int], np.ndarray, np.ndarray]:
+    """Row labels, k values, values (%) and n of a {method: {group: {k: cell}}} table."""
+    series = [(m, g) for m in ordered(table, METHODS) for g in ordered(table[m], GROUPS)]
+    ks = sorted({int(k) for m, g in series for k in table[m][g] if str(k) != "final"})
+    vals = np.full((len(series), len(ks)), np.nan)
+    ns = np.zeros((len(series), len(ks)), int)
+    for i, (m, g) in enumerate(series):
+        cells = {str(k): c for k, c in table[m][g].items()}
+        for j, k in enumerate(ks):
+            v, n = value(cells.get(str(k)))
+            vals[i, j], ns[i, j] = v, n
+    return [f"{label(m)} · {g}" for m, g in series], ks, vals, ns
+
+
+def _fig_few_shot(summary: Mapping[str, Any], path: Path) -> bool:
+    """Success after k updates as heat maps (rows method x group, columns k); False when there is no table."""
+    def first_episode(c: Any) -> tuple[float, int]:
+        return (_num(c.get("success")) * 100, int(c.get("n") or 0)) if c else (math.nan, 0)
+
+    def mean_action(c: Any) -> tuple[float, int]:
+        s = (c or {}).get("success") or {}
+        return _num(s.get("mean")) * 100, int(s.get("n") or 0)
+
+    maps = [("first episode starting at or after k updates\n(sampled actions)", summary.get("few_shot") or {},
+             first_episode),
+            ("mean-action evaluation after k updates\n(separate envs)", summary.get("evaluations") or {}, mean_action)]
+    maps = [(t, tab, f) for t, tab, f in maps if any(tab.get(m) for m in tab)]
+    if not maps:
+        return False
+    rows0 = len(_heat_rows(maps[0][1], maps[0][2])[0])
+    fig, axes = _new_figure(len(maps), width=5.2, height=0.45 * rows0 + 1.6)
+    image = None
+    for ax, (title, table, value) in zip(axes[0], maps, strict=True):
+        rows, ks, vals, ns = _heat_rows(table, value)
+        image = ax.imshow(np.ma.masked_invalid(vals), cmap="viridis", vmin=0, vmax=100, aspect="auto")
+        for i in range(vals.shape[0]):
+            for j in range(vals.shape[1]):
+                text = "–" if not np.isfinite(vals[i, j]) else f"{vals[i, j]:.0f}\nn={ns[i, j]}"
+                ax.text(j, i, text, ha="center", va="center", fontsize=6,
+                        color="white" if np.isfinite(vals[i, j]) and vals[i, j] < 60 else "black")
+        ax.set_xticks(range(len(ks)), [str(k) for k in ks], fontsize=8)
+        ax.set_yticks(range(len(rows)), rows, fontsize=7)
+        ax.set_xlabel("test-time updates k")
+        ax.set_title(title, fontsize=9)
+    fig.colorbar(image, ax=axes[0].tolist(), label="success (%)", shrink=0.9)
+    fig.suptitle("Success after k test-time updates, mean over (task, seed) pairs (n per cell; – : no pair got there)",
+                 fontsize=10)
+    fig.savefig(path, dpi=110)
+    return True
+
+
+# ---------------------------------------------------------------------------- training curves
+#: Return statistics of the training figure, in order of preference (the first tier a phase logs is drawn).
+_TRAIN_KEYS = ((("meta/post_adapt_return", "-"), ("meta/pre_adapt_return", "--")), (("train/return", "-"),),
+               (("rollout/episode_reward", "-"),))
+
+
+def _smooth(y: np.ndarray, k: int = TRAIN_SMOOTH) -> np.ndarray:
+    """Trailing rolling mean over up to k points."""
+    c = np.concatenate([[0.0], np.cumsum(y)])
+    idx = np.arange(1, len(y) + 1)
+    lo = np.maximum(0, idx - k)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def _training_data(rows: Sequence[Mapping[str, Any]]) -> tuple[dict, dict]:
+    """Iteration rows and ``eval-summary`` rows by phase then seed."""
+    its: dict[str, dict[Any, list]] = defaultdict(lambda: defaultdict(list))
+    evals: dict[str, dict[Any, list]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        if row.get("phase") and row.get("env_steps") is not None:
+            if row.get("kind") == "iteration":
+                its[row["phase"]][row.get("seed", 0)].append(row)
+            elif row.get("kind") == "eval-summary":
+                evals[row["phase"]][row.get("seed", 0)].append(row)
+    return its, evals
+
+
+def _fig_training(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
+    """Per phase (columns): return per seed (top), mean-action success per seed (bottom); False when nothing to plot."""
+    its, evals = _training_data(rows)
+    if not its:
+        return False
+    phases = sorted(its)
+    nrows = 2 if any(evals.get(p) for p in phases) else 1
+    fig, axes = _new_figure(len(phases), nrows)
+    for col, phase in enumerate(phases):
+        _return_panel(axes[0, col], phase, its[phase])
+        if nrows == 2:
+            _eval_panel(axes[1, col], phase, evals.get(phase) or {})
+    fig.suptitle("Training curves per seed", fontsize=10)
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def _seed_order(by_seed: Mapping[Any, Any]) -> list[Any]:
+    return sorted(by_seed, key=str)
+
+
+def _return_panel(ax: Any, phase: str, seeds: Mapping[Any, Sequence[Mapping[str, Any]]]) -> None:
+    logged = {k for rs in seeds.values() for r in rs for k in r}
+    present = next(([(k, ls) for k, ls in tier if k in logged] for tier in _TRAIN_KEYS
+                    if any(k in logged for k, _ in tier)), [])
+    for i, seed in enumerate(_seed_order(seeds)):
+        rs = sorted(seeds[seed], key=lambda r: r["env_steps"])
+        for key, ls in present:
+            pts = [(r["env_steps"], r[key]) for r in rs if isinstance(r.get(key), (int, float))]
             if pts:
-                ax.plot([p[0] for p in pts], [p[1] for p in pts], color=palette[j % len(palette)], alpha=0.85,
-                        linewidth=1.2, label=key if i == 0 else None)
-    ax.set_title(f"{phase} ({len(seeds)} seed(s))")
+                x, y = np.array(pts, float).T
+                c = SEED_COLORS[i % len(SEED_COLORS)]
+                ax.plot(x, y, color=c, alpha=0.2, linewidth=0.7)
+                ax.plot(x, _smooth(y), color=c, linestyle=ls, linewidth=1.5,
+                        label=f"seed {seed}: {key.split('/')[-1]}")
+    ax.set_title(f"{phase}: training return per iteration (sampled actions), {len(seeds)} seed(s)\n"
+                 f"(faint: raw; line: rolling mean of {TRAIN_SMOOTH} iterations)", fontsize=9)
     ax.set_xlabel("training env steps")
     ax.set_ylabel("return")
     ax.grid(alpha=0.3)
-    if keys:
-        ax.legend(fontsize=8)
+    if present:
+        ax.legend(fontsize=7)
 
 
+def _eval_panel(ax: Any, phase: str, seeds: Mapping[Any, Sequence[Mapping[str, Any]]]) -> None:
+    episodes = set()
+    for i, seed in enumerate(_seed_order(seeds)):
+        for adapted, ls in ((True, "-"), (False, "--" if phase == "meta-train" else "-")):
+            rs = sorted((r for r in seeds[seed] if bool(r.get("adapted")) == adapted), key=lambda r: r["env_steps"])
+            if rs:
+                episodes |= {int(r.get("episodes") or 0) for r in rs}
+                note = " (after one inner step)" if adapted else (" (before the inner step)" if phase == "meta-train"
+                                                                   else "")
+                ax.plot([r["env_steps"] for r in rs], [100 * _num(r.get("success_rate")) for r in rs],
+                        color=SEED_COLORS[i % len(SEED_COLORS)], linestyle=ls, marker="o", markersize=2.5,
+                        linewidth=1.3, label=f"seed {seed}{note}")
+    n = "/".join(str(e) for e in sorted(episodes)) or "?"
+    ax.set_title(f"{phase}: mean-action success on the seen tasks\n({n} episodes per evaluation, "
+                 f"{len(seeds)} seed(s))", fontsize=9)
+    ax.set_xlabel("training env steps")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(-2, 102)
+    ax.grid(alpha=0.3)
+    if seeds:
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no mean-action evaluations in this phase (run.eval_every: 0)", ha="center",
+                va="center", fontsize=8, transform=ax.transAxes)
+
+
+# ---------------------------------------------------------------------------- all of them
 def make_figures(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], out: Path) -> dict[str, str]:
     """Write every figure the data allows; returns {file name: caption}."""
     cfg = summary["settings"]
     kw = {"grid_step": cfg["plot_grid_step"], "max_steps": cfg["adapt_steps"]}
-    reward = adaptation_curves(rows, metric="reward", **kw)
-    success = adaptation_curves(rows, metric="success", **kw)
-    groups = summary["groups"]
-    main = "unseen" if "unseen" in groups else groups[0]
     made = {}
-    _fig_adaptation(reward, main, "mean episodic reward", out / "fig1_reward.png", cfg["adapt_steps"])
-    made["fig1_reward.png"] = f"Mean episodic reward during test-time adaptation on {main} tasks (95% CI bands)"
-    _fig_adaptation(success, main, "success rate (%)", out / "fig1_success.png", cfg["adapt_steps"], percent=True)
-    made["fig1_success.png"] = f"Success rate during test-time adaptation on {main} tasks (95% CI bands)"
-    two = [m for m in ("pre", "meta") if m in summary["methods"]] or summary["methods"][:2]
-    if any((m, g) in reward for m in two for g in ("seen", "unseen")) and len(groups) > 1:
-        _fig_seen_unseen(reward, success, two, out / "fig2_seen_unseen.png")
-        made["fig2_seen_unseen.png"] = "Seen vs unseen tasks: reward (top) and success rate (bottom)"
-    _fig_few_shot(summary["few_shot"], out / "fewshot.png")
-    made["fewshot.png"] = "First episode after k adaptation updates: reward and success (95% CI)"
+    n_pairs = _pairs_text(summary)
+    for name, metric, ylabel, scale, what in (("fig1_success.png", "success", "success rate (%)", 100.0, "Success rate"),
+                                              ("fig1_reward.png", "reward", "episode reward", 1.0, "Episode reward")):
+        curves = rolling_curves(rows, metric=metric, **kw)
+        _fig_adaptation(curves, ylabel, scale, what, out / name)
+        groups = ", ".join(ordered({g for _, g in curves}, GROUPS))
+        made[name] = (f"{what} against adaptation env steps, rolling mean of each stream's last "
+                      f"{_window_text(curves)} episodes, one panel per group: {groups} ({n_pairs})")
+    if _fig_seen_unseen(summary, out / "fig2_seen_unseen.png"):
+        made["fig2_seen_unseen.png"] = f"Seen vs unseen tasks per method, bars with 95 % intervals ({n_pairs})"
+    if _fig_few_shot(summary, out / "fewshot.png"):
+        made["fewshot.png"] = f"Success after k test-time updates, heat map per method and group ({n_pairs})"
     if _fig_training(rows, out / "training.png"):
-        made["training.png"] = "Training curves per phase"
+        seeds = len({(r.get("phase"), r.get("seed")) for r in rows if r.get("kind") == "iteration"})
+        made["training.png"] = f"Training curves per seed (return; mean-action success on the seen tasks; {seeds} phase-seed runs)"
     return made
+
+
+def _pairs_text(summary: Mapping[str, Any]) -> str:
+    """'n = 12 (task, seed) pairs per method and group' (or the range when they differ)."""
+    ns = sorted({int(st["pooled"]["n_pairs"]) for gs in (summary.get("adaptation") or {}).values()
+                 for st in gs.values()})
+    if not ns:
+        return "no pairs"
+    n = str(ns[0]) if len(ns) == 1 else f"{ns[0]}-{ns[-1]}"
+    return f"n = {n} (task, seed) pairs per method and group"

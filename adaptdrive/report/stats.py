@@ -159,7 +159,12 @@ def pair_curve(eps: Sequence[Mapping[str, Any]], metric: str, grid: np.ndarray,
 
 def aggregate_curves(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], metric: str, grid: np.ndarray,
                grid_step: int) -> dict[str, Any]:
-    curves = {p: pair_curve(eps, metric, grid, grid_step) for p, eps in sorted(pairs.items())}
+    return _over_pairs({p: pair_curve(eps, metric, grid, grid_step) for p, eps in sorted(pairs.items())},
+                       metric, grid)
+
+
+def _over_pairs(curves: Mapping[Pair, np.ndarray], metric: str, grid: np.ndarray) -> dict[str, Any]:
+    """Mean curve over pairs with its 95% band (pairs with no finite value are left out)."""
     curves = {p: c for p, c in curves.items() if np.isfinite(c).any()}
     matrix = np.vstack(list(curves.values())) if curves else np.empty((0, len(grid)))
     mean, lo, hi, n = _columns_ci(matrix, rate_bounds(metric))
@@ -334,3 +339,96 @@ def final_success_rate(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], window
         if late:
             per_pair.append(float(np.mean([float(e["success"]) for e in late])))
     return mean_ci(per_pair, (0.0, 1.0))
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate (95 % with z = 1.96).
+
+    Unlike the normal approximation it stays inside [0, 1] and does not collapse to a point at
+    0 / n or n / n, where a t interval over 0/1 outcomes would claim certainty.
+
+    Args:
+        successes: Successful trials (0 <= successes <= n).
+        n: Trials; n = 0 gives (NaN, NaN).
+        z: Normal quantile of the confidence level.
+
+    Returns:
+        (lo, hi).
+    """
+    if n <= 0:
+        return math.nan, math.nan
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rolling_window(pairs: Mapping[Pair, Sequence[Mapping[str, Any]]], target: int = 20) -> int:
+    """Episodes per rolling window: about a fifth of a pair's episodes (median pair), between 3 and ``target``."""
+    counts = sorted(len(eps) for eps in pairs.values())
+    if not counts:
+        return 3
+    return int(min(target, max(3, counts[len(counts) // 2] // 5)))
+
+
+def rolling_pair_curve(eps: Sequence[Mapping[str, Any]], metric: str, grid: np.ndarray, window: int) -> np.ndarray:
+    """One (task, seed) pair's rolling mean of ``metric`` over its last ``window`` episodes, on the grid.
+
+    Value at grid point s = the mean over the (up to) ``window`` episodes that ended last at or
+    before s; NaN before the pair's first episode ended and beyond its horizon
+    (:func:`_pair_horizon`). Unlike :func:`pair_curve`, a 0/1 metric becomes a rate that moves in
+    steps of 1 / window instead of a step function between 0 and 1.
+
+    Args:
+        eps: The pair's episodes sorted by env_steps.
+        metric: Row field, e.g. "reward" or "success".
+        grid: Grid from :func:`make_grid`.
+        window: Episodes per window (>= 1).
+
+    Returns:
+        Array of len(grid).
+    """
+    ends = np.array([float(e["env_steps"]) for e in eps])
+    vals = np.array([episode_value(e, metric) for e in eps])
+    keep = np.isfinite(vals)
+    ends, vals = ends[keep], vals[keep]
+    curve = np.full(len(grid), np.nan)
+    if not ends.size:
+        return curve
+    csum = np.concatenate([[0.0], np.cumsum(vals)])
+    last = np.searchsorted(ends, grid, side="right")  # episodes ended at or before each grid point
+    first = np.maximum(0, last - max(1, int(window)))
+    has = last > 0
+    curve[has] = (csum[last[has]] - csum[first[has]]) / (last[has] - first[has])
+    curve[grid > _pair_horizon(eps)] = np.nan
+    return curve
+
+
+def rolling_curves(rows: Iterable[Mapping[str, Any]], *, metric: str = "reward", grid_step: int = 100,
+                   max_steps: int | None = None, window: int | None = None) -> dict[Key, dict[str, Any]]:
+    """Rolling-window adaptation curves: the mean over pairs of :func:`rolling_pair_curve`, with a 95 % band.
+
+    Args:
+        rows: Rows from :func:`load_rows` (other kinds are ignored).
+        metric: Episode field to plot.
+        grid_step: Grid spacing in env steps.
+        max_steps: Last grid point (default: the largest env_steps seen).
+        window: Episodes per window (default: :func:`rolling_window` of each (method, group)).
+
+    Returns:
+        ``{(method, group): {"grid", "mean", "lo", "hi", "n", "pairs", "n_pairs", "window"}}`` as
+        :func:`adaptation_curves` (``n`` = pairs present at each grid point).
+    """
+    eps = adapt_episodes(rows)
+    if not eps:
+        return {}
+    if max_steps is None:
+        max_steps = int(max(e["env_steps"] for e in eps))
+    grid = make_grid(grid_step, max_steps)
+    out = {}
+    for key, pairs in group_pairs(eps).items():
+        w = window or rolling_window(pairs)
+        curves = {p: rolling_pair_curve(e, metric, grid, w) for p, e in sorted(pairs.items())}
+        out[key] = {**_over_pairs(curves, metric, grid), "window": w}
+    return out
