@@ -22,7 +22,7 @@ HELP_KEYS = {
     "compare": ("tasks", "seeds", "device", "env.", "sampler.", "model.", "inner.", "meta.", "pretrain.", "adapt.", "run."),
     "evaluate": ("tasks", "seed", "env.", "sampler."),
     "record": ("tasks", "seed", "env."),
-    "demo": ("tasks", "seeds", "meta.", "adapt."),
+    "demo": ("tasks", "seeds", "demo.", "adapt.", "inner."),
 }
 
 
@@ -191,15 +191,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     import yaml
 
-    from adaptdrive.experiment import demo_episode_gif
+    from adaptdrive.demo import run_demo
 
     demo = Path(__file__).parent / "configs" / "demo.yaml"
-    base = yaml.safe_load(demo.read_text())
     t0 = time.perf_counter()
-    run_dir = _run_compare(args, base, "demo")
-    out = demo_episode_gif(run_dir)
-    print(f"episode:       {out} (one mean-action episode of the Pre-RL policy, also in report.md)")
+    path = run_demo(_load_cfg(args, yaml.safe_load(demo.read_text())), quiet=args.quiet)
+    folder = path.parent
+    print(f"run directory: {folder.parent}")
+    print(f"demo report:   {path}")
+    print(f"full report:   {folder / 'report.md'}")
+    print(f"before/after:  {folder / 'before_after.gif'}")
     print(f"total:         {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_zoo(args: argparse.Namespace) -> int:
+    from adaptdrive import zoo
+
+    if args.zoo_command == "list":
+        print(zoo.format_list())
+    else:
+        print(zoo.card_markdown(zoo.load_card(args.name)), end="")
     return 0
 
 
@@ -234,6 +246,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     exp, theta, phi, _ = _init_from_args(args, "evaluate")
     try:
         groups = ["seen", "unseen"] if args.group == "all" else [args.group]
+        if not exp.taskset.group(groups[0]):
+            raise UserError(f"--group {args.group}: task set {exp.taskset.name!r} has no {args.group} tasks")
         tasks = [(g, t) for g in groups for t in exp.taskset.group(g)]
         rows = evaluate(exp, theta, phi, tasks, args.episodes, exp.cfg.seed, deterministic=not args.stochastic)
         exp.run.update_info(finished=True)
@@ -363,7 +377,7 @@ def cmd_config(args: argparse.Namespace) -> int:
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "meta-train": cmd_train, "pretrain": cmd_train, "adapt": cmd_adapt, "compare": cmd_compare,
     "evaluate": cmd_evaluate, "record": cmd_record, "report": cmd_report, "demo": cmd_demo,
-    "tasks": cmd_tasks, "config": cmd_config,
+    "tasks": cmd_tasks, "config": cmd_config, "zoo": cmd_zoo,
 }
 
 

@@ -503,38 +503,3 @@ def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str,
                                           "route_completion")}})
         exp.run.log({"kind": "eval", "seed": seed, **rows[-1]})
     return rows
-
-
-def demo_episode_gif(run_dir: str | Path, seed: int = 0) -> Path:
-    """Record one mean-action episode of a compare run's Pre-RL policy on its first seen task.
-
-    The GIF goes into the run's ``report/`` and ``report.md`` gets a section that shows it, with
-    the Pre-RL policy's mean-action evaluation results logged during training (when there are any).
-    """
-    import json
-
-    from adaptdrive.config import load_config
-    from adaptdrive.learn.policy import build_networks
-    from adaptdrive.record import record_episode
-
-    run_dir = Path(run_dir)
-    cfg = load_config(run_dir / "config.yaml")
-    nets_cfg, state = checkpoint_config(str(run_dir / "checkpoints" / f"pretrain-seed{seed}.pt"), cfg)
-
-    theta, _, _ = load_init(state, build_networks(nets_cfg.env.obs_shape, nets_cfg.model, seed=seed), seed)
-    task = load_taskset(cfg.tasks).seen[0]
-    out = record_episode(nets_cfg, nets_cfg.model, theta, task, run_dir / "report" / "episode.gif",
-                         max_steps=task.horizon, seed=seed)
-    evals = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if '"eval-summary"' in ln]
-    lines = ["", "## One episode of the Pre-RL policy (mean action)", "",
-             f"Task `{task.name}`, after pretraining; the frames are MetaDrive's top-down drawing.", "",
-             "![one episode](episode.gif)", ""]
-    if evals:
-        lines += ["Mean-action evaluation on the seen tasks during training (one episode per task):", "",
-                  "| phase | env steps | success | route completion | off road | collision |", "|---|---|---|---|---|---|"]
-        lines += [f"| {e['phase']}{' (after one inner step)' if e.get('adapted') else ''} | {e['env_steps']} | "
-                  f"{e['success_rate']:.2f} | {e['route_completion']:.2f} | {e['off_road_rate']:.2f} | "
-                  f"{e['collision_rate']:.2f} |" for e in evals]
-    report = run_dir / "report" / "report.md"
-    report.write_text(report.read_text() + "\n".join(lines) + "\n")
-    return out

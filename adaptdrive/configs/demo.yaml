@@ -1,17 +1,21 @@
-# `adaptdrive demo` / `make demo`: a small but real compare on the embedded default (MetaDrive,
-# urban suite), in the regime where the agents learn to drive (configs/learning.yaml: the lidar/
-# state observation with MLPs, GAE targets, Pre-RL reusing each batch PPO-style, MetaDrive's
-# terminal reward values): meta-trains (50k env steps), pretrains on the same budget, adapts
-# Meta-RL, Pre-RL and Rand-RL on 2 unseen and 2 seen tasks, writes the report, and records one
-# mean-action episode of the Pre-RL policy on a seen task as a GIF into it. Measured 6 min 5 s on
-# the 2-core machine (2026-12-16, quiet, venv present; README).
+# `adaptdrive demo` / `make demo` (adaptdrive/demo.py): the shipped agents (adaptdrive/zoo) on a condition
+# they never trained on. Records the shown agent before adaptation, adapts Meta-RL, Pre-RL (the zoo's
+# agents; one the zoo lacks is reported missing) and Rand-RL on it, records it after, writes demo.md and
+# the run's report. The agents bring their observation, networks and env settings; this file sets the
+# condition, the test-time rule and the seeds. Wall time: docs/benchmarks.md ("demo").
 tasks: urban
-seeds: [0]
-env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}
-sampler: {kind: process, num_workers: 2, learn_threads: 1}
-inner: {advantage: gae, gae_lambda: 0.95, segment_steps: 256}
-meta: {meta_batch: 2, iterations: 100000, env_step_budget: 50000}
-pretrain: {tasks_per_iteration: 2, segment_steps: 512, epochs: 10, minibatches: 16, clip_ratio: 0.2}
-adapt: {steps: 1500, steps_per_update: 20, lr: 0.02, critic_lr: 0.01, max_kl: 0.01, tasks_per_group: 2,
-        groups: [unseen, seen]}
-run: {root: runs, eval_every: 25}
+# One stream per method and seed; the agents are the same checkpoint in every seed, Rand-RL a new random init.
+seeds: [0, 1, 2]
+demo:
+  task: unseen-ice-fog
+  meta_agent: zoo:meta-urban
+  pre_agent: zoo:pre-urban
+  show: [meta, pre]
+sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 1}
+# Today's test-time rule (the paper run's, configs/paper-embedded.yaml): the inner rule (SGD, alpha 0.1 /
+# omega 0.05 on 256 transitions) scaled by the batch ratio 20 / 256, inside a KL trust region of 0.01 per
+# update; GAE(0.95) with the zoo agents' discount 0.995.
+inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.995, segment_steps: 256}
+adapt: {steps: 6000, steps_per_update: 20, lr: 0.0078, critic_lr: 0.0039, max_kl: 0.01,
+        eval_at: [0, 100, 300], eval_episodes: 1}
+run: {root: runs}

@@ -236,3 +236,91 @@ def card_markdown(card: Mapping[str, Any]) -> str:
 def _first_unseen(card: Mapping[str, Any]) -> str:
     tasks = [t["task"] for t in (card.get("evaluation") or {}).get("tasks", []) if t.get("group") == "unseen"]
     return tasks[0] if tasks else "TASK"
+
+
+# ---------------------------------------------------------------------------- making agents
+def _recorded_command(command: str | None) -> str | None:
+    """The command line inside run.json's ``"PHASE (adaptdrive ...)"`` (the text as is otherwise)."""
+    if command and command.endswith(")") and " (" in command:
+        return command.split(" (", 1)[1][:-1]
+    return command
+
+
+def card_from_run(run_dir: str | Path, phase: str, seed: int, name: str, *, summary: str = "",
+                  wall_note: str = "machine load not recorded") -> tuple[dict[str, Any], dict[str, Any]]:
+    """A card (without its measured ``evaluation``) and the slimmed checkpoint of a finished training run.
+
+    Read from the run directory: the checkpoint ``checkpoints/<phase>-seed<seed>.pt`` (config, env
+    steps, iterations, wall time of the training iterations), ``run.json`` (command, commit, date,
+    machine, versions) and ``metrics.jsonl`` (the evaluations during training: their time and the
+    last one's result).
+
+    Raises:
+        UserError: no such checkpoint, or the run has not finished (its last checkpoint is not final).
+    """
+    import datetime as dt
+
+    from adaptdrive.rundir import RunDir, load_checkpoint_file
+
+    run = RunDir.open(run_dir, tensorboard=False) if Path(run_dir, "run.json").exists() else None
+    if run is None:
+        raise UserError(f"{run_dir} is not an adaptdrive run directory (no run.json)")
+    info = run.info()
+    if not info.get("finished"):
+        raise UserError(f"run {run_dir} has not finished: its checkpoint may not be the final one")
+    path = run.checkpoint_path(phase, seed)
+    state = load_checkpoint_file(path)
+    if state.get("phase") != phase:
+        raise UserError(f"{path} is a {state.get('phase')!r} checkpoint, not {phase!r}")
+    evals = [r for r in run.rows() if r.get("kind") == "eval-summary" and r.get("phase") == phase
+             and r.get("seed") == seed and r.get("iteration", 0) <= state["iteration"]]
+    own = [r for r in evals if bool(r.get("adapted")) == (phase == "meta-train")]
+    start = dt.datetime.strptime(info["date"], "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=dt.timezone.utc)
+    elapsed = path.stat().st_mtime - start.timestamp()
+    machine = info.get("machine") or {}
+    training = {
+        "command": _recorded_command(info.get("command")), "git_commit": info.get("git_commit"),
+        "date": info.get("date"), "seed": seed, "versions": info.get("versions"), "machine": machine,
+        "machine_summary": f"{machine.get('cpu_count')} cores, {machine.get('platform')}",
+        "env_steps": state["env_steps"], "iterations": state["iteration"], "wall_s": round(float(state["wall_s"]), 1),
+        "eval_s": round(sum(float(r.get("eval_s") or 0.0) for r in evals), 1),
+        "elapsed_s": round(elapsed, 1), "wall_note": wall_note,
+        "final_eval": ({k: own[-1].get(k) for k in ("iteration", "env_steps", "success_rate", "route_completion",
+                                                    "episodes")} if own else None),
+        "run_dir": str(run_dir)}
+    card = {"card_version": CARD_VERSION, "name": name, "method": METHOD_OF_PHASE[phase], "phase": phase,
+            "summary": summary, "config": state["config"], "training": training}
+    return card, slim_state(state)
+
+
+def write_agent(name: str, card: dict[str, Any], state: Mapping[str, Any]) -> Path:
+    """Write agent ``name`` (checkpoint, card.json with the checkpoint's hash and size, README.md) into the zoo.
+
+    Returns:
+        The agent's folder.
+    """
+    import io
+
+    import torch
+
+    from adaptdrive.rundir import atomic_write_bytes
+
+    folder = zoo_dir() / name
+    buf = io.BytesIO()
+    torch.save(dict(state), buf)
+    atomic_write_bytes(folder / CHECKPOINT, buf.getvalue())
+    card["checkpoint"] = {"file": CHECKPOINT, "bytes": (folder / CHECKPOINT).stat().st_size,
+                          "sha256": file_sha256(folder / CHECKPOINT),
+                          "note": "an ordinary adaptdrive checkpoint whose Adam moments were dropped "
+                                  "(acting and adapting never read them; resuming training would restart them)"}
+    write_card(name, card)
+    return folder
+
+
+def write_card(name: str, card: Mapping[str, Any]) -> None:
+    """Write card.json and README.md of agent ``name``."""
+    from adaptdrive.rundir import atomic_write_bytes
+
+    folder = zoo_dir() / name
+    atomic_write_bytes(folder / CARD, (json.dumps(card, indent=1) + "\n").encode())
+    atomic_write_bytes(folder / "README.md", card_markdown(card).encode())
