@@ -109,6 +109,35 @@ def _print_groups(evaluation: dict[str, Any], against: dict[str, Any] | None = N
               f"route {c['route_completion']:.2f}{was}")
 
 
+def figure(card: dict[str, Any], run_dir: str, out: Path) -> Path:
+    """The agent's training curves (from its run) beside its measured success per group (from its card)."""
+    import numpy as np
+
+    from adaptdrive.report.figures import GROUP_COLORS, new_figure, plot_training
+    from adaptdrive.report.load import read_run
+
+    rows, _ = read_run(Path(run_dir))
+    fig, axes = new_figure(3, width=4.6)
+    plot_training(axes[0, 0], axes[0, 1], rows, card["phase"])
+    ax = axes[0, 2]
+    groups = card["evaluation"]["groups"]
+    for i, (g, c) in enumerate(groups.items()):
+        ax.bar(i, 100 * c["success"], 0.7, color=GROUP_COLORS.get(g, "#999999"),
+               yerr=[[100 * (c["success"] - c["lo"])], [100 * (c["hi"] - c["success"])]], capsize=4)
+        ax.annotate(f"{c['successes']}/{c['n']}", (i, 100 * c["hi"]), ha="center", va="bottom", fontsize=7,
+                    xytext=(0, 2), textcoords="offset points")
+    ax.set_xticks(np.arange(len(groups)), list(groups), fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title(f"final policy, mean action, {card['evaluation']['episodes_per_task']} episode(s) per task\n"
+                 "(95 % Wilson interval; successes / episodes)", fontsize=9)
+    ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(f"zoo:{card['name']}: training ({card['training']['env_steps']:,} env steps) and measured success "
+                 "per task group", fontsize=10)
+    fig.savefig(out, dpi=110)
+    return out
+
+
 def cmd_add(args: argparse.Namespace) -> int:
     card, state = zoo.card_from_run(args.run, args.phase, args.seed, args.name, summary=args.summary,
                                     wall_note=args.wall_note)
@@ -119,6 +148,8 @@ def cmd_add(args: argparse.Namespace) -> int:
     out = write_result(f"zoo_{args.name}", {"agent": args.name, "evaluation": card["evaluation"],
                                             "training": card["training"]})
     card["evaluation"]["result_json"] = str(out.relative_to(Path(__file__).resolve().parent.parent))
+    png = figure(card, args.run, out.with_suffix(".png"))
+    card["evaluation"]["figure"] = str(png.relative_to(Path(__file__).resolve().parent.parent))
     zoo.write_card(args.name, card)
     _print_groups(card["evaluation"])
     problems = zoo.check_card(args.name)

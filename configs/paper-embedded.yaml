@@ -20,7 +20,7 @@
 # Pre-RL's own step sizes (3e-4 / 1e-3) inside the same trust region.
 # Meta-training does not run the test-time procedure (500 steps of 20 transitions): a second-order
 # meta-gradient through 500 inner steps is out of reach here; it meta-trains one inner step on 256
-# transitions, and the test-time step is that step scaled to 20 transitions (see README, v3).
+# transitions, and the test-time step is that step scaled to 20 transitions (see docs/results.md, v3).
 tasks: urban
 seeds: [0, 1, 2]
 env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}}

@@ -25,3 +25,14 @@ def test_readme_python_example_has_under_20_lines_and_runs(isolated) -> None:
     assert small.count("point") == 2 and "range(2)" in small
     out = isolated(small + "\nprint('@@RESULT ' + __import__('json').dumps({'updates': result.updates}))\n", timeout=300)
     assert out == [{"updates": 2}]
+
+
+def test_readme_is_a_short_guide_whose_links_resolve() -> None:
+    text = README.read_text()
+    assert len(text.splitlines()) <= 200, "the README is a user's guide: measurements go to docs/results.md"
+    targets = re.findall(r"\]\(([^)#\s]+)[^)]*\)", text)
+    local = [t for t in targets if not t.startswith(("http://", "https://"))]
+    assert local and all((README.parent / t).exists() for t in local), [t for t in local
+                                                                        if not (README.parent / t).exists()]
+    for doc in ("docs/results.md", "docs/benchmarks.md", "docs/architecture.md"):
+        assert doc in text

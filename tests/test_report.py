@@ -243,3 +243,47 @@ def test_json_safe() -> None:
     out = json_safe({("a", 1): [np.float64("nan"), np.int64(3), np.array([1.0, np.inf])], 5: np.bool_(True)})
     assert out == {"a|1": [None, 3, [1.0, None]], "5": True}
     json.dumps(out, allow_nan=False)
+
+
+def test_rolling_curve_hand_checked() -> None:
+    from adaptdrive.report.stats import make_grid, rolling_pair_curve
+
+    # Episodes end at 100, 200, 300, 400 with success 0, 1, 1, 0; window 2 -> rates 0, .5, 1, .5.
+    eps = [episode("pre", "unseen", "a", 0, 100 * (i + 1), 100, 0.0, s) for i, s in enumerate((0, 1, 1, 0))]
+    grid = make_grid(50, 500)
+    curve = rolling_pair_curve(eps, "success", grid, window=2)
+    assert np.isnan(curve[:2]).all()  # nothing ended before 100
+    np.testing.assert_allclose(curve[2:10], [0, 0, 0.5, 0.5, 1, 1, 0.5, 0.5])
+    assert curve[10] == 0.5  # 500 <= horizon 400 + 100
+    assert np.isnan(rolling_pair_curve(eps, "success", make_grid(50, 600), window=2)[-1])  # beyond it
+
+
+def test_rolling_curves_band_over_pairs_and_window() -> None:
+    from adaptdrive.report.stats import rolling_curves
+
+    rows = synth_rows(methods=("meta",), groups=("unseen",), seeds=(0, 1), tasks=2, steps=4000, length=100)
+    c = rolling_curves(rows, metric="success", grid_step=100, max_steps=4000)[("meta", "unseen")]
+    assert c["window"] == 8 and c["n_pairs"] == 4  # 40 episodes per pair -> 40 // 5
+    assert (c["lo"][np.isfinite(c["lo"])] >= 0).all() and (c["hi"][np.isfinite(c["hi"])] <= 1).all()
+    assert c["mean"][-1] > c["mean"][1]  # skill rises
+
+
+def test_wilson_interval() -> None:
+    from adaptdrive.report.stats import wilson_interval
+
+    lo, hi = wilson_interval(0, 8)
+    assert lo == 0.0 and 0.30 < hi < 0.33  # never [0, 0] at 0 / n
+    lo, hi = wilson_interval(7, 8)
+    assert 0.52 < lo < 0.53 and 0.97 < hi < 0.98
+    assert all(math.isnan(x) for x in wilson_interval(0, 0))
+
+
+def test_report_from_results_json_alone(full_run: tuple[Path, Path], tmp_path: Path) -> None:
+    run, _ = full_run
+    published = tmp_path / "published"
+    published.mkdir()
+    (published / "results.json").write_text((run / "report" / "results.json").read_text())
+    path = build_report(published, tmp_path / "figs")
+    assert path.name == "figures.md"
+    for name in ("fig1_success.png", "fig1_reward.png", "fig2_seen_unseen.png", "fewshot.png"):
+        assert (tmp_path / "figs" / name).stat().st_size > 0 and f"]({name})" in path.read_text()

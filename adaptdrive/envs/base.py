@@ -88,7 +88,7 @@ class EnvConfig:
                        "MetaDrive: 259-d lidar/state; not on carla)")
     speed_bar: bool = field(True, doc="topdown: draw the ego's speed as a bar in the past-positions channel")
     terminate_off_road: bool = field(True, doc="end the episode when the car leaves the road (paper: only at the "
-                                               "target or on a collision; see README 'Episode end and reward')")
+                                               "target or on a collision; see docs/architecture.md 'Observations, episode end and reward')")
     obs_size: Literal[64, 84] = field(64, doc="top-down observation side in pixels")
     frame_stack: int = field(3, doc="number of traffic frames stacked in the observation", ge=1, le=8)
     top_down_distance: float = field(30.0, doc="top-down view: metres from the ego to the view's edge (MetaDrive's 'distance' is a radius: "

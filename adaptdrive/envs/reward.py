@@ -15,7 +15,7 @@ target or on a collision; adaptdrive also ends them off road by default
 (``EnvConfig.terminate_off_road``): MetaDrive has no drivable ground beyond the sidewalk, and with
 the paper's *change*-of-overlap terms a car that stays off road pays nothing more after the step it
 left the road, so a continuing off-road episode is only wasted samples. ``off_road`` prices that
-end where a user wants it priced (see README "Episode end and reward").
+end where a user wants it priced (see docs/architecture.md, "Observations, episode end and reward").
 """
 
 from __future__ import annotations

@@ -39,7 +39,7 @@ from pathlib import Path
 
 from adaptdrive.errors import UserError
 from adaptdrive.report.claims import claim1, claim2, decide, generalization_gaps
-from adaptdrive.report.figures import color, make_figures
+from adaptdrive.report.figures import color, figures_from_results, make_figures
 from adaptdrive.report.load import (
     GROUPS,
     LABELS,
@@ -87,8 +87,13 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
 
     Raises:
         UserError: The directory has no metrics.jsonl or no adaptation episodes.
+
+    A directory with a results.json but no metrics.jsonl (a published result whose run directory is
+    gone) gets the figures the summary allows and a ``figures.md`` listing them (its path is returned).
     """
     run_dir = Path(run_dir)
+    if not (run_dir / "metrics.jsonl").is_file() and (run_dir / "results.json").is_file():
+        return _report_from_results(run_dir, Path(out_dir) if out_dir is not None else run_dir / "report")
     rows, notes = read_run(run_dir)
     if not adapt_episodes(rows):
         raise UserError(f"{run_dir}: metrics.jsonl has no adaptation episodes (rows with kind='episode', "
@@ -108,3 +113,23 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
     report = out / "report.md"
     report.write_text(render_markdown(summary, figures, run_dir, notes))
     return report
+
+
+def _report_from_results(run_dir: Path, out: Path) -> Path:
+    """Figures from ``run_dir/results.json`` alone, and figures.md listing them."""
+    import json
+
+    try:
+        summary = json.loads((run_dir / "results.json").read_text())
+        out.mkdir(parents=True, exist_ok=True)
+    except (OSError, json.JSONDecodeError) as err:
+        raise UserError(f"{run_dir / 'results.json'} cannot be read, or {out} written: {err}") from None
+    made = figures_from_results(summary, out)
+    lines = [f"# Figures of {run_dir} (from its results.json)", "",
+             "The run directory's metrics.jsonl is not here, so only the figures the summary allows are drawn "
+             "(no rolling-window curves, no training curves) and the tables stay in its own report.md.", ""]
+    for name, caption in made.items():
+        lines += [f"![{caption}]({name})", "", f"*{caption}.*", ""]
+    path = out / "figures.md"
+    path.write_text("\n".join(lines))
+    return path

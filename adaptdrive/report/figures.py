@@ -40,7 +40,7 @@ def color(method: str) -> str:
     return COLORS.get(method, "#7f7f7f")
 
 
-def _new_figure(ncols: int, nrows: int = 1, width: float = 4.8, height: float = 3.6,
+def new_figure(ncols: int, nrows: int = 1, width: float = 4.8, height: float = 3.6,
                 sharey: bool | str = False) -> tuple[Any, Any]:
     """A pyplot-free Agg figure (safe alongside other code using pyplot) and its axes array."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -63,11 +63,11 @@ def _window_text(curves: Mapping[Key, Mapping[str, Any]]) -> str:
     return str(ws[0]) if len(ws) == 1 else f"{ws[0]}-{ws[-1]}"
 
 
-def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], ylabel: str, scale: float, what: str,
+def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], ylabel: str, scale: float, title: str,
                     path: Path) -> None:
     """One panel per group; per method the mean rolling curve over pairs and its light 95 % band."""
     groups = ordered({g for _, g in curves}, GROUPS)
-    fig, axes = _new_figure(len(groups), sharey=True)
+    fig, axes = new_figure(len(groups), sharey=True)
     for ax, group in zip(axes[0], groups, strict=True):
         for method in ordered({m for m, g in curves if g == group}, METHODS):
             c = curves[(method, group)]
@@ -83,8 +83,7 @@ def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], ylabel: str, scale:
     axes[0, 0].set_ylabel(ylabel)
     if scale == 100.0:
         axes[0, 0].set_ylim(-2, 102)
-    fig.suptitle(f"{what} during test-time adaptation: each stream's rolling mean over its last "
-                 f"{_window_text(curves)} episodes, mean over (task, seed) pairs, 95 % band", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=110)
 
 
@@ -117,7 +116,7 @@ def _fig_seen_unseen(summary: Mapping[str, Any], path: Path) -> bool:
     if len(groups) < 2 or not panels:
         return False
     methods = ordered({m for *_, cells in panels for m, _ in cells}, METHODS)
-    fig, axes = _new_figure(len(panels), width=max(4.2, 1.3 * len(methods) + 1.5))
+    fig, axes = new_figure(len(panels), width=max(4.2, 1.3 * len(methods) + 1.5))
     width = 0.8 / len(groups)
     for ax, (title, ylabel, scale, cells) in zip(axes[0], panels, strict=True):
         for j, group in enumerate(groups):
@@ -176,7 +175,7 @@ def _fig_few_shot(summary: Mapping[str, Any], path: Path) -> bool:
     if not maps:
         return False
     rows0 = len(_heat_rows(maps[0][1], maps[0][2])[0])
-    fig, axes = _new_figure(len(maps), width=5.2, height=0.45 * rows0 + 1.6)
+    fig, axes = new_figure(len(maps), width=5.2, height=0.45 * rows0 + 1.6)
     image = None
     for ax, (title, table, value) in zip(axes[0], maps, strict=True):
         rows, ks, vals, ns = _heat_rows(table, value)
@@ -231,7 +230,7 @@ def _fig_training(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
         return False
     phases = sorted(its)
     nrows = 2 if any(evals.get(p) for p in phases) else 1
-    fig, axes = _new_figure(len(phases), nrows)
+    fig, axes = new_figure(len(phases), nrows)
     for col, phase in enumerate(phases):
         _return_panel(axes[0, col], phase, its[phase])
         if nrows == 2:
@@ -239,6 +238,13 @@ def _fig_training(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
     fig.suptitle("Training curves per seed", fontsize=10)
     fig.savefig(path, dpi=110)
     return True
+
+
+def plot_training(ax_return: Any, ax_eval: Any, rows: Sequence[Mapping[str, Any]], phase: str) -> None:
+    """The training figure's two panels of one phase on given axes (for figures of other scripts)."""
+    its, evals = _training_data(rows)
+    _return_panel(ax_return, phase, its.get(phase) or {})
+    _eval_panel(ax_eval, phase, evals.get(phase) or {})
 
 
 def _seed_order(by_seed: Mapping[Any, Any]) -> list[Any]:
@@ -304,7 +310,9 @@ def make_figures(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], 
     for name, metric, ylabel, scale, what in (("fig1_success.png", "success", "success rate (%)", 100.0, "Success rate"),
                                               ("fig1_reward.png", "reward", "episode reward", 1.0, "Episode reward")):
         curves = rolling_curves(rows, metric=metric, **kw)
-        _fig_adaptation(curves, ylabel, scale, what, out / name)
+        _fig_adaptation(curves, ylabel, scale, f"{what} during test-time adaptation: each stream's rolling mean "
+                        f"over its last {_window_text(curves)} episodes, mean over (task, seed) pairs, 95 % band",
+                        out / name)
         groups = ", ".join(ordered({g for _, g in curves}, GROUPS))
         made[name] = (f"{what} against adaptation env steps, rolling mean of each stream's last "
                       f"{_window_text(curves)} episodes, one panel per group: {groups} ({n_pairs})")
@@ -326,3 +334,30 @@ def _pairs_text(summary: Mapping[str, Any]) -> str:
         return "no pairs"
     n = str(ns[0]) if len(ns) == 1 else f"{ns[0]}-{ns[-1]}"
     return f"n = {n} (task, seed) pairs per method and group"
+
+
+def figures_from_results(summary: Mapping[str, Any], out: Path) -> dict[str, str]:
+    """The figures a ``results.json`` alone allows (a run directory whose metrics.jsonl is gone).
+
+    The bars and heat maps are the same as :func:`make_figures` draws; the adaptation curves are the
+    binned means over pairs that results.json keeps (no episodes, so no rolling window), and there
+    is no training figure (it needs the iteration rows).
+    """
+    made = {}
+    n_pairs = _pairs_text(summary)
+    for name, key, ylabel, scale, what in (("fig1_success.png", "success_curve", "success rate (%)", 100.0,
+                                            "Success rate"),
+                                           ("fig1_reward.png", "curve", "episode reward", 1.0, "Episode reward")):
+        curves = {(m, g): {**{k: np.array([_num(v) for v in st["pooled"][key][k]]) for k in ("grid", "mean", "lo", "hi")},
+                           "n_pairs": st["pooled"]["n_pairs"]}
+                  for m, gs in (summary.get("adaptation") or {}).items() for g, st in gs.items()}
+        if curves:
+            _fig_adaptation(curves, ylabel, scale, f"{what} during test-time adaptation: mean over (task, seed) pairs "
+                            "of each pair's binned episodes (from results.json: no rolling window), 95 % band",
+                            out / name)
+            made[name] = f"{what} against adaptation env steps, binned, one panel per group ({n_pairs})"
+    if _fig_seen_unseen(summary, out / "fig2_seen_unseen.png"):
+        made["fig2_seen_unseen.png"] = f"Seen vs unseen tasks per method, bars with 95 % intervals ({n_pairs})"
+    if _fig_few_shot(summary, out / "fewshot.png"):
+        made["fewshot.png"] = f"Success after k test-time updates, heat map per method and group ({n_pairs})"
+    return made
