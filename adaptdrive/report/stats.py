@@ -188,13 +188,17 @@ def adaptation_curves(rows: Iterable[Mapping[str, Any]], *, metric: str = "rewar
         maps (task, seed) to that pair's curve and ``n`` counts the pairs present at each grid point.
         lo/hi are NaN where fewer than two pairs are present.
     """
-    eps = adapt_episodes(rows)
-    if not eps:
-        return {}
-    if max_steps is None:
-        max_steps = int(max(e["env_steps"] for e in eps))
-    grid = make_grid(grid_step, max_steps)
+    eps, grid = _episodes_and_grid(rows, grid_step, max_steps)
     return {k: aggregate_curves(pairs, metric, grid, grid_step) for k, pairs in group_pairs(eps, seeds).items()}
+
+
+def _episodes_and_grid(rows: Iterable[Mapping[str, Any]], grid_step: int,
+                       max_steps: int | None) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """The adaptation episodes and the curves' grid (up to ``max_steps``, default the largest env_steps)."""
+    eps = adapt_episodes(rows)
+    if max_steps is None:
+        max_steps = int(max((e["env_steps"] for e in eps), default=1))
+    return eps, make_grid(grid_step, max_steps)
 
 
 def _pair_auc(eps: Sequence[Mapping[str, Any]], max_steps: int, grid_step: int,
@@ -420,12 +424,7 @@ def rolling_curves(rows: Iterable[Mapping[str, Any]], *, metric: str = "reward",
         ``{(method, group): {"grid", "mean", "lo", "hi", "n", "pairs", "n_pairs", "window"}}`` as
         :func:`adaptation_curves` (``n`` = pairs present at each grid point).
     """
-    eps = adapt_episodes(rows)
-    if not eps:
-        return {}
-    if max_steps is None:
-        max_steps = int(max(e["env_steps"] for e in eps))
-    grid = make_grid(grid_step, max_steps)
+    eps, grid = _episodes_and_grid(rows, grid_step, max_steps)
     out = {}
     for key, pairs in group_pairs(eps).items():
         w = window or rolling_window(pairs)
