@@ -158,7 +158,7 @@ class RunConfig:
 class DemoConfig:
     """``adaptdrive demo``: a shipped agent on a condition it never trained on, before and after adaptation."""
 
-    task: str = field("unseen-ice-fog", doc="the condition: a task of `tasks` outside its seen group")
+    task: str = field("unseen-heavy-night", doc="the condition: a task of `tasks` outside its seen group")
     meta_agent: str = field("zoo:meta-urban", doc="Meta-RL agent (zoo:NAME or a checkpoint; empty: none); a "
                                                   "zoo name the zoo lacks is reported as missing, not replaced")
     pre_agent: str = field("zoo:pre-urban", doc="Pre-RL agent (zoo:NAME or a checkpoint; empty: none)")

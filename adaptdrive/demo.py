@@ -285,8 +285,7 @@ def demo_markdown(cfg: ExperimentConfig, task: DrivingTask, group: str, agents: 
              f"One mean-action episode of the {label(shown)} policy, same episode seed: before adaptation it "
              f"{_outcome_text(before, task.horizon)}; after {a.steps:,} env steps of adaptation "
              f"({updates} accepted updates, seed {cfg.seeds[0]}'s stream) it {_outcome_text(after, task.horizon)}. "
-             "Separately: "
-             "[before.gif](before.gif), [after.gif](after.gif).", "",
+             "The two episodes alone: `before.gif` and `after.gif` beside this file.", "",
              "## Zero-shot against adapted success", "",
              f"Each method adapts on this one task in {seeds} stream(s) (one per seed: the agents are the same "
              f"checkpoint in each, Rand-RL a new random init), {a.steps:,} env steps each at {a.steps_per_update} "

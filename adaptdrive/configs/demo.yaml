@@ -7,7 +7,7 @@ tasks: urban
 # One stream per method and seed; the agents are the same checkpoint in every seed, Rand-RL a new random init.
 seeds: [0, 1, 2]
 demo:
-  task: unseen-ice-fog
+  task: unseen-heavy-night
   meta_agent: zoo:meta-urban
   pre_agent: zoo:pre-urban
   show: [meta, pre]

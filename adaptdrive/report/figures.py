@@ -52,6 +52,13 @@ def new_figure(ncols: int, nrows: int = 1, width: float = 4.8, height: float = 3
     return fig, axes
 
 
+def _suptitle(fig: Any, text: str) -> None:
+    """A figure title wrapped to the figure's width (about 13 characters per inch at this size)."""
+    import textwrap
+
+    fig.suptitle(textwrap.fill(text, max(40, int(fig.get_figwidth() * 13))), fontsize=10)
+
+
 def _num(x: Any) -> float:
     """A float from a summary value (None and non-numbers -> NaN; results.json writes NaN as null)."""
     return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) else math.nan
@@ -83,7 +90,7 @@ def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], ylabel: str, scale:
     axes[0, 0].set_ylabel(ylabel)
     if scale == 100.0:
         axes[0, 0].set_ylim(-2, 102)
-    fig.suptitle(title, fontsize=10)
+    _suptitle(fig, title)
     fig.savefig(path, dpi=110)
 
 
@@ -137,8 +144,8 @@ def _fig_seen_unseen(summary: Mapping[str, Any], path: Path) -> bool:
         ax.set_title(title, fontsize=9)
         ax.grid(alpha=0.3, axis="y")
         ax.legend(fontsize=7, title="group", title_fontsize=7)
-    fig.suptitle("Seen vs unseen tasks, per method: mean over (task, seed) pairs with 95 % intervals "
-                 "(n = pairs per bar)", fontsize=10)
+    _suptitle(fig, "Seen vs unseen tasks, per method: mean over (task, seed) pairs with 95 % intervals "
+                   "(n = pairs per bar)")
     fig.savefig(path, dpi=110)
     return True
 
@@ -190,8 +197,8 @@ def _fig_few_shot(summary: Mapping[str, Any], path: Path) -> bool:
         ax.set_xlabel("test-time updates k")
         ax.set_title(title, fontsize=9)
     fig.colorbar(image, ax=axes[0].tolist(), label="success (%)", shrink=0.9)
-    fig.suptitle("Success after k test-time updates, mean over (task, seed) pairs (n per cell; – : no pair got there)",
-                 fontsize=10)
+    _suptitle(fig, "Success after k test-time updates, mean over (task, seed) pairs (n per cell; – : no pair got "
+                   "there)")
     fig.savefig(path, dpi=110)
     return True
 
@@ -235,7 +242,7 @@ def _fig_training(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
         _return_panel(axes[0, col], phase, its[phase])
         if nrows == 2:
             _eval_panel(axes[1, col], phase, evals.get(phase) or {})
-    fig.suptitle("Training curves per seed", fontsize=10)
+    _suptitle(fig, "Training curves per seed")
     fig.savefig(path, dpi=110)
     return True
 

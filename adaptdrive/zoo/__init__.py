@@ -14,8 +14,9 @@ the cards; ``python benchmarks/zoo.py add NAME --run RUN_DIR`` makes an agent fr
 training run and measures its card, ``measure NAME`` re-measures it, ``reproduce NAME`` prints
 (or runs) the training command that made it.
 
-This module reads files only: it imports nothing of adaptdrive but ``errors`` (torch only to slim
-a checkpoint), so the run directory code can resolve ``zoo:`` names without an import cycle.
+At module level this imports nothing of adaptdrive but ``errors``, so the run directory code can
+resolve ``zoo:`` names without an import cycle; the functions that read or write checkpoints import
+``rundir`` (and torch) when called.
 """
 
 from __future__ import annotations
@@ -195,8 +196,8 @@ def card_markdown(card: Mapping[str, Any]) -> str:
     env = cfg.get("env") or {}
     lines = [f"# zoo:{name}", "", card.get("summary", ""), "",
              f"- Method: {LABELS.get(card.get('method', ''), card.get('method'))} (phase `{card.get('phase')}`), "
-             f"tasks `{cfg.get('tasks')}`, observation `{env.get('observation')}`, "
-             f"model {json.dumps(cfg.get('model'))}",
+             f"tasks `{cfg.get('tasks')}`, observation `{env.get('observation')}`, {_model_text(cfg)}; "
+             f"seed {tr.get('seed')}; the whole resolved config is in card.json",
              f"- Trained by: `{tr.get('command')}`",
              f"- Code: commit `{tr.get('git_commit')}`, {tr.get('date')}; machine {tr.get('machine_summary')}",
              f"- Env steps: {tr.get('env_steps', 0):,} in {tr.get('iterations')} iterations; wall time "
@@ -231,6 +232,16 @@ def card_markdown(card: Mapping[str, Any]) -> str:
               f"python benchmarks/zoo.py reproduce {name}    # print the training command (--run: run it)",
               "```", ""]
     return "\n".join(lines)
+
+
+def _model_text(cfg: Mapping[str, Any]) -> str:
+    """'MLP 256x256 (tanh), initial action noise exp(-1.5)' or the CNN's layers."""
+    model = cfg.get("model") or {}
+    if (cfg.get("env") or {}).get("observation") == "state":
+        net = f"MLP {'x'.join(str(w) for w in model.get('mlp_hidden', []))} (tanh)"
+    else:
+        net = f"CNN channels {model.get('channels')}, hidden {model.get('hidden')}"
+    return f"{net}, initial log std {model.get('init_log_std')}"
 
 
 def _first_unseen(card: Mapping[str, Any]) -> str:
@@ -287,7 +298,7 @@ def card_from_run(run_dir: str | Path, phase: str, seed: int, name: str, *, summ
         "elapsed_s": round(elapsed, 1), "wall_note": wall_note,
         "final_eval": ({k: own[-1].get(k) for k in ("iteration", "env_steps", "success_rate", "route_completion",
                                                     "episodes")} if own else None),
-        "run_dir": str(run_dir)}
+        "run_dir": str(Path(state["config"]["run"]["root"]) / Path(run_dir).name)}
     card = {"card_version": CARD_VERSION, "name": name, "method": METHOD_OF_PHASE[phase], "phase": phase,
             "summary": summary, "config": state["config"], "training": training}
     return card, slim_state(state)
