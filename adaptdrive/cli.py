@@ -22,7 +22,7 @@ HELP_KEYS = {
     "compare": ("tasks", "seeds", "device", "env.", "sampler.", "model.", "inner.", "meta.", "pretrain.", "adapt.", "run."),
     "evaluate": ("tasks", "seed", "env.", "sampler."),
     "record": ("tasks", "seed", "env."),
-    "demo": ("tasks", "seeds", "meta.", "adapt."),
+    "demo": ("tasks", "seeds", "demo.", "adapt.", "inner."),
 }
 
 
@@ -68,15 +68,17 @@ def build_parser() -> argparse.ArgumentParser:
     cmd("meta-train", "MAML meta-training (eq. 5-9) on the seen tasks; writes a checkpoint.", resume=True)
     cmd("pretrain", "Pre-RL: the same actor-critic trained across the seen tasks (needs pretrain.env_step_budget).", resume=True)
     p = cmd("adapt", "Test-time adaptation of a checkpoint (or of a random init) on a task group; adaptation curves.")
-    p.add_argument("--checkpoint", default=None, help="meta-train or pretrain checkpoint (default: random init = Rand-RL)")
+    p.add_argument("--checkpoint", default=None, help="meta-train or pretrain checkpoint, or zoo:NAME for a shipped agent "
+                                                      "(adaptdrive zoo list; default: random init = Rand-RL)")
     cmd("compare", "Meta-train + pretrain + random on the same budget, adapt all three on unseen and seen tasks, report.", resume=True)
     p = cmd("evaluate", "No learning: success rate, reward and infractions of a checkpoint per task.")
-    p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate (default: random init)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate, or zoo:NAME (default: random init)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per task (default: 3)")
-    p.add_argument("--group", choices=["seen", "unseen", "all"], default="all", help="task group (default: all)")
+    p.add_argument("--group", choices=["seen", "unseen", "validation", "sampled", "all"], default="all",
+                   help="task group (default: all = seen and unseen)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean (default: mean)")
     p = cmd("record", "Record an episode as an animated GIF (or MP4) of the top-down view with reward terms overlaid.")
-    p.add_argument("--checkpoint", default=None, help="checkpoint to drive with (default: random init)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint to drive with, or zoo:NAME (default: random init)")
     p.add_argument("--task", default=None, help="task name (default: the first unseen task)")
     p.add_argument("--out", default="episode.gif", help="output file, .gif or .mp4 (default: episode.gif)")
     p.add_argument("--max-steps", type=int, default=300, help="stop after this many steps (default: 300)")
@@ -84,7 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Rebuild figures, tables and report.md from a run directory.")
     p.add_argument("run_dir", help="run directory")
     p.add_argument("--out", default=None, help="output folder (default: RUN_DIR/report)")
-    cmd("demo", "Small end-to-end compare on the embedded default (MetaDrive): meta-train, pretrain, adapt, report.", resume=True)
+    cmd("demo", "A shipped agent on a condition it never trained on: GIF before, test-time adaptation of Meta-RL, "
+                "Pre-RL and Rand-RL, GIF after, report (adaptdrive/configs/demo.yaml).")
+    _add_zoo_parser(sub)
 
     t = sub.add_parser("tasks", help="Task suites: list, show, validate, sample, check.")
     tsub = t.add_subparsers(dest="tasks_command", metavar="ACTION", required=True)
@@ -102,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     _add_check_parser(tsub)
     sub.add_parser("config", help="list every config key with its doc and default")
     return parser
+
+
+def _add_zoo_parser(sub: Any) -> None:
+    z = sub.add_parser("zoo", help="Trained agents shipped with adaptdrive: list, show (use with --checkpoint zoo:NAME).")
+    zsub = z.add_subparsers(dest="zoo_command", metavar="ACTION", required=True)
+    zsub.add_parser("list", help="the agents with their measured success per group")
+    s = zsub.add_parser("show", help="an agent's model card")
+    s.add_argument("name", help="agent name (from adaptdrive zoo list)")
 
 
 def _add_check_parser(tsub: Any) -> None:
@@ -179,15 +191,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     import yaml
 
-    from adaptdrive.experiment import demo_episode_gif
+    from adaptdrive.demo import run_demo
 
     demo = Path(__file__).parent / "configs" / "demo.yaml"
-    base = yaml.safe_load(demo.read_text())
     t0 = time.perf_counter()
-    run_dir = _run_compare(args, base, "demo")
-    out = demo_episode_gif(run_dir)
-    print(f"episode:       {out} (one mean-action episode of the Pre-RL policy, also in report.md)")
+    path = run_demo(_load_cfg(args, yaml.safe_load(demo.read_text())), quiet=args.quiet)
+    folder = path.parent
+    print(f"run directory: {folder.parent}")
+    print(f"demo report:   {path}")
+    print(f"full report:   {folder / 'report.md'}")
+    print(f"before/after:  {folder / 'before_after.gif'}")
     print(f"total:         {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+def cmd_zoo(args: argparse.Namespace) -> int:
+    from adaptdrive import zoo
+
+    if args.zoo_command == "list":
+        print(zoo.format_list())
+    else:
+        print(zoo.card_markdown(zoo.load_card(args.name)), end="")
     return 0
 
 
@@ -228,6 +252,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     exp, theta, phi, _ = _init_from_args(args, "evaluate")
     try:
         groups = ["seen", "unseen"] if args.group == "all" else [args.group]
+        if not exp.taskset.group(groups[0]):
+            raise UserError(f"--group {args.group}: task set {exp.taskset.name!r} has no {args.group} tasks")
         tasks = [(g, t) for g in groups for t in exp.taskset.group(g)]
         rows = evaluate(exp, theta, phi, tasks, args.episodes, exp.cfg.seed, deterministic=not args.stochastic)
         exp.run.update_info(finished=True)
@@ -357,7 +383,7 @@ def cmd_config(args: argparse.Namespace) -> int:
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
     "meta-train": cmd_train, "pretrain": cmd_train, "adapt": cmd_adapt, "compare": cmd_compare,
     "evaluate": cmd_evaluate, "record": cmd_record, "report": cmd_report, "demo": cmd_demo,
-    "tasks": cmd_tasks, "config": cmd_config,
+    "tasks": cmd_tasks, "config": cmd_config, "zoo": cmd_zoo,
 }
 
 

@@ -264,21 +264,28 @@ class Experiment:
                 yield group, task
 
     def adapt(self, inits: dict[str, tuple[dict, dict]], seed: int, rules: dict[str, AdaptConfig] | None = None,
-              opt_states: dict[str, tuple[dict, dict]] | None = None) -> None:
+              opt_states: dict[str, tuple[dict, dict]] | None = None,
+              tasks: Sequence[tuple[str, DrivingTask]] | None = None) -> dict[tuple[str, str, str], Any]:
         """Test-time adaptation of each initialisation on every (group, task); logs episode rows.
 
         Units (method, group, task) run as parallel streams, as many at once as the sampler has
         envs (:func:`adaptdrive.learn.adapt.adapt_streams`); a chunk of units is one stage for
         ``--resume`` (chunks are laid out from the full unit list, so a resumed run replays them).
         ``rules`` gives a method (any label of ``inits``) its rule (default :meth:`adapt_rule`);
-        ``opt_states`` a checkpoint's Adam states, for rules with ``optimizer_state: checkpoint``.
+        ``opt_states`` a checkpoint's Adam states, for rules with ``optimizer_state: checkpoint``;
+        ``tasks`` (default: :meth:`adapt_tasks`) are the (group, task) pairs to adapt on.
+
+        Returns:
+            The :class:`~adaptdrive.learn.adapt.AdaptResult` of each unit this call ran, by
+            (method, group, task name); units a resumed run had done are not in it.
         """
         from adaptdrive.learn.adapt import adapt_streams
         from adaptdrive.learn.rules import describe_rule
 
         nets = self.networks(seed)
         rule_of = {m: (rules or {}).get(m) or self.adapt_rule(m) for m in inits}
-        units = [(m, g, t) for g, t in self.adapt_tasks() for m in inits]
+        units = [(m, g, t) for g, t in (self.adapt_tasks() if tasks is None else tasks) for m in inits]
+        done: dict[tuple[str, str, str], Any] = {}
         width = max(1, min(len(units), int(getattr(self.sampler, "num_envs", 1))))
         for ci in range(0, len(units), width):
             chunk = units[ci: ci + width]
@@ -320,8 +327,10 @@ class Experiment:
                 self.run.log({"kind": "adapt-stream", "phase": "adapt", "method": m, "seed": seed, "group": g,
                               "task": task.name, "rule": describe_rule(rule_of[m], self.cfg.inner),
                               **_stream_summary(res)})
+                done[(m, g, task.name)] = res
             self.run.add_compute("adapt", time.perf_counter() - t0, sum(r.env_steps for r in results))
             self.run.mark_done(*stages)
+        return done
 
     def adapt_rule(self, method: str) -> AdaptConfig:
         """The test-time update rule of ``method``.
@@ -588,38 +597,3 @@ def evaluate(exp: Experiment, theta: dict, phi: dict, tasks: Sequence[tuple[str,
                                           "route_completion")}})
         exp.run.log({"kind": "eval", "seed": seed, **rows[-1]})
     return rows
-
-
-def demo_episode_gif(run_dir: str | Path, seed: int = 0) -> Path:
-    """Record one mean-action episode of a compare run's Pre-RL policy on its first seen task.
-
-    The GIF goes into the run's ``report/`` and ``report.md`` gets a section that shows it, with
-    the Pre-RL policy's mean-action evaluation results logged during training (when there are any).
-    """
-    import json
-
-    from adaptdrive.config import load_config
-    from adaptdrive.learn.policy import build_networks
-    from adaptdrive.record import record_episode
-
-    run_dir = Path(run_dir)
-    cfg = load_config(run_dir / "config.yaml")
-    nets_cfg, state = checkpoint_config(str(run_dir / "checkpoints" / f"pretrain-seed{seed}.pt"), cfg)
-
-    theta, _, _ = load_init(state, build_networks(nets_cfg.env.obs_shape, nets_cfg.model, seed=seed), seed)
-    task = load_taskset(cfg.tasks).seen[0]
-    out = record_episode(nets_cfg, nets_cfg.model, theta, task, run_dir / "report" / "episode.gif",
-                         max_steps=task.horizon, seed=seed)
-    evals = [json.loads(ln) for ln in (run_dir / "metrics.jsonl").read_text().splitlines() if '"eval-summary"' in ln]
-    lines = ["", "## One episode of the Pre-RL policy (mean action)", "",
-             f"Task `{task.name}`, after pretraining; the frames are MetaDrive's top-down drawing.", "",
-             "![one episode](episode.gif)", ""]
-    if evals:
-        lines += ["Mean-action evaluation on the seen tasks during training (one episode per task):", "",
-                  "| phase | env steps | success | route completion | off road | collision |", "|---|---|---|---|---|---|"]
-        lines += [f"| {e['phase']}{' (after one inner step)' if e.get('adapted') else ''} | {e['env_steps']} | "
-                  f"{e['success_rate']:.2f} | {e['route_completion']:.2f} | {e['off_road_rate']:.2f} | "
-                  f"{e['collision_rate']:.2f} |" for e in evals]
-    report = run_dir / "report" / "report.md"
-    report.write_text(report.read_text() + "\n".join(lines) + "\n")
-    return out
