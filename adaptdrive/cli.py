@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = cmd("evaluate", "No learning: success rate, reward and infractions of a checkpoint per task.")
     p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate (default: random init)")
     p.add_argument("--episodes", type=int, default=3, help="episodes per task (default: 3)")
-    p.add_argument("--group", choices=["seen", "unseen", "all"], default="all", help="task group (default: all)")
+    p.add_argument("--group", choices=["seen", "unseen", "validation", "sampled", "heldout", "all"], default="all",
+                   help="task group (default: all = seen and unseen)")
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mean (default: mean)")
     p = cmd("record", "Record an episode as an animated GIF (or MP4) of the top-down view with reward terms overlaid.")
     p.add_argument("--checkpoint", default=None, help="checkpoint to drive with (default: random init)")
@@ -114,6 +115,10 @@ def _add_check_parser(tsub: Any) -> None:
     s.add_argument("--episodes", type=int, default=5, help="episodes per task (default: 5)")
     s.add_argument("--workers", type=int, default=0, help="worker processes (default: 0 = one per core)")
     s.add_argument("--tasks", nargs="+", default=None, metavar="NAME", help="only these tasks (default: all)")
+    s.add_argument("--groups", nargs="+", default=None, choices=["seen", "unseen", "validation", "sampled", "heldout"],
+                   help="only these groups (default: all)")
+    s.add_argument("--draws", type=int, default=100,
+                   help="episodes per family group, each on its own drawn map (default: 100)")
     s.add_argument("--seed", type=int, default=0, help="reset seed of each task's first episode (default: 0)")
     s.add_argument("--json", default=None, metavar="PATH", help="also write the per-task table here (default: none)")
 
@@ -301,8 +306,11 @@ def cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _extra_groups(ts: Any) -> str:
-    """", 4 validation, 4 sampled": the optional groups a task set has, for the one-line summaries."""
-    return "".join(f", {len(ts.group(g))} {g}" for g in ("validation", "sampled") if ts.group(g))
+    """", 4 validation, 4 sampled": the optional groups a task set has (and its families), for the one-line summaries."""
+    text = "".join(f", {len(ts.group(g))} {g}" for g in ("validation", "sampled", "heldout") if ts.group(g))
+    families = [f"{g}: {fam['count']} conditions" + (f" on map seeds {fam['pool']['seeds']}" if fam.get("pool") else "")
+                for g, fam in ts.families.items()]
+    return text + (f"; families {'; '.join(families)}" if families else "")
 
 
 def _tasks_check(args: argparse.Namespace) -> int:
@@ -323,24 +331,45 @@ def _tasks_check(args: argparse.Namespace) -> int:
         if err.path != "tasks":
             raise
         raise ConfigError("suite", args.suite, err.allowed) from None
+    if args.draws < 1:
+        raise UserError(f"--draws = {args.draws}: must be >= 1")
     taskcheck.require_reference_driver(ts, args.suite)
-    tasks = taskcheck.select_tasks(ts, args.tasks)
-    workers = min(args.workers or available_cpus(), len(tasks) * args.episodes)
+    tasks, families = _check_selection(ts, args, taskcheck)
+    jobs = len(tasks) * args.episodes + len(families) * args.draws
+    workers = min(args.workers or available_cpus(), jobs)
 
-    def progress(done: int, total: int, ti: int, ep: dict) -> None:
-        print(f"  [{done}/{total}] {tasks[ti][1].name}: {ep['end']} (route {ep['route_completion']:.2f}, "
+    def progress(done: int, total: int, task: Any, ep: dict) -> None:
+        where = f" map {ep['map_seed']} {ep.get('blocks') or ''}" if "map_seed" in ep else ""
+        print(f"  [{done}/{total}] {task.name}{where}: {ep['end']} (route {ep['route_completion']:.2f}, "
               f"{ep['length']} steps)", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
-    rows = taskcheck.check_tasks(tasks, args.episodes, workers, seed=args.seed, progress=progress)
+    rows = taskcheck.check_suite(tasks, families, episodes=args.episodes, draws=args.draws, workers=workers,
+                                 seed=args.seed, progress=progress)
     wall = time.perf_counter() - t0
     print(taskcheck.format_table(rows))
-    print(f"{args.episodes} episode(s) per task, {workers} worker(s), {wall:.0f} s")
+    print(f"{args.episodes} episode(s) per task, {args.draws} draw(s) per family, {workers} worker(s), {wall:.0f} s")
     if args.json:
-        meta = {"episodes": args.episodes, "seed": args.seed, "workers": workers, "wall_s": round(wall, 1)}
+        meta = {"episodes": args.episodes, "draws": args.draws, "seed": args.seed, "workers": workers,
+                "wall_s": round(wall, 1)}
         taskcheck.write_json(args.json, ts.name, rows, meta)
         print(f"wrote {args.json}")
     return 0
+
+
+def _check_selection(ts: Any, args: argparse.Namespace, taskcheck: Any) -> tuple[list, dict]:
+    """What ``tasks check`` drives: ``(group, task)`` pairs checked one by one, and the family groups.
+
+    Named tasks (``--tasks``) are checked one by one, even those of a family; otherwise a family
+    group is checked as one population of ``--draws`` episodes.
+    """
+    from adaptdrive.tasks import GROUPS
+
+    groups = args.groups or GROUPS
+    if args.tasks:
+        return [(g, t) for g, t in taskcheck.select_tasks(ts, args.tasks) if g in groups], {}
+    tasks = [(g, t) for g, t in ts.all_tasks() if g in groups and g not in ts.families]
+    return tasks, {g: ts.group(g) for g in ts.families if g in groups}
 
 
 def cmd_config(args: argparse.Namespace) -> int:

@@ -119,9 +119,10 @@ class AdaptConfig:
     max_kl: float = field(0.0, doc="trust region: largest mean KL(pi_old || pi_new) on the segment per test-time "
                                    "update, the policy step is shrunk to meet it (0: off)", ge=0)
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="optimizer at test time (sgd: the inner-loop rule itself)")
-    groups: list[Literal["unseen", "seen", "validation", "sampled"]] = field(
+    groups: list[Literal["unseen", "seen", "validation", "sampled", "heldout"]] = field(
         doc="task groups to adapt on (validation: the task set's validation tasks, for choosing hyperparameters "
-            "on tasks of neither evaluated group; sampled: its second unseen group, drawn by 'tasks sample')",
+            "on tasks of neither evaluated group; sampled: its second unseen group, drawn by 'tasks sample'; "
+            "heldout: seen-range conditions on held-out maps)",
         factory=lambda: ["unseen", "seen"])
     tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)
     seen_tasks: int = field(0, doc="tasks of the seen group to adapt on (0: as tasks_per_group)", ge=0)

@@ -13,6 +13,15 @@ task order. Episode ``i`` of every task resets with seed ``seed + i`` (the seed 
 and the view effects; map and traffic follow from the task), so the results do not depend on
 which worker ran an episode, nor on how many workers there are.
 
+**Families.** A group given as a family (hundreds of conditions, each drawing its map per
+episode from the group's pool) is checked as one population: ``draws`` episodes, the i-th on
+condition ``i mod count`` with reset seed ``seed + i`` (so every draw has its own map), and one row
+for the family: the feasible fraction (the share of draws the IDM driver finishes within the
+episode's horizon), how the others ended, and the drawn maps. The policy for a training draw the
+IDM driver cannot finish is *kept* (docs/tasks.md, "Feasibility"): each shipped family is at least
+:data:`FEASIBLE_SUCCESS` feasible, and held-out draws are never filtered, by the reference driver
+or by a learner.
+
 Only the ``metadrive`` backend has a reference driver; other task sets are refused.
 """
 
@@ -103,15 +112,21 @@ def drive_episode(env: Any, seed: int) -> dict[str, Any]:
     """One episode of the env's current task driven by the IDM expert.
 
     Returns:
-        ``end`` (one of :data:`END_KINDS`), ``success``, ``route_completion`` and ``length``.
+        ``end`` (one of :data:`END_KINDS`), ``success``, ``route_completion``, ``length`` and
+        ``seed``; and where the env reports them, the drawn ``map_seed`` and ``blocks``, the
+        ``route_length_m`` and the episode's ``horizon``.
     """
-    env.reset(seed=seed)
+    _, first = env.reset(seed=seed)
+    drawn = {k: first[k] for k in ("map_seed", "route_length_m", "horizon") if k in first}
+    state = getattr(env, "sim_state", None)
+    if callable(state):
+        drawn["blocks"] = state().get("blocks")
     while True:
         _, _, terminated, truncated, info = env.step(env.expert_action())
         if terminated or truncated:
             return {"end": episode_end(info, terminated), "success": bool(info["success"]),
                     "route_completion": float(info["route_completion"]), "length": int(info["episode_length"]),
-                    "seed": int(seed)}
+                    "seed": int(seed), **drawn}
 
 
 def _worker_main(index: int, env_cfg: EnvConfig, tasks: list[DrivingTask], jobs: Any, results: Any) -> None:
@@ -171,7 +186,7 @@ def check_tasks(tasks: Sequence[tuple[str, DrivingTask]], episodes: int = 5, wor
         workers: child processes, each with one MetaDrive env (capped at the number of episodes).
         env_cfg: env config of the workers (default: the metadrive defaults).
         seed: reset seed of each task's first episode.
-        progress: called as ``progress(done, total, task_index, episode)`` after each finished episode.
+        progress: called as ``progress(done, total, task, episode)`` after each finished episode.
 
     Returns:
         One row per task, in the order given (see :func:`summarise`).
@@ -180,30 +195,72 @@ def check_tasks(tasks: Sequence[tuple[str, DrivingTask]], episodes: int = 5, wor
         ConfigError: a task the metadrive backend cannot run (before any simulator starts).
         WorkerError: a worker failed, died or stalled.
     """
+    return check_suite(tasks, {}, episodes=episodes, workers=workers, env_cfg=env_cfg, seed=seed, progress=progress)
+
+
+def family_draws(tasks: Sequence[DrivingTask], draws: int, seed: int = 0) -> list[tuple[int, int]]:
+    """``(condition index, reset seed)`` of a family's ``draws`` checked episodes: condition ``i mod count``, seed ``seed + i``."""
+    return [(i % len(tasks), seed + i) for i in range(draws)]
+
+
+def check_suite(tasks: Sequence[tuple[str, DrivingTask]], families: dict[str, Sequence[DrivingTask]], *,
+                episodes: int = 5, draws: int = 100, workers: int = 1, env_cfg: EnvConfig | None = None,
+                seed: int = 0, progress: Any = None) -> list[dict[str, Any]]:
+    """:func:`check_tasks` on the fixed tasks and ``draws`` episodes of each family, in one pool of workers.
+
+    Args:
+        tasks: ``(group, task)`` pairs checked task by task (``episodes`` each).
+        families: group -> its conditions, each family checked as one population (:func:`family_draws`).
+        episodes: episodes per task of ``tasks``.
+        draws: episodes per family.
+        workers: child processes, each with one MetaDrive env.
+        env_cfg: env config of the workers (default: the metadrive defaults).
+        seed: reset seed of each task's first episode, and of each family's first draw.
+        progress: called as ``progress(done, total, task, episode)`` after each finished episode.
+
+    Returns:
+        One row per task (:func:`summarise`), then one per family (:func:`summarise_family`).
+    """
     env_cfg = env_cfg or EnvConfig(backend="metadrive")
-    validate_plans(tasks, env_cfg)
+    validate_plans(list(tasks) + [(g, fam[0]) for g, fam in families.items()], env_cfg)
+    job_tasks = [t for _, t in tasks]
+    jobs: list[tuple[int, int]] = [(ti, seed + k) for ti in range(len(tasks)) for k in range(episodes)]
+    offsets = {}
+    for group, fam in families.items():
+        offsets[group] = len(job_tasks)
+        job_tasks.extend(fam)
+        jobs.extend((offsets[group] + ci, s) for ci, s in family_draws(fam, draws, seed))
+    report = None if progress is None else (lambda d, n, ti, ep: progress(d, n, job_tasks[ti], ep))
+    done = _run_jobs(jobs, job_tasks, workers, env_cfg, report)
+    per_task: list[list[dict]] = [[] for _ in job_tasks]
+    for ti, ep in done:
+        per_task[ti].append(dict(ep, task=job_tasks[ti].name))
+    rows = [summarise(task, group, sorted(per_task[ti], key=lambda e: e["seed"]))
+            for ti, (group, task) in enumerate(tasks)]
+    for group, fam in families.items():
+        eps = [ep for ci in range(len(fam)) for ep in per_task[offsets[group] + ci]]
+        rows.append(summarise_family(group, fam, sorted(eps, key=lambda e: e["seed"])))
+    return rows
+
+
+def _run_jobs(jobs: list[tuple[int, int]], tasks: list[DrivingTask], workers: int, env_cfg: EnvConfig,
+              progress: Any) -> list[tuple[int, dict]]:
+    """Drive every ``(task index, reset seed)`` job in ``workers`` child processes; ``(task index, episode)`` each."""
     ctx = mp.get_context(_START_METHOD)
-    jobs, results = ctx.Queue(), ctx.Queue()
-    count = max(1, min(workers, len(tasks) * episodes))
-    for ti in range(len(tasks)):
-        for k in range(episodes):
-            jobs.put((ti, seed + k))
+    queue_in, results = ctx.Queue(), ctx.Queue()
+    count = max(1, min(workers, len(jobs)))
+    for job in jobs:
+        queue_in.put(job)
     for _ in range(count):
-        jobs.put(None)
-    only_tasks = [t for _, t in tasks]
-    procs = [ctx.Process(target=_worker_main, args=(w, env_cfg, only_tasks, jobs, results), daemon=True)
+        queue_in.put(None)
+    procs = [ctx.Process(target=_worker_main, args=(w, env_cfg, tasks, queue_in, results), daemon=True)
              for w in range(count)]
     for p in procs:
         p.start()
     try:
-        done = _collect(procs, results, len(tasks) * episodes, progress)
+        return _collect(procs, results, len(jobs), progress)
     finally:
         _stop(procs)
-    per_task: list[list[dict]] = [[] for _ in tasks]
-    for ti, ep in done:
-        per_task[ti].append(ep)
-    return [summarise(task, group, sorted(eps, key=lambda e: e["seed"]))
-            for (group, task), eps in zip(tasks, per_task, strict=True)]
 
 
 def _stop(procs: list[Any]) -> None:
@@ -217,6 +274,22 @@ def _stop(procs: list[Any]) -> None:
 
 
 # ------------------------------------------------------------------------------------ report
+def summarise_family(group: str, tasks: Sequence[DrivingTask], eps: list[dict[str, Any]]) -> dict[str, Any]:
+    """A family's row: :func:`summarise` over its draws, named after the group, with the drawn maps counted.
+
+    ``feasible_fraction`` is the share of draws the reference driver finished; the family is
+    feasible when that is at least :data:`FEASIBLE_SUCCESS`. ``idm_steps_per_m`` is the most steps
+    per metre of route any finished draw took (what a route-length horizon must allow for).
+    """
+    row = summarise(tasks[0], group, eps)
+    won = [e["length"] / e["route_length_m"] for e in eps if e["success"] and e.get("route_length_m")]
+    row.update(task=f"{group}-family", family=True, conditions=len(tasks), draws=len(eps),
+               feasible_fraction=row["success_rate"], maps=len({(e.get("map_seed"), e.get("blocks")) for e in eps}),
+               mean_horizon=round(sum(e.get("horizon", 0) for e in eps) / max(1, len(eps)), 1),
+               idm_steps_per_m=round(max(won), 3) if won else None)
+    return row
+
+
 def summarise(task: DrivingTask, group: str, eps: list[dict[str, Any]]) -> dict[str, Any]:
     """A task's row: success rate, mean route completion, ends, lengths against the horizon."""
     n = len(eps)
@@ -239,12 +312,21 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         e = r["ends"]
         maxok = "-" if r["max_success_length"] is None else str(r["max_success_length"])
+        horizon = f"{r['mean_horizon']:7.0f}" if r.get("family") else f"{r['horizon']:7d}"
         lines.append(f"{r['task']:24s} {r['group']:6s} {r['success_rate']:7.2f} {r['route_completion']:5.2f} "
                      f"{e['arrived']:7d} {e['collision']:7d} {e['off_road']:7d} {e['truncated']:5d} "
-                     f"{r['mean_length']:6.1f} {maxok:>5s} {r['horizon']:7d}  {'yes' if r['feasible'] else 'NO'}")
-    ok = sum(r["feasible"] for r in rows)
-    lines.append(f"{ok} of {len(rows)} tasks feasible for the IDM reference driver "
-                 f"(success >= {FEASIBLE_SUCCESS:.0%} of episodes within the horizon)")
+                     f"{r['mean_length']:6.1f} {maxok:>5s} {horizon}  {'yes' if r['feasible'] else 'NO'}")
+    tasks = [r for r in rows if not r.get("family")]
+    if tasks:
+        ok = sum(r["feasible"] for r in tasks)
+        lines.append(f"{ok} of {len(tasks)} tasks feasible for the IDM reference driver "
+                     f"(success >= {FEASIBLE_SUCCESS:.0%} of episodes within the horizon)")
+    for r in rows:
+        if r.get("family"):
+            lines.append(f"family {r['group']}: {r['feasible_fraction']:.1%} of {r['draws']} draws feasible "
+                         f"({r['conditions']} conditions, {r['maps']} distinct maps; mean horizon "
+                         f"{r['mean_horizon']:.0f} steps): {'feasible' if r['feasible'] else 'NOT feasible'} "
+                         f"(needs >= {FEASIBLE_SUCCESS:.0%})")
     return "\n".join(lines)
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import random
 from dataclasses import dataclass
 from importlib import resources
@@ -76,8 +77,66 @@ WEATHER_PRESETS: dict[str, dict[str, float]] = {
 CORL_WEATHERS = {1: "ClearNoon", 3: "WetNoon", 4: "WetCloudyNoon", 6: "HardRainNoon",
                  8: "ClearSunset", 14: "SoftRainSunset"}
 
+#: Largest map seed a task may name.
+MAX_MAP_SEED = 10**7
+
 CARLA_TOWNS = ("Town01", "Town02", "Town03", "Town04", "Town05", "Town06", "Town07",
                "Town10HD", "Town11", "Town12", "Town13", "Town15")
+
+
+def _check_range(path: str, value: list[int] | None, lo: int, hi: int) -> None:
+    """A ``[lo, hi]`` integer range inside ``[lo, hi]`` bounds, or a one-line error naming ``path``."""
+    if value is None:
+        return
+    if len(value) != 2:
+        raise ConfigError(path, value, f"must be a range [lo, hi] of two integers in [{lo}, {hi}]")
+    if value[0] > value[1]:
+        raise ConfigError(path, value, "is a reversed range: [lo, hi] needs lo <= hi")
+    if value[0] < lo or value[1] > hi:
+        raise ConfigError(path, value, f"must lie in [{lo}, {hi}]")
+
+
+@dataclass
+class MapPool:
+    """Where each episode's map comes from: drawn per episode from the reset seed (:func:`draw_scenario`).
+
+    The map seed is drawn uniformly from ``seeds``; the layout from ``blocks`` (a block string
+    each) or ``num_blocks`` (a block count; MetaDrive then draws the blocks from its default
+    distribution, C S r R X T O, under the map seed), else the task's own ``map.blocks`` /
+    ``map.num_blocks``; the spawn lane from ``spawn_lanes`` (else MetaDrive draws it from the map
+    seed). On MetaDrive the map seed also fixes the route, the destination and the traffic. A
+    pool of one seed (``seeds: [s, s]``) is the fixed scenario of map seed ``s``.
+    """
+
+    seeds: list[int] = field(doc="[lo, hi]: map seeds drawn uniformly, both ends included ([s, s]: one map)",
+                             factory=list)
+    num_blocks: list[int] | None = field(None, doc="[lo, hi]: block count drawn uniformly (MetaDrive's default "
+                                                   "block distribution picks the blocks)")
+    blocks: list[str] | None = field(None, doc="block strings, one drawn uniformly per episode (instead of num_blocks)")
+    spawn_lanes: list[int] | None = field(None, doc="[lo, hi]: spawn lane index on the first block, drawn uniformly "
+                                                    "(None: MetaDrive draws it from the map seed)")
+
+    def validate(self, path: str) -> None:
+        if not self.seeds:
+            raise ConfigError(f"{path}.seeds", self.seeds, "an empty pool: give seeds: [lo, hi]")
+        _check_range(f"{path}.seeds", self.seeds, 0, MAX_MAP_SEED)
+        _check_range(f"{path}.num_blocks", self.num_blocks, 1, 20)
+        _check_range(f"{path}.spawn_lanes", self.spawn_lanes, 0, 3)
+        if self.blocks is not None:
+            if not self.blocks:
+                raise ConfigError(f"{path}.blocks", self.blocks, "an empty pool: list at least one block string")
+            for i, b in enumerate(self.blocks):
+                bad = sorted(set(b) - METADRIVE_BLOCKS)
+                if not b or bad:
+                    raise ConfigError(f"{path}.blocks[{i}]", b, "must be a non-empty string of MetaDrive block "
+                                      f"letters {''.join(sorted(METADRIVE_BLOCKS))}")
+            if self.num_blocks is not None:
+                raise ConfigError(f"{path}.num_blocks", self.num_blocks, "give either blocks or num_blocks, not both")
+
+    @property
+    def size(self) -> int:
+        """Number of map seeds in the pool."""
+        return self.seeds[1] - self.seeds[0] + 1
 
 
 @dataclass
@@ -86,12 +145,16 @@ class MapSpec:
 
     blocks: str | None = field(None, doc="MetaDrive block sequence, e.g. 'SCX' (S straight, C curve, X intersection, T, O, r, R)")
     num_blocks: int | None = field(None, doc="MetaDrive: number of random blocks (used when blocks is unset)", ge=1, le=20)
-    seed: int = field(0, doc="map seed (MetaDrive scenario seed; picks block layout and spawn)", ge=0, le=10**7)
+    seed: int = field(0, doc="map seed (MetaDrive scenario seed; picks block layout and spawn)", ge=0, le=MAX_MAP_SEED)
     lane_num: int = field(2, doc="lanes per direction (MetaDrive)", ge=1, le=4)
     lane_width: float = field(3.5, doc="lane width in metres (MetaDrive)", ge=2.5, le=5.0)
     town: str | None = field(None, doc="CARLA town name, e.g. Town01")
+    spawn_lane: int | None = field(None, doc="MetaDrive: spawn lane index on the first block (None: MetaDrive draws "
+                                             "it from the map seed)", ge=0, le=3)
+    pool: MapPool | None = field(None, doc="draw the map per episode from this pool (None: the fixed map above)")
 
     def validate(self, path: str) -> None:
+        self._validate_pool(path)
         if self.blocks is not None:
             bad = sorted(set(self.blocks) - METADRIVE_BLOCKS)
             if not self.blocks or bad:
@@ -101,6 +164,26 @@ class MapSpec:
                 raise ConfigError(f"{path}.num_blocks", self.num_blocks, "give either blocks or num_blocks, not both")
         if self.town is not None and self.town not in CARLA_TOWNS:
             raise ConfigError(f"{path}.town", self.town, "must be one of " + ", ".join(CARLA_TOWNS))
+        if self.spawn_lane is not None and self.spawn_lane >= self.lane_num:
+            raise ConfigError(f"{path}.spawn_lane", self.spawn_lane, f"must be below lane_num ({self.lane_num})")
+
+    def _validate_pool(self, path: str) -> None:
+        pool = self.pool
+        if pool is None:
+            return
+        if self.town is not None:
+            raise ConfigError(f"{path}.pool", to_dict(pool), "a map pool draws MetaDrive maps; a CARLA town has none")
+        if (pool.blocks is not None or pool.num_blocks is not None) and (self.blocks or self.num_blocks):
+            key = "blocks" if self.blocks else "num_blocks"
+            raise ConfigError(f"{path}.{key}", getattr(self, key), "the pool draws the layout (pool.blocks or "
+                              "pool.num_blocks); leave map.blocks and map.num_blocks unset")
+        if pool.spawn_lanes is not None and pool.spawn_lanes[1] >= self.lane_num:
+            raise ConfigError(f"{path}.pool.spawn_lanes", pool.spawn_lanes,
+                              f"must be below lane_num ({self.lane_num})")
+
+    def seed_range(self) -> tuple[int, int]:
+        """The map seeds this map may use: the pool's ``[lo, hi]``, or ``(seed, seed)``."""
+        return (self.pool.seeds[0], self.pool.seeds[1]) if self.pool is not None else (self.seed, self.seed)
 
 
 @dataclass
@@ -171,11 +254,21 @@ class DrivingTask:
     traffic: TrafficSpec = field(doc="traffic", factory=TrafficSpec)
     weather: WeatherSpec = field(doc="weather and lighting", factory=WeatherSpec)
     vehicle: VehicleSpec = field(doc="vehicle characteristics", factory=VehicleSpec)
-    horizon: int = field(500, doc="episode step limit (truncation, not termination)", ge=10, le=100000)
+    horizon: int = field(500, doc="episode step limit (truncation, not termination); with horizon_per_m its upper "
+                                  "bound", ge=10, le=100000)
+    horizon_per_m: float | None = field(None, doc="steps per metre of the episode's route: the step limit is then "
+                                                  "max(horizon_min, ceil(horizon_per_m x route length)), at most "
+                                                  "horizon (None: horizon, fixed)", gt=0, le=100)
+    horizon_min: int = field(10, doc="with horizon_per_m: the step limit of the shortest routes", ge=10, le=100000)
 
     def validate(self, path: str) -> None:
         if not self.name or not self.name.replace("-", "").replace("_", "").replace(".", "").isalnum():
             raise ConfigError(f"{path}.name", self.name, "must be a non-empty name of letters, digits, '-', '_' or '.'")
+        if self.horizon_min > self.horizon:
+            raise ConfigError(f"{path}.horizon_min", self.horizon_min, f"must be <= horizon ({self.horizon})")
+        if self.map.pool is not None and self.route.kind in ("straight", "left", "right"):
+            raise ConfigError(f"{path}.route.kind", self.route.kind, "a map pool draws the route with the map; use "
+                              "route.kind 'any' or 'navigation' (or a fixed map for a straight, left or right route)")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (YAML)."""
@@ -193,19 +286,71 @@ class DrivingTask:
         return from_dict(cls, data, path)
 
 
-Group = Literal["seen", "unseen", "validation", "sampled"]
-#: The task groups of a task set, in file order; ``validation`` and ``sampled`` may be empty.
-GROUPS: tuple[str, ...] = ("seen", "unseen", "validation", "sampled")
+#: Mixed into the episode seed of a scenario draw, so the draw's generator is not the reset seed's own.
+_SCENARIO_SALT = 0x5CE9A21
+
+
+def draw_scenario(task: DrivingTask, episode_seed: int) -> DrivingTask:
+    """The concrete single-scenario task of one episode of ``task``, drawn from its map pool.
+
+    Pure: the same task and seed give the same scenario in any process. The draw picks, in this
+    order, the map seed (uniform in ``pool.seeds``), the layout (a string of ``pool.blocks`` or a
+    count in ``pool.num_blocks``, else the task's own) and the spawn lane (``pool.spawn_lanes``,
+    else the task's). Every other field is the condition's. A task without a pool is returned as
+    it is (the same object), so such tasks behave exactly as before pools existed.
+
+    Args:
+        task: a condition, possibly with ``map.pool``.
+        episode_seed: the episode's reset seed (the samplers derive it from the collection's seed).
+
+    Returns:
+        ``task`` itself, or a copy with a fixed map (``map.pool`` None) and the same name.
+    """
+    pool = task.map.pool
+    if pool is None:
+        return task
+    rng = random.Random((int(episode_seed) * 2654435761 + _SCENARIO_SALT) % (2**61 - 1))
+    m = task.map
+    changes: dict[str, Any] = {"seed": rng.randint(pool.seeds[0], pool.seeds[1]), "pool": None}
+    if pool.blocks is not None:
+        changes.update(blocks=rng.choice(pool.blocks), num_blocks=None)
+    elif pool.num_blocks is not None:
+        changes.update(blocks=None, num_blocks=rng.randint(pool.num_blocks[0], pool.num_blocks[1]))
+    if pool.spawn_lanes is not None:
+        changes["spawn_lane"] = rng.randint(pool.spawn_lanes[0], pool.spawn_lanes[1])
+    return dataclasses.replace(task, map=dataclasses.replace(m, **changes))
+
+
+def episode_horizon(task: DrivingTask, route_length_m: float) -> int:
+    """The step limit of an episode whose route is ``route_length_m`` long (see ``DrivingTask.horizon_per_m``).
+
+    ``task.horizon`` when ``horizon_per_m`` is unset; else ``ceil(horizon_per_m x length)``, at
+    least ``horizon_min`` and at most ``horizon``.
+    """
+    if task.horizon_per_m is None:
+        return int(task.horizon)
+    steps = math.ceil(float(task.horizon_per_m) * max(0.0, float(route_length_m)))
+    return int(min(task.horizon, max(task.horizon_min, steps)))
+
+
+Group = Literal["seen", "unseen", "validation", "sampled", "heldout"]
+#: The task groups of a task set, in file order; ``validation``, ``sampled`` and ``heldout`` may be empty.
+GROUPS: tuple[str, ...] = ("seen", "unseen", "validation", "sampled", "heldout")
 _REQUIRED_GROUPS = ("seen", "unseen")
+#: Keys of a family spec (``{family: {...}}`` in place of a group's task list).
+FAMILY_KEYS = ("count", "seed", "base", "ranges", "pool", "prefix")
 
 
 @dataclass
 class TaskSet:
-    """Named tasks in groups: ``seen``, ``unseen`` and the optional ``validation`` and ``sampled``.
+    """Named tasks in groups: ``seen``, ``unseen`` and the optional ``validation``, ``sampled`` and ``heldout``.
 
     ``seen`` tasks are for meta-training, ``unseen`` ones for test-time adaptation,
-    ``validation`` ones (default: none) for choosing hyperparameters on tasks of neither group, and
-    ``sampled`` ones (default: none) a second unseen group drawn from ranges (``tasks sample``).
+    ``validation`` ones (default: none) for choosing hyperparameters on tasks of neither group,
+    ``sampled`` ones (default: none) a second unseen group drawn from ranges (``tasks sample``),
+    and ``heldout`` ones (default: none) seen-range conditions on maps outside every other
+    group's pool (map generalisation alone). A group given as a family (``families[group]``, the
+    spec it was expanded from) is written back as that spec.
     """
 
     name: str
@@ -215,6 +360,8 @@ class TaskSet:
     backend: str = "metadrive"
     validation: list[DrivingTask] = dataclasses.field(default_factory=list)
     sampled: list[DrivingTask] = dataclasses.field(default_factory=list)
+    heldout: list[DrivingTask] = dataclasses.field(default_factory=list)
+    families: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
 
     @property
     def train_tasks(self) -> list[DrivingTask]:
@@ -227,13 +374,13 @@ class TaskSet:
         return self.unseen
 
     def group(self, group: str) -> list[DrivingTask]:
-        """The tasks of ``group`` ('seen', 'unseen', 'validation' or 'sampled'; the last two may be empty)."""
+        """The tasks of ``group`` (one of :data:`GROUPS`; all but seen and unseen may be empty)."""
         if group not in GROUPS:
             raise ConfigError("group", group, "must be one of " + ", ".join(repr(g) for g in GROUPS))
         return getattr(self, group)
 
     def all_tasks(self) -> list[tuple[str, DrivingTask]]:
-        """``(group, task)`` of every task: seen, unseen, validation, then sampled, each in file order."""
+        """``(group, task)`` of every task: seen, unseen, validation, sampled, then heldout, each in file order."""
         return [(grp, t) for grp in GROUPS for t in self.group(grp)]
 
     def get(self, name: str) -> tuple[DrivingTask, str]:
@@ -248,7 +395,9 @@ class TaskSet:
 
         An unseen task may not be a seen condition; a validation task may be neither a seen nor an
         unseen condition (choosing hyperparameters on it must not be choosing them on either); a
-        sampled task may be none of those.
+        sampled task may be none of those, nor a heldout one. The map pools of different groups are
+        disjoint in map seeds, also against the fixed map seeds of other groups (see
+        :meth:`_check_disjoint_maps`).
         """
         for grp in _REQUIRED_GROUPS:
             if not self.group(grp):
@@ -269,13 +418,50 @@ class TaskSet:
                                       f"is the same condition as {other[0]} task {other[1]!r}; {grp} tasks must "
                                       f"differ from {' and '.join(GROUPS[:GROUPS.index(grp)])} ones", file=file)
             earlier.update({t.condition_key(): (grp, t.name) for t in self.group(grp)})
+        self._check_disjoint_maps(file)
+
+    def _map_seeds(self, grp: str) -> tuple[dict[tuple[int, int], str], dict[int, str]]:
+        """A group's map pools (seed range -> key path) and fixed MetaDrive map seeds (seed -> key path)."""
+        pools: dict[tuple[int, int], str] = {}
+        fixed: dict[int, str] = {}
+        for i, t in enumerate(self.group(grp)):
+            if t.map.town is not None:
+                continue
+            if t.map.pool is not None:
+                where = f"{grp}.family.pool.seeds" if grp in self.families else f"{grp}[{i}].map.pool.seeds"
+                pools.setdefault(t.map.seed_range(), where)
+            else:
+                fixed.setdefault(t.map.seed, f"{grp}[{i}].map.seed")
+        return pools, fixed
+
+    def _check_disjoint_maps(self, file: str | None) -> None:
+        """Map pools of different groups share no map seed, nor does a pool hold another group's fixed seed.
+
+        Fixed seeds of different groups are not compared with each other (two fixed tasks on
+        one map seed are two conditions of one map, as in the CARLA suites' towns).
+        """
+        seeds = {grp: self._map_seeds(grp) for grp in GROUPS}
+        for i, g1 in enumerate(GROUPS):
+            for g2 in GROUPS[i + 1:]:
+                for (later, other) in ((g2, g1), (g1, g2)):
+                    pools, _ = seeds[later]
+                    other_pools, other_fixed = seeds[other]
+                    for (lo, hi), where in pools.items():
+                        clash = next((f"the {other} pool [{a}, {b}] ({w})" for (a, b), w in other_pools.items()
+                                      if a <= hi and lo <= b), None)
+                        clash = clash or next((f"{other} map seed {s} ({w})" for s, w in other_fixed.items()
+                                               if lo <= s <= hi), None)
+                        if clash:
+                            raise ConfigError(where, [lo, hi], f"overlaps {clash}; the map pools of different "
+                                              "groups must be disjoint", file=file)
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain-data form; ``validation`` and ``sampled`` only when the set has such tasks."""
-        out = {"name": self.name, "description": self.description, "backend": self.backend,
-               "seen": [t.to_dict() for t in self.seen], "unseen": [t.to_dict() for t in self.unseen]}
-        for grp in ("validation", "sampled"):
-            if self.group(grp):
+        """Plain-data form; the optional groups only when the set has such tasks; families as their specs."""
+        out: dict[str, Any] = {"name": self.name, "description": self.description, "backend": self.backend}
+        for grp in GROUPS:
+            if grp in self.families:
+                out[grp] = {"family": copy.deepcopy(self.families[grp])}
+            elif grp in _REQUIRED_GROUPS or self.group(grp):
                 out[grp] = [t.to_dict() for t in self.group(grp)]
         return out
 
@@ -288,11 +474,11 @@ class TaskSet:
 
     @classmethod
     def from_dict(cls, data: Any, file: str | None = None) -> "TaskSet":
-        """Build and validate a task set; ``defaults`` are merged into every task."""
+        """Build and validate a task set; ``defaults`` are merged into every task (and every family's base)."""
         try:
             if not isinstance(data, dict):
                 raise ConfigError("<root>", data, "a task file must be a mapping with keys name, seen, unseen "
-                                  "(and optionally validation, sampled)")
+                                  "(and optionally validation, sampled, heldout)")
             allowed = {"name", "description", "backend", "defaults", *GROUPS}
             for key in data:
                 if key not in allowed:
@@ -300,25 +486,20 @@ class TaskSet:
             defaults = data.get("defaults") or {}
             if not isinstance(defaults, dict):
                 raise ConfigError("defaults", defaults, "must be a mapping of task fields")
-            groups = {}
+            groups: dict[str, list[DrivingTask]] = {}
+            families: dict[str, dict[str, Any]] = {}
             for grp in GROUPS:
-                required = grp in _REQUIRED_GROUPS
-                items = data.get(grp)
-                if items is None and not required:
-                    items = []
-                if not isinstance(items, list) or (required and not items):
-                    raise ConfigError(grp, items, "must be a non-empty list of tasks" if required
-                                      else "must be a list of tasks (it may be empty)")
-                groups[grp] = [DrivingTask.from_dict(_merge(defaults, item, f"{grp}[{i}]"), f"{grp}[{i}]")
-                               for i, item in enumerate(items)]
+                groups[grp], family = _load_group(grp, data.get(grp), defaults)
+                if family is not None:
+                    families[grp] = family
             name = data.get("name", Path(file).stem if file else "tasks")
             backend = data.get("backend", "metadrive")
             if not isinstance(name, str):
                 raise ConfigError("name", name, "must be a string")
             if backend not in ("metadrive", "carla", "point"):
                 raise ConfigError("backend", backend, "must be one of 'metadrive', 'carla', 'point'")
-            ts = cls(name=name, seen=groups["seen"], unseen=groups["unseen"], validation=groups["validation"],
-                     sampled=groups["sampled"], description=str(data.get("description", "")), backend=backend)
+            ts = cls(name=name, description=str(data.get("description", "")), backend=backend, families=families,
+                     **groups)
             ts.validate()
         except ConfigError as err:
             raise (err.with_file(file) if file and not err.file else err) from None
@@ -338,6 +519,79 @@ class TaskSet:
         except yaml.YAMLError as err:
             raise ConfigError("<yaml>", None, "", file=str(p), message=f"not valid YAML: {err}") from None
         return cls.from_dict(data, file=str(p))
+
+
+def _load_group(grp: str, items: Any, defaults: dict[str, Any]) -> tuple[list[DrivingTask], dict[str, Any] | None]:
+    """A group's tasks from its YAML value: a list of tasks, or ``{family: spec}`` (and then the spec)."""
+    required = grp in _REQUIRED_GROUPS
+    if isinstance(items, dict) and "family" in items:
+        extra = sorted(set(items) - {"family"})
+        if extra:
+            raise ConfigError(f"{grp}.{extra[0]}", items[extra[0]], "unknown key; a family group is {family: {...}}")
+        return expand_family(grp, items["family"], defaults)
+    if items is None and not required:
+        items = []
+    if not isinstance(items, list) or (required and not items):
+        raise ConfigError(grp, items, "must be a non-empty list of tasks or {family: {count, seed, base, ranges, "
+                          "pool}}" if required else "must be a list of tasks (it may be empty) or a family")
+    return [DrivingTask.from_dict(_merge(defaults, item, f"{grp}[{i}]"), f"{grp}[{i}]")
+            for i, item in enumerate(items)], None
+
+
+def _check_family_keys(where: str, spec: Any) -> None:
+    """A family spec's keys and their types, or a one-line error naming ``{where}.<key>``."""
+    if not isinstance(spec, dict):
+        raise ConfigError(where, spec, "a family is a mapping with keys " + ", ".join(FAMILY_KEYS))
+    for key in spec:
+        if key not in FAMILY_KEYS:
+            raise ConfigError(f"{where}.{key}", spec[key], "unknown key; allowed keys: " + ", ".join(FAMILY_KEYS))
+    count, seed, prefix = spec.get("count"), spec.get("seed", 0), spec.get("prefix", "x")
+    if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+        raise ConfigError(f"{where}.count", count, "must be an integer >= 1")
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ConfigError(f"{where}.seed", seed, "must be an integer")
+    if not isinstance(prefix, str) or not prefix:
+        raise ConfigError(f"{where}.prefix", prefix, "must be a non-empty string")
+    for key in ("base", "ranges", "pool"):
+        if spec.get(key) is not None and not isinstance(spec[key], dict):
+            raise ConfigError(f"{where}.{key}", spec[key], "must be a mapping")
+
+
+def expand_family(grp: str, spec: Any, defaults: dict[str, Any] | None = None) -> tuple[list[DrivingTask], dict[str, Any]]:
+    """The ``count`` condition tasks of a family spec, and the spec as it is written back.
+
+    A family is ``{count, seed, base, ranges, pool, prefix}``: ``count`` tasks named
+    ``{prefix}-000``, ... (prefix: the group's name), each ``base`` (merged over the file's
+    ``defaults``) with every dotted key of ``ranges`` drawn under ``seed`` by :func:`sample_tasks`,
+    all sharing the map pool ``pool`` (``map.pool``). The same spec gives the same tasks.
+
+    Raises:
+        ConfigError: an unknown key, a bad count, seed, range or pool, naming ``{grp}.family.<key>``.
+    """
+    where = f"{grp}.family"
+    _check_family_keys(where, spec)
+    count, seed, prefix = spec.get("count"), spec.get("seed", 0), spec.get("prefix", grp)
+    ranges = copy.deepcopy(spec.get("ranges") or {})
+    for key in ranges:
+        if key == "name" or key.startswith("map.pool"):
+            raise ConfigError(f"{where}.ranges.{key}", ranges[key], "is set by the family (prefix, pool); not a range")
+    base = _merge(defaults or {}, spec.get("base") or {}, f"{where}.base")
+    written = {"count": count, "seed": seed, "base": copy.deepcopy(base), "ranges": ranges}
+    if spec.get("pool") is not None:
+        if isinstance(base.get("map"), dict) and base["map"].get("pool") is not None:
+            raise ConfigError(f"{where}.base.map.pool", base["map"]["pool"], "give the pool once, as family.pool")
+        from_dict(MapPool, spec["pool"], f"{where}.pool")
+        written["pool"] = copy.deepcopy(spec["pool"])
+        base = _merge(base, {"map": {"pool": copy.deepcopy(spec["pool"])}}, where)
+    if prefix != grp:
+        written["prefix"] = prefix
+    try:
+        tasks = sample_tasks(base, ranges, count, seed, prefix)
+    except ConfigError as err:
+        if err.path.startswith("ranges"):
+            raise ConfigError(f"{where}.{err.path}", err.value, err.allowed, message=err.message) from None
+        raise
+    return tasks, written
 
 
 def _merge(base: dict, over: Any, path: str) -> Any:
@@ -425,13 +679,15 @@ def sample_taskset(spec: dict[str, Any], file: str | None = None) -> TaskSet:
         seed = spec.get("seed", 0)
         if not isinstance(seed, int) or isinstance(seed, bool):
             raise ConfigError("seed", seed, "must be an integer")
-        groups: dict[str, list[DrivingTask]] = {"validation": [], "sampled": []}
+        groups: dict[str, list[DrivingTask]] = {"validation": [], "sampled": [], "heldout": []}
+        families: dict[str, dict[str, Any]] = {}
         parent = None
         if "extends" in spec:
             if not isinstance(spec["extends"], str):
                 raise ConfigError("extends", spec["extends"], "must name a built-in suite or a task file")
             parent = load_taskset(spec["extends"])
             groups.update({grp: list(parent.group(grp)) for grp in GROUPS})
+            families = {grp: fam for grp, fam in parent.families.items() if grp not in spec}
         for offset, grp in enumerate(GROUPS):
             if grp not in spec and (grp not in _REQUIRED_GROUPS or parent is not None):
                 continue
@@ -441,9 +697,8 @@ def sample_taskset(spec: dict[str, Any], file: str | None = None) -> TaskSet:
             base = _merge(spec.get("base") or {}, g.get("base") or {}, grp)
             groups[grp] = sample_tasks(base, g.get("ranges") or {}, g.get("count", 1), seed * 1000 + offset, grp)
         default = (parent.name, parent.description, parent.backend) if parent else ("sampled", "", "metadrive")
-        ts = TaskSet(name=str(spec.get("name", default[0])), seen=groups["seen"], unseen=groups["unseen"],
-                     validation=groups["validation"], sampled=groups["sampled"],
-                     description=str(spec.get("description", default[1])), backend=str(spec.get("backend", default[2])))
+        ts = TaskSet(name=str(spec.get("name", default[0])), description=str(spec.get("description", default[1])),
+                     backend=str(spec.get("backend", default[2])), families=families, **groups)
         ts.validate()
     except ConfigError as err:
         raise (err.with_file(file) if file and not err.file else err) from None

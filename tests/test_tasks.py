@@ -243,3 +243,121 @@ def test_taskcheck_selects_validation_tasks():
     urban = load_taskset("urban")
     assert [g for g, _ in select_tasks(urban)][-8:] == ["validation"] * 4 + ["sampled"] * 4
     assert select_tasks(urban, [urban.validation[1].name]) == [("validation", urban.validation[1])]
+
+
+# ------------------------------------------------------------------------------------ pools, draws, families
+FAMILY_FILE = {
+    "name": "fam", "defaults": {"horizon": 900, "horizon_per_m": 2.0, "horizon_min": 150},
+    "seen": {"family": {"count": 40, "seed": 1,
+                        "ranges": {"traffic.vehicle_density": [0.05, 0.1], "weather.preset": {"choice": ["clear", "dusk"]}},
+                        "pool": {"seeds": [0, 999], "num_blocks": [1, 3]}}},
+    "unseen": [{"name": "u", "map": {"num_blocks": 2, "seed": 5000}, "vehicle": {"tyre_friction": 0.4}}],
+    "heldout": {"family": {"count": 5, "ranges": {"traffic.vehicle_density": [0.05, 0.1]},
+                           "pool": {"seeds": [1000, 1999], "blocks": ["SC", "XT", "rO"]}}},
+}
+
+
+def test_the_draw_is_reproducible_from_the_seed_and_differs_between_episodes():
+    from adaptdrive.tasks import draw_scenario
+
+    task = TaskSet.from_dict(FAMILY_FILE).seen[0]
+    draws = [draw_scenario(task, s) for s in range(200)]
+    assert draws == [draw_scenario(task, s) for s in range(200)]  # pure: same seed, same scenario
+    assert all(d.map.pool is None and d.name == task.name and d.traffic == task.traffic for d in draws)
+    assert len({d.map.seed for d in draws}) > 150 and {d.map.num_blocks for d in draws} == {1, 2, 3}
+    assert all(0 <= d.map.seed <= 999 for d in draws)
+    held = TaskSet.from_dict(FAMILY_FILE).heldout[0]
+    assert {draw_scenario(held, s).map.blocks for s in range(60)} == {"SC", "XT", "rO"}
+    lanes = {draw_scenario(DrivingTask.from_dict({"name": "l", "map": {"pool": {"seeds": [3, 3], "spawn_lanes": [0, 1]}}}),
+                           s).map.spawn_lane for s in range(40)}
+    assert lanes == {0, 1}
+    fixed = load_taskset("urban").seen[0]
+    assert draw_scenario(fixed, 7) is fixed  # no pool: the task itself, as before pools existed
+    one = DrivingTask.from_dict({"name": "o", "map": {"blocks": "SX", "pool": {"seeds": [5, 5]}}})  # a pool of one seed
+    fixed_one = DrivingTask.from_dict({"name": "o", "map": {"blocks": "SX", "seed": 5}})
+    assert all(draw_scenario(one, s) == fixed_one for s in range(5))
+
+
+def test_episode_horizon_follows_the_route():
+    from adaptdrive.tasks import episode_horizon
+
+    t = DrivingTask.from_dict({"name": "h", "horizon": 900, "horizon_per_m": 2.0, "horizon_min": 150})
+    assert episode_horizon(t, 300.0) == 600 and episode_horizon(t, 10.0) == 150 and episode_horizon(t, 5000) == 900
+    assert episode_horizon(DrivingTask.from_dict({"name": "f", "horizon": 300}), 5000) == 300
+
+
+def test_a_family_expands_deterministically_and_round_trips(tmp_path):
+    ts = TaskSet.from_dict(FAMILY_FILE)
+    assert [t.name for t in ts.seen][:2] == ["seen-000", "seen-001"] and len(ts.seen) == 40 and len(ts.heldout) == 5
+    assert all(t.map.pool.seeds == [0, 999] and t.horizon == 900 and t.horizon_per_m == 2.0 for t in ts.seen)
+    assert len({t.condition_key() for t in ts.seen}) >= 35  # conditions drawn from the ranges (4 decimals)
+    assert TaskSet.from_dict(FAMILY_FILE).seen == ts.seen
+    written = ts.to_dict()
+    assert set(written["seen"]) == {"family"} and written["seen"]["family"]["pool"] == {"seeds": [0, 999],
+                                                                                       "num_blocks": [1, 3]}
+    path = tmp_path / "fam.yaml"
+    ts.to_yaml(path)
+    again = TaskSet.from_yaml(path)
+    assert again.seen == ts.seen and again.heldout == ts.heldout and again.unseen == ts.unseen
+    assert again.to_dict() == written
+    assert [g for g, _ in again.all_tasks()][-5:] == ["heldout"] * 5
+
+
+@pytest.mark.parametrize("mutate, fragment", [
+    (lambda d: d["seen"]["family"].update(size=3), "seen.family.size = 3: unknown key"),
+    (lambda d: d["seen"]["family"].update(count=0), "seen.family.count = 0: must be an integer >= 1"),
+    (lambda d: d["seen"]["family"]["ranges"].update({"traffic.vehicle_density": [0.2, 0.1]}),
+     "seen.family.ranges.traffic.vehicle_density = [0.2, 0.1]: a range [lo, hi] needs lo <= hi"),
+    (lambda d: d["seen"]["family"]["pool"].update(seeds=[999, 0]), "seen.family.pool.seeds = [999, 0]: is a reversed range"),
+    (lambda d: d["seen"]["family"]["pool"].update(seeds=[]), "seen.family.pool.seeds = []: an empty pool"),
+    (lambda d: d["heldout"]["family"]["pool"].update(blocks=[]), "heldout.family.pool.blocks = []: an empty pool"),
+    (lambda d: d["seen"]["family"]["pool"].update(colour="red"), "seen.family.pool.colour = 'red': unknown key"),
+    (lambda d: d["seen"]["family"]["pool"].update(num_blocks=[3, 1]), "pool.num_blocks = [3, 1]: is a reversed range"),
+    (lambda d: d["heldout"]["family"]["pool"].update(seeds=[900, 1999]),
+     "heldout.family.pool.seeds = [900, 1999]: overlaps the seen pool [0, 999]"),
+    (lambda d: d["unseen"][0]["map"].update(seed=500), "seen.family.pool.seeds = [0, 999]: overlaps unseen map seed 500"),
+    (lambda d: d["seen"]["family"]["ranges"].update({"traffic.density": [0.1, 0.2]}), "traffic.density"),
+    (lambda d: d["seen"]["family"]["ranges"].update({"map.pool.seeds": [0, 3]}), "seen.family.ranges.map.pool.seeds"),
+    (lambda d: d["seen"]["family"].update(base={"route": {"kind": "left"}}), "route.kind = 'left': a map pool draws"),
+    (lambda d: d["seen"]["family"].update(base={"map": {"blocks": "SX"}}), "map.blocks = 'SX': the pool draws the layout"),
+    (lambda d: d.update(seen={"family": {"count": 2}, "tasks": []}), "seen.tasks = []: unknown key"),
+    (lambda d: d.update(validation="x"), "validation = 'x': must be a list of tasks (it may be empty) or a family"),
+    (lambda d: d["defaults"].update(horizon_min=1000), "horizon_min = 1000: must be <= horizon (900)"),
+])
+def test_bad_family_files_name_the_key(tmp_path, mutate, fragment):
+    import copy
+
+    data = copy.deepcopy(FAMILY_FILE)
+    mutate(data)
+    path = _write(tmp_path, data)
+    with pytest.raises(ConfigError) as info:
+        TaskSet.from_yaml(path)
+    msg = str(info.value)
+    assert str(path) in msg and fragment in msg and "\n" not in msg
+
+
+def test_pools_of_different_groups_are_disjoint_within_a_group_they_may_overlap():
+    import copy
+
+    data = copy.deepcopy(FAMILY_FILE)
+    data["seen"] = [{"name": "a", "map": {"pool": {"seeds": [0, 10]}}}, {"name": "b", "map": {"pool": {"seeds": [5, 20]}}}]
+    ts = TaskSet.from_dict(data)
+    assert [t.map.seed_range() for t in ts.seen] == [(0, 10), (5, 20)]
+    data["validation"] = [{"name": "v", "map": {"pool": {"seeds": [20, 30]}}}]
+    with pytest.raises(ConfigError, match=r"validation\[0\].map.pool.seeds = \[20, 30\]: overlaps the seen pool \[5, 20\]"):
+        TaskSet.from_dict(data)
+
+
+def test_bad_family_file_exits_2_at_the_cli(tmp_path, capsys):
+    import copy
+
+    from adaptdrive.cli import main
+
+    data = copy.deepcopy(FAMILY_FILE)
+    data["heldout"]["family"]["pool"]["seeds"] = [500, 1500]
+    assert main(["tasks", "validate", str(_write(tmp_path, data))]) == 2
+    err = capsys.readouterr().err
+    assert "heldout.family.pool.seeds = [500, 1500]: overlaps the seen pool" in err and "Traceback" not in err
+    assert main(["tasks", "validate", str(_write(tmp_path, FAMILY_FILE))]) == 0
+    out = capsys.readouterr().out
+    assert "40 seen, 1 unseen tasks, 5 heldout; families seen: 40 conditions on map seeds [0, 999]" in out

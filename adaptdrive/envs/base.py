@@ -37,9 +37,16 @@ from adaptdrive.envs.reward import TERMS, RewardWeights, reward
 from adaptdrive.errors import ConfigError
 from adaptdrive.schema import field
 
+#: Lane discipline of the episode so far, as the CARLA leaderboard reports infractions: the fraction of
+#: steps in a lane of the opposite direction, on the centre line, on the sidewalk or its edge line, and
+#: ``clean_success`` (see :data:`CLEAN_MAX_OVER_CENTRE`).
+LANE_KEYS = ("opposite_lane_fraction", "centre_line_fraction", "sidewalk_fraction", "clean_success")
+#: A success is *clean* when at most this fraction of its steps were over the centre line (on it or beyond it).
+CLEAN_MAX_OVER_CENTRE = 0.05
+
 #: Keys every backend puts in ``info`` at every step (episode metrics for the reports).
 INFO_KEYS = ("success", "collision", "off_road", "route_completion", "speed_kmh", "distance_to_target",
-             "episode_reward", "episode_length", "mean_speed_kmh")
+             "episode_reward", "episode_length", "mean_speed_kmh", *LANE_KEYS)
 
 BACKENDS = ("metadrive", "carla", "point")
 
@@ -98,6 +105,8 @@ class EnvConfig:
                          "adaptdrive (the same view with numpy + OpenCV, adaptdrive/envs/md_raster.py; faster)")
     reward: RewardWeights = field(doc="reward weights", factory=RewardWeights)
     perception_effects: bool = field(True, doc="approximate weather/lighting on the top-down view (fog, night, rain)")
+    map_cache: int = field(16, doc="MetaDrive: generated maps a worker keeps besides its current one, least recently "
+                                   "used dropped first (each about 4-6 MB; see docs/metadrive.md)", ge=0, le=4096)
     success_on_route_completion: float = field(0.95, doc="route completion at which an episode counts as arrived", gt=0, le=1)
     carla_servers: list[CarlaServer] = field(doc="CARLA servers, one per worker (CARLA backend)",
                                              factory=lambda: [CarlaServer()])
@@ -173,11 +182,13 @@ class EpisodeTracker:
         self.ep_len = 0
         self.speed_sum = 0.0
         self.term_sums = {k: 0.0 for k in TERMS}
+        self.lane_steps = {"opposite": 0, "centre": 0, "sidewalk": 0}
 
     def reset(self, events: StepEvents) -> dict[str, Any]:
         self.prev = events
         self.ep_reward, self.ep_len, self.speed_sum = 0.0, 0, 0.0
         self.term_sums = {k: 0.0 for k in TERMS}
+        self.lane_steps = {"opposite": 0, "centre": 0, "sidewalk": 0}
         return self._info(events)
 
     def step(self, events: StepEvents) -> tuple[float, dict[str, Any]]:
@@ -186,6 +197,7 @@ class EpisodeTracker:
         self.ep_reward += r
         self.ep_len += 1
         self.speed_sum += events.speed_kmh
+        self._count_lane(events)
         info = self._info(events)
         for k, v in terms.items():
             info[f"reward/{k}"] = v
@@ -193,9 +205,27 @@ class EpisodeTracker:
         info["episode_terms"] = dict(self.term_sums)
         return r, info
 
+    def _count_lane(self, ev: StepEvents) -> None:
+        """Count a step in the opposite lane (overlap 1), on the centre line (0 < overlap < 1), on the sidewalk or its edge."""
+        if ev.opposite_overlap >= 1.0:
+            self.lane_steps["opposite"] += 1
+        elif ev.opposite_overlap > 0.0:
+            self.lane_steps["centre"] += 1
+        if ev.sidewalk_overlap > 0.0:
+            self.lane_steps["sidewalk"] += 1
+
+    def lane_info(self, success: bool) -> dict[str, Any]:
+        """The :data:`LANE_KEYS` of the episode so far (fractions of its steps; 0 before the first step)."""
+        n = max(1, self.ep_len)
+        frac = {k: v / n for k, v in self.lane_steps.items()}
+        return {"opposite_lane_fraction": frac["opposite"], "centre_line_fraction": frac["centre"],
+                "sidewalk_fraction": frac["sidewalk"],
+                "clean_success": bool(success and frac["opposite"] + frac["centre"] <= CLEAN_MAX_OVER_CENTRE)}
+
     def _info(self, ev: StepEvents) -> dict[str, Any]:
+        success = bool(ev.arrived and not ev.collided)
         return {
-            "success": bool(ev.arrived and not ev.collided),
+            "success": success,
             "collision": bool(ev.collided),
             "off_road": bool(ev.off_road),
             "route_completion": float(ev.route_completion),
@@ -204,6 +234,7 @@ class EpisodeTracker:
             "episode_reward": self.ep_reward,
             "episode_length": self.ep_len,
             "mean_speed_kmh": self.speed_sum / max(1, self.ep_len),
+            **self.lane_info(success),
         }
 
 

@@ -436,6 +436,11 @@ class CarlaEnv(gym.Env):
     def check_task(self, task: DrivingTask) -> dict[str, str]:
         """How each field of ``task`` is realised here; raises :class:`ConfigError` for a refusal."""
         m, t, v = task.map, task.traffic, task.vehicle
+        if m.pool is not None or m.spawn_lane is not None or task.horizon_per_m is not None:
+            key = "map.pool" if m.pool is not None else ("map.spawn_lane" if m.spawn_lane is not None
+                                                         else "horizon_per_m")
+            raise ConfigError(key, "set", "drawn MetaDrive maps and route-length horizons do not exist in CARLA; "
+                              "leave it unset")
         if m.blocks is not None or m.num_blocks is not None:
             key = "map.blocks" if m.blocks is not None else "map.num_blocks"
             raise ConfigError(key, m.blocks or m.num_blocks,

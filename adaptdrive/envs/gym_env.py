@@ -67,7 +67,7 @@ def make_gym_env(tasks: str | Sequence[DrivingTask] = "urban", *, group: str = "
 
     Args:
         tasks: a suite name (``urban``, ``point``, ...), a task YAML path, or a list of tasks.
-        group: with a suite or file: which group's tasks to draw (``seen``, ``unseen`` or ``validation``).
+        group: with a suite or file: which group's tasks to draw (one of :data:`adaptdrive.tasks.GROUPS`).
         env: the env config (an :class:`~adaptdrive.envs.base.EnvConfig` or a dict of its keys,
             e.g. ``{"observation": "state"}``); its backend defaults to the suite's.
         seed: seeds the task draws (resets are seeded by the caller, as usual in gymnasium).

@@ -63,6 +63,7 @@ import gc
 import logging
 import math
 import sys
+import time
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -81,13 +82,13 @@ from adaptdrive.envs.base import (
     observation_space,
 )
 from adaptdrive.errors import ConfigError
-from adaptdrive.tasks import DrivingTask, MapSpec
+from adaptdrive.tasks import DrivingTask, MapSpec, draw_scenario, episode_horizon
 
 #: Entries of the 259-d state vector that are lidar rays (distance / range, 1: nothing hit).
 LIDAR_SLICE = slice(19, 259)
 #: Scenario seeds searched (from ``map.seed`` on) for a route of the requested kind.
 SEED_WINDOW = 32
-#: map layouts whose generated maps a worker keeps across task switches (see MetaDriveEnv._swap_maps)
+#: Default of ``EnvConfig.map_cache``: generated maps a worker keeps across task switches (MetaDriveEnv._swap_maps)
 MAP_CACHE = 16
 #: Blocks per map when a task gives neither ``blocks`` nor ``num_blocks`` (MetaDrive's default).
 DEFAULT_NUM_BLOCKS = 3
@@ -142,6 +143,7 @@ class TaskPlan:
     view: perception.PerceptionParams
     fields: dict[str, str]
     notes: list[str] = field(default_factory=list)
+    spawn_lane: int | None = None  # None: MetaDrive draws it from the scenario seed
 
     @property
     def needs_route_search(self) -> bool:
@@ -205,13 +207,24 @@ def plan_task(task: DrivingTask, cfg: EnvConfig) -> TaskPlan:
         The plan: engine-level spec, ego dynamics, route, view degradation and, per task field,
         ``exact``, ``approx`` or ``refused``.
 
+    A condition with a map pool is planned on one draw of it (the refusals and approximations
+    are the same for every draw: the route is 'any' or 'navigation' and every pooled layout is a
+    MetaDrive block map); each episode is planned on its own draw at reset.
+
     Raises:
         ConfigError: a CARLA town, or a turn asked of a map made only of straight blocks.
     """
+    pooled = task.map.pool is not None
+    if pooled:
+        task = draw_scenario(task, 0)
     fields: dict[str, str] = {}
     notes: list[str] = []
     map_type, map_config = _map_plan(task.map, fields)
     fields["map.seed"] = "exact"
+    if pooled:
+        fields["map.pool"] = "exact"
+    if task.map.spawn_lane is not None:
+        fields["map.spawn_lane"] = "exact"
     fields["map.lane_num"] = "exact"
     fields["map.lane_width"] = "exact"
     kind = task.route.kind
@@ -239,7 +252,7 @@ def plan_task(task: DrivingTask, cfg: EnvConfig) -> TaskPlan:
     view = perception.params_from_weather(weather) if cfg.perception_effects else perception.PerceptionParams()
     return TaskPlan(sim=sim, dynamics={_MD_DYNAMICS_KEYS[k]: v for k, v in dyn.items()}, route_kind=kind,
                     route_length=task.route.length, behaviour=task.traffic.behaviour, view=view,
-                    fields=fields, notes=notes)
+                    fields=fields, notes=notes, spawn_lane=task.map.spawn_lane)
 
 
 def route_matches(kind: str, heading_change_deg: float) -> bool:
@@ -317,6 +330,41 @@ def _destroy_maps(maps: dict[int, Any]) -> None:
             m.destroy()
 
 
+def _built_maps(cache: "OrderedDict[tuple[Any, ...], dict[int, Any]]") -> int:
+    """Generated maps held in a cache of stored-map tables."""
+    return sum(m is not None for maps in cache.values() for m in maps.values())
+
+
+@dataclass
+class MapCacheStats:
+    """Counts and times of one env's resets, split by whether the map was stored (hit) or generated (miss)."""
+
+    hits: int = 0
+    misses: int = 0
+    hit_s: float = 0.0
+    miss_s: float = 0.0
+    cached_maps: int = 0
+
+    def record(self, hit: bool, seconds: float, cached_maps: int) -> None:
+        """Count one reset."""
+        if hit:
+            self.hits, self.hit_s = self.hits + 1, self.hit_s + seconds
+        else:
+            self.misses, self.miss_s = self.misses + 1, self.miss_s + seconds
+        self.cached_maps = cached_maps
+
+    def as_dict(self, capacity: int) -> dict[str, Any]:
+        """Plain numbers: resets, hit rate, mean reset seconds (all, hits, misses), maps cached and the bound."""
+        n = self.hits + self.misses
+        return {"resets": n, "hits": self.hits, "misses": self.misses,
+                "hit_rate": self.hits / n if n else None,
+                "reset_s_mean": (self.hit_s + self.miss_s) / n if n else None,
+                "reset_s_hit_mean": self.hit_s / self.hits if self.hits else None,
+                "reset_s_miss_mean": self.miss_s / self.misses if self.misses else None,
+                "reset_s_total": self.hit_s + self.miss_s, "cached_maps": self.cached_maps,
+                "map_cache": int(capacity)}
+
+
 class MetaDriveEnv(gym.Env):
     """MetaDrive behind the adaptdrive env contract (see the module docstring).
 
@@ -354,6 +402,7 @@ class MetaDriveEnv(gym.Env):
             self.tracker = EpisodeTracker(self.cfg.reward)
             self.task = _default_task()
             self._plan = plan_task(self.task, self.cfg)
+            self._task_plan = self._plan
         except BaseException:
             self.close()
             raise
@@ -369,6 +418,9 @@ class MetaDriveEnv(gym.Env):
         self._t = 0
         self._damage = 0.0
         self._target_length = 1.0
+        self.episode_task = self.task
+        self._horizon = int(self.task.horizon)
+        self._stats = MapCacheStats()
 
     # ------------------------------------------------------------------ task
     def set_task(self, task: DrivingTask) -> None:
@@ -380,7 +432,20 @@ class MetaDriveEnv(gym.Env):
         plan = plan_task(task, self.cfg)
         for note in plan.notes:
             warnings.warn(f"task {task.name!r}: {note}", stacklevel=2)
-        self.task, self._plan = task, plan
+        self.task, self._plan, self._task_plan = task, plan, plan
+
+    def _draw_episode(self, seed: int | None) -> None:
+        """The episode's scenario: the task itself, or a draw from its map pool (:func:`draw_scenario`).
+
+        The draw follows from the reset seed (without one, from the env's own generator), so a
+        seeded collection draws the same maps in any worker process.
+        """
+        if self.task.map.pool is None:
+            self.episode_task, self._plan = self.task, self._task_plan
+            return
+        episode_seed = int(seed) if seed is not None else int(self._rng.integers(0, 2**31 - 1))
+        self.episode_task = draw_scenario(self.task, episode_seed)
+        self._plan = plan_task(self.episode_task, self.cfg)
 
     def get_task(self) -> DrivingTask:
         """The current task."""
@@ -435,14 +500,15 @@ class MetaDriveEnv(gym.Env):
 
         MetaDrive's map manager keeps the maps of one seed window; a worker that goes back and forth
         between a meta-batch's tasks would generate each map again at every switch (~45 ms). The
-        maps of the last :data:`MAP_CACHE` map layouts stay in this process, detached; the oldest
-        beyond that are destroyed.
+        stored maps of past layouts stay in this process, detached, least recently used first out:
+        at most ``cfg.map_cache`` generated maps besides the current layout's (a layout drawn
+        from a map pool holds one map, so with pools this is a per-map LRU).
         """
         if manager.current_map is not None:
             manager.unload_map(manager.current_map)  # detached; still in manager.maps
         self._map_cache.pop(old_key, None)
         self._map_cache[old_key] = manager.maps  # most recently used last
-        while len(self._map_cache) > MAP_CACHE:
+        while self._map_cache and _built_maps(self._map_cache) > self.cfg.map_cache:
             _destroy_maps(self._map_cache.popitem(last=False)[1])
         window = range(sim.start_seed, sim.start_seed + SEED_WINDOW)
         manager.start_seed, manager.env_num = sim.start_seed, SEED_WINDOW
@@ -505,13 +571,16 @@ class MetaDriveEnv(gym.Env):
         """Start an episode of the current task.
 
         Args:
-            seed: seeds the perception effects and the scripted expert (the map and traffic
-                follow from the task's map seed).
+            seed: seeds the perception effects and the scripted expert; for a task with a map
+                pool it also draws the episode's map (:func:`adaptdrive.tasks.draw_scenario`).
+                The map and traffic follow from the (drawn) map seed.
             options: ``{"task": DrivingTask}`` sets the task first.
 
         Returns:
             The first observation and ``info`` with :data:`~adaptdrive.envs.base.INFO_KEYS`,
-            ``task``, ``task_fields`` and ``metadrive_seed``.
+            ``task``, ``task_fields``, ``metadrive_seed``, ``map_seed`` (the drawn one),
+            ``route_length_m``, ``horizon`` (the episode's step limit,
+            :func:`adaptdrive.tasks.episode_horizon`) and ``map_stored`` (a map-cache hit).
         """
         super().reset(seed=seed)
         if options and options.get("task") is not None:
@@ -519,16 +588,21 @@ class MetaDriveEnv(gym.Env):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         self._expert_seed = int(self._rng.integers(0, 2**31 - 1))  # drawn whether or not the expert is used
+        self._draw_episode(seed)
         plan = self._plan
+        t0 = time.perf_counter()
         if self._md is None or (self.REBUILD and self._built != plan.sim):
             self._build(plan.sim)
         else:
             if self._built != plan.sim:
                 self._reconfigure(plan.sim)
             self._md.config["agent_configs"]["default_agent"].update(plan.dynamics)
+        self._set_spawn_lane(plan.spawn_lane)
         scenario = self._route_seed()
+        stored = self._has_stored_map(scenario)
         self._forget_past_positions()
         md_obs, md_info = self._md.reset(seed=scenario)
+        self._stats.record(stored, time.perf_counter() - t0, _built_maps(self._map_cache))
         self._scenario_seed = scenario
         self._apply_behaviour()
         self._destroy_expert()
@@ -539,10 +613,39 @@ class MetaDriveEnv(gym.Env):
             self._fields["map.seed"] = "approx"
         if plan.route_length and plan.route_length > total:
             self._fields["route.length"] = "approx"
+        self._horizon = episode_horizon(self.episode_task, self._target_length)
         self._t, self._damage = 0, 0.0
         info = self.tracker.reset(self._events(md_info))
-        info.update(task=self.task.name, task_fields=dict(self._fields), metadrive_seed=scenario)
+        info.update(task=self.task.name, task_fields=dict(self._fields), metadrive_seed=scenario,
+                    map_seed=int(self.episode_task.map.seed), route_length_m=self._target_length,
+                    horizon=self._horizon, map_stored=stored)
         return self._obs(md_obs), info
+
+    def _set_spawn_lane(self, lane: int | None) -> None:
+        """Spawn on ``lane`` of the first block, or (None) let MetaDrive draw the lane from the scenario seed."""
+        config = self._md.config
+        config["random_spawn_lane_index"] = lane is None
+        if lane is not None:
+            from metadrive.component.pgblock.first_block import FirstPGBlock
+
+            config["agent_configs"]["default_agent"]["spawn_lane_index"] = (FirstPGBlock.NODE_1,
+                                                                            FirstPGBlock.NODE_2, int(lane))
+
+    def _has_stored_map(self, scenario: int) -> bool:
+        """Whether the map of ``scenario`` is stored already (the reset loads it instead of generating it)."""
+        engine = self._md.engine if self._md is not None else None
+        manager = getattr(engine, "map_manager", None) if engine is not None else None
+        maps = getattr(manager, "maps", None)
+        return bool(maps is not None and maps.get(scenario) is not None)
+
+    def runtime_stats(self) -> dict[str, Any]:
+        """How resets went in this process: map-cache hits and misses, reset times, maps kept.
+
+        A *hit* is a reset whose map was stored (in the current layout or the cache), a *miss*
+        one that generated its map. Times are wall seconds of the whole reset (reconfigure,
+        map load or generation, MetaDrive's reset).
+        """
+        return self._stats.as_dict(self.cfg.map_cache)
 
     def _forget_past_positions(self) -> None:
         """Empty MetaDrive's past-position stack before a reset draws the first view.
@@ -581,8 +684,8 @@ class MetaDriveEnv(gym.Env):
         events = self._events(md_info)
         reward, info = self.tracker.step(events)
         terminated = events.ends_episode(self.cfg.terminate_off_road)
-        truncated = bool(not terminated and self._t >= self.task.horizon)
-        info["task"] = self.task.name
+        truncated = bool(not terminated and self._t >= self._horizon)
+        info["task"], info["map_seed"] = self.task.name, int(self.episode_task.map.seed)
         return self._obs(md_obs), reward, terminated, truncated, info
 
     def close(self) -> None:
@@ -712,6 +815,9 @@ class MetaDriveEnv(gym.Env):
             "route_length_m": float(agent.navigation.total_length),
             "engine_builds": self._builds,
             "engine_reconfigures": self._reconfigures,
+            "horizon": self._horizon,
+            "spawn_lane": int(agent.lane_index[2]) if agent.lane_index is not None else None,
+            "map_cache": self.runtime_stats(),
             "assets_patched": offline.is_patched(),
         }
 

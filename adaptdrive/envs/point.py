@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, draw_speed_bar, observation_space
-from adaptdrive.tasks import DrivingTask
+from adaptdrive.tasks import DrivingTask, draw_scenario, episode_horizon
 
 ARENA = 30.0  # half side in metres
 DT = 0.1
@@ -52,6 +52,8 @@ class PointDriveEnv(gym.Env):
         self.action_space = action_space()
         self.tracker = EpisodeTracker(self.cfg.reward)
         self.task = DrivingTask(name="point-default")
+        self.episode_task = self.task  # the task, or the episode's draw from its map pool
+        self.horizon = self.task.horizon
         self._np_random = np.random.default_rng(worker_index)
         self._frames: list[tuple[int, int]] = []
         self._trail = np.zeros((self.cfg.obs_size, self.cfg.obs_size), np.uint8)
@@ -75,8 +77,8 @@ class PointDriveEnv(gym.Env):
 
     # ------------------------------------------------------------------ dynamics
     def _params(self) -> tuple[float, float, float]:
-        v = self.task.vehicle
-        wet = self.task.weather.resolved()["wetness"] / 100.0
+        v = self.episode_task.vehicle
+        wet = self.episode_task.weather.resolved()["wetness"] / 100.0
         accel = 4.0 * (v.engine_force or 800.0) / 800.0 * (1100.0 / (v.mass or 1100.0))
         steer = math.radians(v.max_steering or 40.0)
         grip = min(1.0, (v.tyre_friction or 0.9) / 0.9) * (1.0 - 0.5 * wet)
@@ -123,17 +125,24 @@ class PointDriveEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._np_random = np.random.default_rng(seed)
-        self.target = _target(self.task)
+        if self.task.map.pool is not None:  # a map pool: the episode's map seed (its target) drawn from the seed
+            drawn = seed if seed is not None else int(self._np_random.integers(0, 2**31 - 1))
+            self.episode_task = draw_scenario(self.task, drawn)
+        else:
+            self.episode_task = self.task
+        self.target = _target(self.episode_task)
         self.pos = self._np_random.normal(0, 0.5, 2)
         self.heading = float(self._np_random.normal(0, 0.1))
         self.speed = 0.0
         self.t = 0
         self.start_dist = float(np.linalg.norm(self.target - self.pos))
+        self.horizon = episode_horizon(self.episode_task, self.start_dist)
         self._trail = np.zeros((self.cfg.obs_size, self.cfg.obs_size), np.uint8)
         self._frames = [self._px()]
         info = self.tracker.reset(self._events())
         info["task"] = self.task.name
         info["task_fields"] = self.task_fields()
+        info["map_seed"], info["horizon"] = int(self.episode_task.map.seed), self.horizon
         return self._obs(), info
 
     def step(self, action):
@@ -150,8 +159,8 @@ class PointDriveEnv(gym.Env):
         ev = self._events()
         r, info = self.tracker.step(ev)
         terminated = bool(ev.arrived or ev.collided)
-        truncated = bool(not terminated and self.t >= self.task.horizon)
-        info["task"] = self.task.name
+        truncated = bool(not terminated and self.t >= self.horizon)
+        info["task"], info["map_seed"] = self.task.name, int(self.episode_task.map.seed)
         return self._obs(), r, terminated, truncated, info
 
     def render(self) -> np.ndarray:

@@ -10,7 +10,18 @@ simulator's built-in reward), after the CARLA 0.8 "CoRL2017" reward the paper us
         - w_opposite * (opposite_t - opposite_{t-1})          # fraction in the opposite lane
 
 Terminal terms (``success`` bonus, ``collision`` and ``off_road`` penalties, each once per
-episode) are optional and 0 by default, as in the paper. The paper ends episodes only at the
+episode) are optional and 0 by default, as in the paper.
+
+**A per-step lane charge** (``opposite_step``, ``sidewalk_step``; 0 by default, not in the paper)
+charges the overlap *itself* at every step, not only its increase::
+
+        - w_opposite_step * opposite_t                       # 0.5 on the centre line, 1 in the opposite lane
+        - w_sidewalk_step * sidewalk_t                       # 0.5 on the edge line, 1 on the sidewalk
+
+With the paper's change-of-overlap terms a car that has moved onto the centre line pays once and
+then nothing more for staying there (the shipped Pre-RL policy drove on the yellow line); the
+per-step charge keeps costing while it stays. ``w_opposite_step = 0.2`` makes a step on the line
+cost about as much as 0.1 m of progress earns. The paper ends episodes only at the
 target or on a collision; adaptdrive also ends them off road by default
 (``EnvConfig.terminate_off_road``): MetaDrive has no drivable ground beyond the sidewalk, and with
 the paper's *change*-of-overlap terms a car that stays off road pays nothing more after the step it
@@ -38,9 +49,14 @@ class RewardWeights:
     success: float = field(0.0, doc="bonus on reaching the target (0 in the paper)", ge=0)
     collision: float = field(0.0, doc="penalty on a collision, on top of damage (0 in the paper)", ge=0)
     off_road: float = field(0.0, doc="penalty on leaving the road (0: not in the paper, whose episodes go on off road)", ge=0)
+    opposite_step: float = field(0.0, doc="per-step charge of the opposite-lane overlap itself (0.5 on the centre "
+                                          "line, 1 in the opposite lane); 0: off, the paper's reward", ge=0)
+    sidewalk_step: float = field(0.0, doc="per-step charge of the sidewalk overlap itself (0.5 on the edge line, 1 on "
+                                          "the sidewalk); 0: off, the paper's reward", ge=0)
 
 
-TERMS = ("progress", "speed", "damage", "sidewalk", "opposite", "success", "collision", "off_road")
+TERMS = ("progress", "speed", "damage", "sidewalk", "opposite", "success", "collision", "off_road", "opposite_step",
+         "sidewalk_step")
 
 
 def reward_terms(prev: "StepEventsLike", cur: "StepEventsLike", w: RewardWeights) -> dict[str, float]:
@@ -55,6 +71,9 @@ def reward_terms(prev: "StepEventsLike", cur: "StepEventsLike", w: RewardWeights
         "success": w.success * float(cur.arrived and not prev.arrived),
         "collision": -w.collision * float(cur.collided and not prev.collided),
         "off_road": -w.off_road * float(cur.off_road and not prev.off_road),
+        # -(w x overlap) is -0.0 at weight 0, and x + -0.0 == x bit for bit: off, the sum is the paper's exactly
+        "opposite_step": -w.opposite_step * cur.opposite_overlap,
+        "sidewalk_step": -w.sidewalk_step * cur.sidewalk_overlap,
     }
 
 

@@ -14,6 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from adaptdrive.config import InnerConfig
+from adaptdrive.envs.base import LANE_KEYS
 from adaptdrive.learn.common import derive_seeds, leaf_copies
 from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
@@ -22,7 +23,7 @@ from adaptdrive.tasks import DrivingTask
 
 #: Fields of an evaluation row taken from the episode record.
 EPISODE_FIELDS = ("success", "collision", "off_road", "route_completion", "episode_reward", "episode_length",
-                  "mean_speed_kmh")
+                  "mean_speed_kmh", *LANE_KEYS, "map_seed")
 
 
 def evaluate_policy(nets: Networks, thetas: Sequence[Params], sampler: Sampler, tasks: Sequence[DrivingTask], *,
@@ -94,13 +95,23 @@ def evaluate_adapted(nets: Networks, theta: Params, phi: Params, sampler: Sample
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
-    """Success rate, route completion, reward and how episodes ended, over evaluation rows."""
+    """Success rate, route completion, reward, how episodes ended and lane discipline, over evaluation rows.
+
+    Lane discipline: the mean fraction of steps in the opposite lane, on the centre line and on
+    the sidewalk (or its edge line), and ``clean_success_rate`` (arrived, no collision, at most
+    5 % of the steps over the centre line; ``envs/base.py: LANE_KEYS``). Rows without these keys
+    (runs from before they existed) leave them out.
+    """
     if not rows:
         return {}
 
     def mean(key: str) -> float:
         return float(np.mean([float(r.get(key) or 0.0) for r in rows]))
 
-    return {"success_rate": mean("success"), "route_completion": mean("route_completion"),
-            "reward": mean("reward"), "collision_rate": mean("collision"), "off_road_rate": mean("off_road"),
-            "mean_speed_kmh": mean("mean_speed_kmh"), "episodes": float(len(rows))}
+    out = {"success_rate": mean("success"), "route_completion": mean("route_completion"),
+           "reward": mean("reward"), "collision_rate": mean("collision"), "off_road_rate": mean("off_road"),
+           "mean_speed_kmh": mean("mean_speed_kmh"), "episodes": float(len(rows))}
+    if all(r.get("clean_success") is not None for r in rows):
+        out.update({k: mean(k) for k in ("opposite_lane_fraction", "centre_line_fraction", "sidewalk_fraction")})
+        out["clean_success_rate"] = mean("clean_success")
+    return out

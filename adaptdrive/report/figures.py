@@ -17,7 +17,7 @@ from adaptdrive.report.load import GROUPS, METHODS, Key, label, ordered
 from adaptdrive.report.stats import adaptation_curves
 
 COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "pre-adam": "#9467bd", "rand": "#2ca02c"}
-GROUP_STYLES: dict[str, str] = {"seen": "-", "unseen": "--", "sampled": ":"}
+GROUP_STYLES: dict[str, str] = {"seen": "-", "unseen": "--", "sampled": ":", "heldout": "-."}
 ZOOM_FRACTION = 0.1  # Figure 1 zoom panel: the first 10% of the adaptation window
 
 
@@ -80,7 +80,7 @@ def _fig_seen_unseen(reward: Mapping[Key, Any], success: Mapping[Key, Any], meth
         for row, (curves, ylabel, scale) in enumerate(((reward, "mean episodic reward", 1.0),
                                                        (success, "success rate (%)", 100.0))):
             ax = axes[row, col]
-            for group in ordered({g for m, g in curves if m == method}, ("seen", "unseen", "sampled")):
+            for group in ordered({g for m, g in curves if m == method}, ("seen", "heldout", "unseen", "sampled")):
                 c = curves[(method, group)]
                 c = {**c, **{k: c[k] * scale for k in ("mean", "lo", "hi")}}
                 _plot_band(ax, c, color=color(method), linestyle=GROUP_STYLES.get(group, ":"),

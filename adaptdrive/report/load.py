@@ -19,7 +19,7 @@ from adaptdrive.errors import UserError
 # The names rows use for initialisations and task groups, in the order tables and figures list them.
 METHODS: tuple[str, ...] = ("meta", "pre", "pre-adam", "rand")
 LABELS: dict[str, str] = {"meta": "Meta-RL", "pre": "Pre-RL", "pre-adam": "Pre-RL + Adam", "rand": "Rand-RL"}
-GROUPS: tuple[str, ...] = ("unseen", "sampled", "seen", "validation")
+GROUPS: tuple[str, ...] = ("unseen", "sampled", "heldout", "seen", "validation")
 Pair = tuple[str, int]  # (task, seed)
 Key = tuple[str, str]  # (method, group)
 

@@ -15,6 +15,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
+from adaptdrive.envs.base import LANE_KEYS
 from adaptdrive.tasks import DrivingTask
 
 #: ``act(obs, task_ids) -> (actions, extras)``: ``obs`` is (B, C, H, W) uint8, ``task_ids`` (B,) int
@@ -86,7 +87,7 @@ def reset_seed(seed: int, task_index: int, env_index: int, episode: int) -> int:
 def episode_record(info: dict[str, Any], task: DrivingTask) -> dict[str, Any]:
     """The metrics of a finished episode, from the final step's ``info`` (see ``envs/base.py``)."""
     rec = {k: info.get(k) for k in ("success", "collision", "off_road", "route_completion", "episode_reward",
-                                     "episode_length", "mean_speed_kmh")}
+                                     "episode_length", "mean_speed_kmh", *LANE_KEYS, "map_seed")}
     rec["task"] = task.name
     rec["terms"] = info.get("episode_terms", {})
     return rec
