@@ -276,3 +276,72 @@ def test_phase_threads_collect_with_the_collection_threads_and_learn_with_the_re
         s.close()
     finally:
         torch.set_num_threads(before)
+
+
+# ------------------------------------------------------------------------------------ drawn scenarios
+def _family(n: int = 3, horizon: int = 25, backend_pool: dict | None = None) -> list[DrivingTask]:
+    """Point conditions whose map (the hidden target) is drawn per episode from a pool of 1,000 seeds."""
+    from adaptdrive.tasks import expand_family
+
+    tasks, _ = expand_family("seen", {"count": n, "seed": 2, "base": {"horizon": horizon},
+                                      "ranges": {"vehicle.engine_force": [600, 1000]},
+                                      "pool": backend_pool or {"seeds": [0, 999]}})
+    return tasks
+
+
+def test_a_seeded_collection_on_a_family_gives_the_same_data_in_any_worker() -> None:
+    tasks = _family(3)
+    # the same pairs land on other workers: 1 in-process env, 2 and 3 worker processes, and 3 workers
+    # after other collections (other envs hold other tasks, other reset counters)
+    want = InlineSampler(POINT, num_envs=1, seed=0).collect(act, tasks, 60, envs_per_task=2, seed=11)
+    maps = [ep["map_seed"] for seg in want for ep in seg.episodes]
+    assert len(maps) >= 12 and len(set(maps)) >= len(maps) - 1  # each episode drew its own map
+    with ProcessSampler(POINT, num_workers=2, seed=5) as two:
+        assert_same(two.collect(act, tasks, 60, envs_per_task=2, seed=11), want)
+    with ProcessSampler(POINT, num_workers=3, seed=1, lockstep=False) as three:
+        three.collect(act, tasks[::-1], 40, envs_per_task=3, seed=2)
+        assert_same(three.collect(act, tasks, 60, envs_per_task=2, seed=11), want)
+    other = InlineSampler(POINT, num_envs=1, seed=0).collect(act, tasks, 60, envs_per_task=2, seed=12)
+    assert [ep["map_seed"] for seg in other for ep in seg.episodes] != maps  # another seed, other draws
+
+
+_FAMILY_MD = """
+import hashlib, warnings
+warnings.filterwarnings("ignore")
+import numpy as np
+from adaptdrive.envs.base import EnvConfig
+from adaptdrive.sampling.inline import InlineSampler
+from adaptdrive.tasks import expand_family
+from test_workers import act
+tasks, _ = expand_family("seen", {"count": 2, "seed": 0, "base": {"horizon": 40, "traffic": {"vehicle_density": 0.1}},
+                                  "ranges": {"vehicle.mass": [1000, 1300]},
+                                  "pool": {"seeds": [0, 999], "num_blocks": [1, 3]}})
+segs = InlineSampler(EnvConfig(backend="metadrive", observation="state"), num_envs=1, seed=0).collect(
+    act, tasks, 50, envs_per_task=2, seed=3)
+digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for s in segs
+                                 for a in (s.obs, s.rewards, s.terminated, s.truncated, s.last_obs))).hexdigest()
+emit({"digest": digest, "maps": [e["map_seed"] for s in segs for e in s.episodes]})
+"""
+
+
+@pytest.mark.metadrive
+def test_a_seeded_collection_on_a_metadrive_family_gives_the_same_data_in_any_worker(isolated) -> None:
+    import hashlib
+
+    from adaptdrive.tasks import expand_family
+
+    prelude = ("import json, sys; sys.path.insert(0, 'tests')\n"
+               "def emit(obj): print('@@RESULT ' + json.dumps(obj), flush=True)\n")
+    (inline,) = isolated(prelude + _FAMILY_MD, timeout=300)  # all four pairs in one env, in order
+    tasks, _ = expand_family("seen", {"count": 2, "seed": 0, "base": {"horizon": 40, "traffic": {"vehicle_density": 0.1}},
+                                      "ranges": {"vehicle.mass": [1000, 1300]},
+                                      "pool": {"seeds": [0, 999], "num_blocks": [1, 3]}})
+    with ProcessSampler(EnvConfig(backend="metadrive", observation="state"), num_workers=2, seed=7,
+                        step_timeout=120) as s:
+        segs = s.collect(act, tasks, 50, envs_per_task=2, seed=3)  # two pairs per worker process
+        stats = s.env_stats()
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for g in segs
+                                     for a in (g.obs, g.rewards, g.terminated, g.truncated, g.last_obs))).hexdigest()
+    assert digest == inline["digest"]
+    assert [e["map_seed"] for g in segs for e in g.episodes] == inline["maps"] and len(set(inline["maps"])) >= 4
+    assert sum(st["resets"] for st in stats) >= 8 and all(st["map_cache"] == 16 for st in stats)

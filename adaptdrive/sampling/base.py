@@ -78,6 +78,23 @@ class Sampler(Protocol):
         ...
 
 
+def combine_env_stats(stats: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Workers' map-cache stats (``MetaDriveEnv.runtime_stats``) added up: resets, hits, misses, mean reset times.
+
+    Returns ``{}`` when no worker reports any (a backend without a map cache).
+    """
+    rows = [s for s in stats if s and s.get("resets")]
+    if not rows:
+        return {}
+    hits, misses = sum(s["hits"] for s in rows), sum(s["misses"] for s in rows)
+    hit_s = sum((s["reset_s_hit_mean"] or 0.0) * s["hits"] for s in rows)
+    miss_s = sum((s["reset_s_miss_mean"] or 0.0) * s["misses"] for s in rows)
+    return {"workers": len(rows), "resets": hits + misses, "hits": hits, "misses": misses,
+            "hit_rate": hits / (hits + misses), "reset_s_mean": (hit_s + miss_s) / (hits + misses),
+            "reset_s_hit_mean": hit_s / hits if hits else None, "reset_s_miss_mean": miss_s / misses if misses else None,
+            "cached_maps": [s["cached_maps"] for s in rows], "map_cache": rows[0]["map_cache"]}
+
+
 def reset_seed(seed: int, task_index: int, env_index: int, episode: int) -> int:
     """Deterministic reset seed of one episode of a seeded collection (fits in 31 bits)."""
     h = (seed * 1_000_003 + task_index * 10_007 + env_index * 101 + episode) * 2654435761

@@ -120,6 +120,10 @@ class InlineSampler:
             result.append((ti, seg))
         return result
 
+    def env_stats(self) -> list[dict[str, Any]]:
+        """Each env's ``runtime_stats()`` (MetaDrive: map-cache hits, reset times; ``{}`` where none)."""
+        return [dict(getattr(s.env, "runtime_stats", dict)()) for s in self.slots]
+
     def close(self) -> None:
         for s in self.slots:
             s.env.close()

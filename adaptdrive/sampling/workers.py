@@ -167,18 +167,7 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
                 break
             cmd = msg[0]
             if cmd == "step":
-                if fault is not None:
-                    fault.tick()
-                t0 = time.perf_counter()
-                action = np.frombuffer(msg[1], msg[2])  # raw bytes: pickling an array costs ~20 us
-                obs, r, term, trunc, info = env.step(np.clip(action, -1.0, 1.0))
-                record = None
-                if term or trunc:
-                    view[1] = obs
-                    record = episode_record(info, task) if task is not None else dict(info)
-                    obs, _ = env.reset(seed=msg[3])
-                view[0] = obs
-                conn.send(("ok", (float(r), bool(term), bool(trunc), record, time.perf_counter() - t0)))
+                conn.send(("ok", _step(env, task, view, fault, msg)))
             elif cmd == "rollout":
                 conn.send(("ok", acting.rollout(env, task, view, fault, *msg[1:])))
             elif cmd == "reset":
@@ -191,6 +180,8 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
             elif cmd == "debug":
                 fault = _Fault(*msg[1:])
                 conn.send(("ok", None))
+            elif cmd == "stats":
+                conn.send(("ok", _env_stats(env)))
             elif cmd == "close":
                 break
     except BaseException as exc:  # noqa: BLE001 - reported; the learner replaces this worker
@@ -203,6 +194,28 @@ def _worker_main(index: int, env_cfg: EnvConfig, conn: Connection, buf: Any) -> 
             env.close()
         except Exception:  # noqa: BLE001 - closing a broken env must not mask the real error
             pass
+
+
+def _step(env: Any, task: DrivingTask | None, view: np.ndarray, fault: _Fault | None, msg: tuple) -> tuple:
+    """One ``step`` command: step with the action sent, reset at an episode end; the reply's payload."""
+    if fault is not None:
+        fault.tick()
+    t0 = time.perf_counter()
+    action = np.frombuffer(msg[1], msg[2])  # raw bytes: pickling an array costs ~20 us
+    obs, r, term, trunc, info = env.step(np.clip(action, -1.0, 1.0))
+    record = None
+    if term or trunc:
+        view[1] = obs
+        record = episode_record(info, task) if task is not None else dict(info)
+        obs, _ = env.reset(seed=msg[3])
+    view[0] = obs
+    return float(r), bool(term), bool(trunc), record, time.perf_counter() - t0
+
+
+def _env_stats(env: Any) -> dict[str, Any]:
+    """The env's ``runtime_stats()``, or ``{}`` for a backend without them."""
+    stats = getattr(env, "runtime_stats", None)
+    return dict(stats()) if callable(stats) else {}
 
 
 class _Acting:
@@ -363,6 +376,7 @@ class _Slot:
         self.deadline = 0.0
         self.sent_seed = 0
         self.policy_id = -1  # the collection whose WorkerPolicy this worker holds (-1: none)
+        self.env_stats: dict[str, Any] = {}  # the env's runtime_stats() at the last ProcessSampler.env_stats()
 
     # seeds (EnvSlot.next_seed, split in peek + commit)
     def peek_seed(self) -> int:
@@ -652,6 +666,19 @@ class ProcessSampler:
                              slot.obs[None].copy(), p.finals, p.episodes)  # type: ignore[index]
         slot.job = None
 
+    def env_stats(self) -> list[dict[str, Any]]:
+        """Each worker's env ``runtime_stats()`` (MetaDrive: map-cache hits, reset times; ``{}`` where none).
+
+        Between collections only. A worker replaced after a fault starts its counts afresh.
+        """
+        if self._closed:
+            raise WorkerError("ProcessSampler.env_stats: the sampler is closed")
+        for slot in self._slots:
+            slot.env_stats = {}
+            self._send(slot, "stats", ("stats",))
+        self._gather(wait_all=True)
+        return [dict(slot.env_stats) for slot in self._slots]
+
     # ------------------------------------------------------------------------------ replies
     def _gather(self, wait_all: bool, during_start: bool = False) -> None:
         """Wait for replies of busy slots and apply them.
@@ -704,6 +731,8 @@ class ProcessSampler:
             self._record_step(slot, payload)
         elif cmd == "rollout":
             self._record_rollout(slot, payload)
+        elif cmd == "stats":
+            slot.env_stats = payload
 
     def _record_step(self, slot: _Slot, payload: tuple[float, bool, bool, dict | None, float]) -> None:
         r, term, trunc, record, busy = payload
