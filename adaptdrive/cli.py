@@ -117,6 +117,12 @@ def _add_check_parser(tsub: Any) -> None:
     s.add_argument("--tasks", nargs="+", default=None, metavar="NAME", help="only these tasks (default: all)")
     s.add_argument("--groups", nargs="+", default=None, choices=["seen", "unseen", "validation", "sampled", "heldout"],
                    help="only these groups (default: all)")
+    s.add_argument("--observation", choices=["topdown", "state"], default="topdown",
+                   help="the workers' observation; the IDM driver does not read it, state simulates faster "
+                        "(default: topdown)")
+    s.add_argument("--retry-speed", type=float, default=None, metavar="KMH",
+                   help="drive an episode the IDM driver did not finish again at this target speed (its default "
+                        "is 30 km/h); a retried success counts as feasible (default: no retry)")
     s.add_argument("--draws", type=int, default=100,
                    help="episodes per family group, each on its own drawn map (default: 100)")
     s.add_argument("--seed", type=int, default=0, help="reset seed of each task's first episode (default: 0)")
@@ -333,6 +339,8 @@ def _tasks_check(args: argparse.Namespace) -> int:
         raise ConfigError("suite", args.suite, err.allowed) from None
     if args.draws < 1:
         raise UserError(f"--draws = {args.draws}: must be >= 1")
+    if args.retry_speed is not None and not 0 < args.retry_speed <= 120:
+        raise UserError(f"--retry-speed = {args.retry_speed}: must be a target speed in (0, 120] km/h")
     taskcheck.require_reference_driver(ts, args.suite)
     tasks, families = _check_selection(ts, args, taskcheck)
     jobs = len(tasks) * args.episodes + len(families) * args.draws
@@ -344,14 +352,18 @@ def _tasks_check(args: argparse.Namespace) -> int:
               f"{ep['length']} steps)", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
+    from adaptdrive.envs.base import EnvConfig
+
     rows = taskcheck.check_suite(tasks, families, episodes=args.episodes, draws=args.draws, workers=workers,
-                                 seed=args.seed, progress=progress)
+                                 env_cfg=EnvConfig(backend="metadrive", observation=args.observation),
+                                 seed=args.seed, progress=progress,
+                                 speeds=(None, args.retry_speed) if args.retry_speed else (None,))
     wall = time.perf_counter() - t0
     print(taskcheck.format_table(rows))
     print(f"{args.episodes} episode(s) per task, {args.draws} draw(s) per family, {workers} worker(s), {wall:.0f} s")
     if args.json:
         meta = {"episodes": args.episodes, "draws": args.draws, "seed": args.seed, "workers": workers,
-                "wall_s": round(wall, 1)}
+                "observation": args.observation, "retry_speed_kmh": args.retry_speed, "wall_s": round(wall, 1)}
         taskcheck.write_json(args.json, ts.name, rows, meta)
         print(f"wrote {args.json}")
     return 0

@@ -152,6 +152,11 @@ class RunConfig:
                                    "meta-train/pretrain (0: none; always once at the end when set)", ge=0)
     eval_episodes: int = field(1, doc="mean-action evaluation episodes per seen task", ge=1, le=100)
     eval_tasks: int = field(0, doc="seen tasks evaluated (0: all)", ge=0)
+    eval_groups: list[Literal["seen", "unseen", "validation", "sampled", "heldout"]] = field(
+        doc="task groups also evaluated at each run.eval_every point: run.eval_group_episodes mean-action episodes "
+            "per group, each on its own map where the pools allow (tasks.distinct_draws; Meta-RL after its inner "
+            "step); empty: none", factory=list)
+    eval_group_episodes: int = field(100, doc="episodes per group of run.eval_groups", ge=1, le=10000)
     tensorboard: bool = field(True, doc="write TensorBoard event files")
 
 

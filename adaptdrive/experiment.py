@@ -28,7 +28,7 @@ import numpy as np
 from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config
 from adaptdrive.errors import UserError, WorkerError
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
-from adaptdrive.tasks import DrivingTask, TaskSet, load_taskset
+from adaptdrive.tasks import GROUPS, DrivingTask, TaskSet, distinct_draws, load_taskset
 
 TRAIN_PHASES = ("meta-train", "pretrain")
 
@@ -208,6 +208,48 @@ class Experiment:
                       "adapted": adapted, "eval_s": round(time.perf_counter() - t0, 2), **summary})
         self.say(f"{phase} seed {seed} @ {env_steps} steps: mean-action success {summary['success_rate']:.2f}, "
                  f"route {summary['route_completion']:.2f}{' (after one inner step)' if adapted else ''}")
+        for group in self.cfg.run.eval_groups:
+            self.evaluate_group(phase, seed, learner, it, env_steps, group)
+        if self.cfg.run.eval_groups:
+            self._log_env_stats(phase, seed, it, env_steps)
+        return summary
+
+    def _log_env_stats(self, phase: str, seed: int, it: int, env_steps: int) -> None:
+        """An ``env-stats`` row: the workers' map-cache hits, misses and reset times so far (where the sampler has them)."""
+        from adaptdrive.sampling.base import combine_env_stats
+
+        stats = getattr(self.sampler, "env_stats", None)
+        if callable(stats):
+            self.run.log({"kind": "env-stats", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
+                          **combine_env_stats(stats())})
+
+    def evaluate_group(self, phase: str, seed: int, learner: Any, it: int, env_steps: int, group: str) -> dict[str, Any]:
+        """``run.eval_group_episodes`` mean-action episodes of ``group`` on distinct maps; logs ``eval-group`` rows.
+
+        The scenarios and reset seeds (:func:`group_scenarios`) depend on the group and the
+        episode count only, so every evaluation point, seed and method drives the same episodes;
+        Meta-RL's policy drives each scenario after its inner step(s) on that scenario
+        (:func:`~adaptdrive.learn.evaluate.adapted_params`). Returns the group's summary row.
+        """
+        from adaptdrive.learn.evaluate import adapted_params, evaluate_episodes, group_summary
+        from adaptdrive.learn.policy import make_act_fn
+
+        t0 = time.perf_counter()
+        scenarios, reset = group_scenarios(self.taskset, group, self.cfg.run.eval_group_episodes)
+        theta, phi = learner.params()
+        adapted = phase == "meta-train"
+        thetas = (adapted_params(learner.nets, theta, phi, self.sampler, scenarios, self.cfg.inner,
+                                 seed=derive_seed(seed, it, 31, GROUPS.index(group))) if adapted
+                  else [theta] * len(scenarios))
+        rows = evaluate_episodes(lambda ix: make_act_fn(learner.nets, [thetas[i] for i in ix], deterministic=True),
+                                 self.sampler, scenarios, seed=reset)
+        base = {"phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps, "group": group, "adapted": adapted}
+        for r in rows:
+            self.run.log({"kind": "eval-group", **base, **r})
+        summary = {"kind": "eval-group-summary", **base, **group_summary(rows), "eval_s": round(time.perf_counter() - t0, 2)}
+        self.run.log(summary)
+        self.say(f"{phase} seed {seed} @ {env_steps} steps, {group}: mean-action success {summary['success_rate']:.2f} "
+                 f"[{summary['success_interval'][0]:.2f}, {summary['success_interval'][1]:.2f}] on {summary['maps']} maps")
         return summary
 
     def _learner(self, phase: str, seed: int) -> Any:
@@ -357,6 +399,17 @@ class Experiment:
                              steps_per_update=self.cfg.adapt.steps_per_update,
                              few_shot_updates=self.cfg.adapt.few_shot_updates)
         return build_report(self.run.path)
+
+
+def group_scenarios(taskset: TaskSet, group: str, episodes: int) -> tuple[list[DrivingTask], int]:
+    """The evaluation episodes of a group: ``episodes`` scenarios on distinct maps, and their reset seed.
+
+    A function of the group and the count only (:func:`adaptdrive.tasks.distinct_draws`), so every
+    method, seed and evaluation point (and any other library's policy, benchmarks/generalization.py)
+    is measured on the same episodes.
+    """
+    gi = GROUPS.index(group)
+    return distinct_draws(taskset.group(group), episodes, derive_seed(29, gi)), derive_seed(37, gi)
 
 
 def _postfix(stats: Any) -> str:

@@ -108,14 +108,34 @@ def episode_end(info: dict[str, Any], terminated: bool) -> str:
     return "truncated"
 
 
-def drive_episode(env: Any, seed: int) -> dict[str, Any]:
-    """One episode of the env's current task driven by the IDM expert.
+def drive_episode(env: Any, seed: int, speeds: Sequence[float | None] = (None,)) -> dict[str, Any]:
+    """One episode of the env's current task driven by the IDM expert, again slower where it fails.
+
+    Args:
+        env: a MetaDrive env on its task.
+        seed: the reset seed (the same scenario at every try).
+        speeds: the expert's target speeds in km/h, tried in order until one finishes (None:
+            MetaDrive's default, 30 km/h).
 
     Returns:
         ``end`` (one of :data:`END_KINDS`), ``success``, ``route_completion``, ``length`` and
-        ``seed``; and where the env reports them, the drawn ``map_seed`` and ``blocks``, the
-        ``route_length_m`` and the episode's ``horizon``.
+        ``seed`` of the last try, ``idm_speed`` (its target speed) and ``first_end`` (how the
+        first try ended); and where the env reports them, the drawn ``map_seed`` and ``blocks``,
+        the ``route_length_m`` and the episode's ``horizon``.
     """
+    first_end = None
+    for speed in speeds:
+        env.expert_speed_kmh = speed
+        ep = _drive_once(env, seed)
+        first_end = first_end or ep["end"]
+        if ep["success"]:
+            break
+    env.expert_speed_kmh = None
+    return {**ep, "idm_speed": speed, "first_end": first_end}
+
+
+def _drive_once(env: Any, seed: int) -> dict[str, Any]:
+    """One episode of the IDM expert at the env's ``expert_speed_kmh``."""
     _, first = env.reset(seed=seed)
     drawn = {k: first[k] for k in ("map_seed", "route_length_m", "horizon") if k in first}
     state = getattr(env, "sim_state", None)
@@ -129,7 +149,8 @@ def drive_episode(env: Any, seed: int) -> dict[str, Any]:
                     "seed": int(seed), **drawn}
 
 
-def _worker_main(index: int, env_cfg: EnvConfig, tasks: list[DrivingTask], jobs: Any, results: Any) -> None:
+def _worker_main(index: int, env_cfg: EnvConfig, tasks: list[DrivingTask], jobs: Any, results: Any,
+                 speeds: Sequence[float | None] = (None,)) -> None:
     """Child process: one env; drive each ``(task index, episode seed)`` job until ``None``."""
     import warnings
 
@@ -145,7 +166,7 @@ def _worker_main(index: int, env_cfg: EnvConfig, tasks: list[DrivingTask], jobs:
             if ti != current:
                 env.set_task(tasks[ti])
                 current = ti
-            results.put(("ok", ti, drive_episode(env, seed)))
+            results.put(("ok", ti, drive_episode(env, seed, speeds)))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises
         results.put(("error", index, f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
     finally:
@@ -205,7 +226,7 @@ def family_draws(tasks: Sequence[DrivingTask], draws: int, seed: int = 0) -> lis
 
 def check_suite(tasks: Sequence[tuple[str, DrivingTask]], families: dict[str, Sequence[DrivingTask]], *,
                 episodes: int = 5, draws: int = 100, workers: int = 1, env_cfg: EnvConfig | None = None,
-                seed: int = 0, progress: Any = None) -> list[dict[str, Any]]:
+                seed: int = 0, progress: Any = None, speeds: Sequence[float | None] = (None,)) -> list[dict[str, Any]]:
     """:func:`check_tasks` on the fixed tasks and ``draws`` episodes of each family, in one pool of workers.
 
     Args:
@@ -217,6 +238,8 @@ def check_suite(tasks: Sequence[tuple[str, DrivingTask]], families: dict[str, Se
         env_cfg: env config of the workers (default: the metadrive defaults).
         seed: reset seed of each task's first episode, and of each family's first draw.
         progress: called as ``progress(done, total, task, episode)`` after each finished episode.
+        speeds: the IDM driver's target speeds, tried in order on each episode until one finishes
+            (:func:`drive_episode`; the default is MetaDrive's 30 km/h alone).
 
     Returns:
         One row per task (:func:`summarise`), then one per family (:func:`summarise_family`).
@@ -231,7 +254,7 @@ def check_suite(tasks: Sequence[tuple[str, DrivingTask]], families: dict[str, Se
         job_tasks.extend(fam)
         jobs.extend((offsets[group] + ci, s) for ci, s in family_draws(fam, draws, seed))
     report = None if progress is None else (lambda d, n, ti, ep: progress(d, n, job_tasks[ti], ep))
-    done = _run_jobs(jobs, job_tasks, workers, env_cfg, report)
+    done = _run_jobs(jobs, job_tasks, workers, env_cfg, report, tuple(speeds))
     per_task: list[list[dict]] = [[] for _ in job_tasks]
     for ti, ep in done:
         per_task[ti].append(dict(ep, task=job_tasks[ti].name))
@@ -244,7 +267,7 @@ def check_suite(tasks: Sequence[tuple[str, DrivingTask]], families: dict[str, Se
 
 
 def _run_jobs(jobs: list[tuple[int, int]], tasks: list[DrivingTask], workers: int, env_cfg: EnvConfig,
-              progress: Any) -> list[tuple[int, dict]]:
+              progress: Any, speeds: tuple[float | None, ...] = (None,)) -> list[tuple[int, dict]]:
     """Drive every ``(task index, reset seed)`` job in ``workers`` child processes; ``(task index, episode)`` each."""
     ctx = mp.get_context(_START_METHOD)
     queue_in, results = ctx.Queue(), ctx.Queue()
@@ -253,7 +276,7 @@ def _run_jobs(jobs: list[tuple[int, int]], tasks: list[DrivingTask], workers: in
         queue_in.put(job)
     for _ in range(count):
         queue_in.put(None)
-    procs = [ctx.Process(target=_worker_main, args=(w, env_cfg, tasks, queue_in, results), daemon=True)
+    procs = [ctx.Process(target=_worker_main, args=(w, env_cfg, tasks, queue_in, results, speeds), daemon=True)
              for w in range(count)]
     for p in procs:
         p.start()
@@ -301,7 +324,9 @@ def summarise(task: DrivingTask, group: str, eps: list[dict[str, Any]]) -> dict[
             "route_completion": round(sum(e["route_completion"] for e in eps) / n, 3),
             "min_route_completion": round(min(e["route_completion"] for e in eps), 3),
             "ends": ends, "mean_length": round(sum(lengths) / n, 1), "max_success_length": max(won) if won else None,
-            "horizon": task.horizon, "feasible": success >= FEASIBLE_SUCCESS, "per_episode": eps}
+            "horizon": task.horizon, "feasible": success >= FEASIBLE_SUCCESS,
+            "first_try_success_rate": round(sum(e.get("first_end", e["end"]) == "arrived" for e in eps) / n, 3),
+            "per_episode": eps}
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
@@ -323,7 +348,9 @@ def format_table(rows: list[dict[str, Any]]) -> str:
                      f"(success >= {FEASIBLE_SUCCESS:.0%} of episodes within the horizon)")
     for r in rows:
         if r.get("family"):
-            lines.append(f"family {r['group']}: {r['feasible_fraction']:.1%} of {r['draws']} draws feasible "
+            retried = (f"; {r['first_try_success_rate']:.1%} at the first speed"
+                       if r["first_try_success_rate"] != r["feasible_fraction"] else "")
+            lines.append(f"family {r['group']}: {r['feasible_fraction']:.1%} of {r['draws']} draws feasible{retried} "
                          f"({r['conditions']} conditions, {r['maps']} distinct maps; mean horizon "
                          f"{r['mean_horizon']:.0f} steps): {'feasible' if r['feasible'] else 'NOT feasible'} "
                          f"(needs >= {FEASIBLE_SUCCESS:.0%})")

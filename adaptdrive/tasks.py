@@ -25,7 +25,7 @@ import random
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 import yaml
 
@@ -79,6 +79,8 @@ CORL_WEATHERS = {1: "ClearNoon", 3: "WetNoon", 4: "WetCloudyNoon", 6: "HardRainN
 
 #: Largest map seed a task may name.
 MAX_MAP_SEED = 10**7
+#: Mixed into a map seed to draw its layout from a pool (:meth:`MapPool.layout`).
+_LAYOUT_SALT = 0x1A7047
 
 CARLA_TOWNS = ("Town01", "Town02", "Town03", "Town04", "Town05", "Town06", "Town07",
                "Town10HD", "Town11", "Town12", "Town13", "Town15")
@@ -100,12 +102,13 @@ def _check_range(path: str, value: list[int] | None, lo: int, hi: int) -> None:
 class MapPool:
     """Where each episode's map comes from: drawn per episode from the reset seed (:func:`draw_scenario`).
 
-    The map seed is drawn uniformly from ``seeds``; the layout from ``blocks`` (a block string
-    each) or ``num_blocks`` (a block count; MetaDrive then draws the blocks from its default
-    distribution, C S r R X T O, under the map seed), else the task's own ``map.blocks`` /
-    ``map.num_blocks``; the spawn lane from ``spawn_lanes`` (else MetaDrive draws it from the map
-    seed). On MetaDrive the map seed also fixes the route, the destination and the traffic. A
-    pool of one seed (``seeds: [s, s]``) is the fixed scenario of map seed ``s``.
+    The map seed is drawn uniformly from ``seeds``; the layout of that seed from ``blocks`` (a
+    block string each) or ``num_blocks`` (a block count; MetaDrive then draws the blocks from its
+    default distribution, C S r R X T O, under the map seed), else the task's own ``map.blocks`` /
+    ``map.num_blocks``. The layout is a function of the map seed alone, so a pool of N seeds is N
+    maps. The spawn lane is drawn per episode from ``spawn_lanes`` (else MetaDrive draws it from
+    the map seed). On MetaDrive the map seed also fixes the route, the destination and the
+    traffic. A pool of one seed (``seeds: [s, s]``) is the fixed scenario of map seed ``s``.
     """
 
     seeds: list[int] = field(doc="[lo, hi]: map seeds drawn uniformly, both ends included ([s, s]: one map)",
@@ -137,6 +140,15 @@ class MapPool:
     def size(self) -> int:
         """Number of map seeds in the pool."""
         return self.seeds[1] - self.seeds[0] + 1
+
+    def layout(self, seed: int) -> dict[str, Any]:
+        """The ``map.blocks`` / ``map.num_blocks`` of map seed ``seed`` (a function of the seed alone; {} to keep the task's)."""
+        if self.blocks is None and self.num_blocks is None:
+            return {}
+        rng = random.Random((int(seed) * 2654435761 + _LAYOUT_SALT) % (2**61 - 1))
+        if self.blocks is not None:
+            return {"blocks": rng.choice(self.blocks), "num_blocks": None}
+        return {"blocks": None, "num_blocks": rng.randint(self.num_blocks[0], self.num_blocks[1])}
 
 
 @dataclass
@@ -293,11 +305,12 @@ _SCENARIO_SALT = 0x5CE9A21
 def draw_scenario(task: DrivingTask, episode_seed: int) -> DrivingTask:
     """The concrete single-scenario task of one episode of ``task``, drawn from its map pool.
 
-    Pure: the same task and seed give the same scenario in any process. The draw picks, in this
-    order, the map seed (uniform in ``pool.seeds``), the layout (a string of ``pool.blocks`` or a
-    count in ``pool.num_blocks``, else the task's own) and the spawn lane (``pool.spawn_lanes``,
-    else the task's). Every other field is the condition's. A task without a pool is returned as
-    it is (the same object), so such tasks behave exactly as before pools existed.
+    Pure: the same task and seed give the same scenario in any process. The episode seed picks
+    the map seed (uniform in ``pool.seeds``) and then the spawn lane (``pool.spawn_lanes``, else
+    the task's); the map seed alone picks the layout (a string of ``pool.blocks`` or a count in
+    ``pool.num_blocks``, else the task's own), so each seed of a pool is one map. Every other
+    field is the condition's. A task without a pool is returned as it is (the same object), so
+    such tasks behave exactly as before pools existed.
 
     Args:
         task: a condition, possibly with ``map.pool``.
@@ -310,15 +323,40 @@ def draw_scenario(task: DrivingTask, episode_seed: int) -> DrivingTask:
     if pool is None:
         return task
     rng = random.Random((int(episode_seed) * 2654435761 + _SCENARIO_SALT) % (2**61 - 1))
-    m = task.map
-    changes: dict[str, Any] = {"seed": rng.randint(pool.seeds[0], pool.seeds[1]), "pool": None}
-    if pool.blocks is not None:
-        changes.update(blocks=rng.choice(pool.blocks), num_blocks=None)
-    elif pool.num_blocks is not None:
-        changes.update(blocks=None, num_blocks=rng.randint(pool.num_blocks[0], pool.num_blocks[1]))
+    seed = rng.randint(pool.seeds[0], pool.seeds[1])
+    changes: dict[str, Any] = {"seed": seed, "pool": None, **pool.layout(seed)}
     if pool.spawn_lanes is not None:
         changes["spawn_lane"] = rng.randint(pool.spawn_lanes[0], pool.spawn_lanes[1])
-    return dataclasses.replace(task, map=dataclasses.replace(m, **changes))
+    return dataclasses.replace(task, map=dataclasses.replace(task.map, **changes))
+
+
+def distinct_draws(tasks: Sequence[DrivingTask], n: int, seed: int, tries: int = 50) -> list[DrivingTask]:
+    """``n`` concrete scenarios of a group, on distinct maps where the pools allow: for evaluations.
+
+    Scenario ``i`` is a draw (:func:`draw_scenario`) of condition ``tasks[i mod len(tasks)]``; a
+    draw whose map seed an earlier scenario has is drawn again with the next seed, up to
+    ``tries`` times (then it is kept: a group of fixed maps, or a pool smaller than ``n``, has
+    fewer distinct maps than scenarios). Pure: the same arguments give the same scenarios. Which
+    maps are chosen depends on nothing but the seeds, never on any driver's results.
+
+    Raises:
+        ConfigError: ``tasks`` is empty or ``n`` < 1.
+    """
+    if not tasks:
+        raise ConfigError("tasks", [], "distinct_draws needs at least one task")
+    if n < 1:
+        raise ConfigError("episodes", n, "must be >= 1")
+    used: set[int] = set()
+    out = []
+    for i in range(n):
+        cond = tasks[i % len(tasks)]
+        for j in range(tries):
+            scenario = draw_scenario(cond, (int(seed) * 1_000_003 + i) * 101 + j)
+            if scenario.map.seed not in used or cond.map.pool is None:
+                break
+        used.add(scenario.map.seed)
+        out.append(scenario)
+    return out
 
 
 def episode_horizon(task: DrivingTask, route_length_m: float) -> int:

@@ -101,14 +101,22 @@ def main() -> int:
 
 
 # ---------------------------------------------------------------------------------------- adaptdrive
-def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
-    """``adaptdrive pretrain`` / ``meta-train`` with evaluations, resumed when its run exists."""
+def run_adaptdrive(method: str, root: Path, args: argparse.Namespace, overrides: list[str] | None = None,
+                   budget: int | None = None) -> None:
+    """``adaptdrive pretrain`` / ``meta-train`` with evaluations, resumed when its run exists.
+
+    ``overrides`` (default: :data:`OVERRIDES` of the method) and ``budget`` (default
+    ``args.budget``) let another benchmark run its own methods the same way
+    (``benchmarks/generalization.py``).
+    """
     phase = "meta-train" if method.startswith("meta") else "pretrain"
     run_dir = root / method
-    per_iter = _steps_per_iteration(method, phase)
-    sets = [f"pretrain.env_step_budget={args.budget}", f"meta.env_step_budget={args.budget}",
+    overrides = OVERRIDES[method] if overrides is None else overrides
+    budget = args.budget if budget is None else budget
+    per_iter = _steps_per_iteration(method, phase, overrides)
+    sets = [f"pretrain.env_step_budget={budget}", f"meta.env_step_budget={budget}",
             f"run.eval_every={max(1, args.eval_every // per_iter)}", f"run.root={root}", f"run.name={method}",
-            *OVERRIDES[method]]
+            *overrides]
     if args.quick:
         sets += ["run.eval_tasks=2"]
     info = run_dir / "run.json"
@@ -123,11 +131,11 @@ def run_adaptdrive(method: str, root: Path, args: argparse.Namespace) -> None:
     subprocess.run(cmd, check=True, cwd=ROOT)
 
 
-def _steps_per_iteration(method: str, phase: str) -> int:
+def _steps_per_iteration(method: str, phase: str, overrides: list[str] | None = None) -> int:
     """Env steps one iteration of ``method`` collects (to turn ``--eval-every`` into iterations)."""
     from adaptdrive.config import load_config
 
-    c = load_config(CONFIG, OVERRIDES[method])
+    c = load_config(CONFIG, OVERRIDES[method] if overrides is None else overrides)
     if phase == "pretrain":
         return c.pretrain.tasks_per_iteration * (c.pretrain.segment_steps or c.inner.segment_steps)
     collections = 1 + (c.inner.steps if c.inner.fresh_data else 1)
@@ -135,45 +143,71 @@ def _steps_per_iteration(method: str, phase: str) -> int:
 
 
 def _stage_done(run_dir: Path, phase: str) -> bool:
+    """Whether the run's training stage (of whichever seed it trains) is done."""
     prog = run_dir / "progress.json"
-    return prog.exists() and f"{phase}/seed0" in json.loads(prog.read_text())
+    return prog.exists() and any(str(k).startswith(f"{phase}/seed") for k in json.loads(prog.read_text()))
 
 
 # ---------------------------------------------------------------------------------------- SB3 PPO
-def run_sb3(method: str, root: Path, args: argparse.Namespace) -> None:
-    """Stable-Baselines3 PPO on ``make_gym_env`` (state observation), evaluated like adaptdrive's learners."""
+def ppo_model(venv: Any, seed: int = 0) -> Any:
+    """The SB3 PPO of the learning benchmark (MLP 256x256, 512 steps per env per update, 10 epochs of 64)."""
+    from stable_baselines3 import PPO
+
+    return PPO("MlpPolicy", venv, n_steps=512, batch_size=64, n_epochs=10, learning_rate=3e-4, gamma=0.99,
+               gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=seed, device="cpu", verbose=0,
+               policy_kwargs={"net_arch": {"pi": [256, 256], "vf": [256, 256]}})
+
+
+def seen_evaluation(tasks: list[Any]) -> Any:
+    """The learning benchmark's evaluation: one mean-action episode per seen task (``evaluate(act, sampler, steps)``)."""
+    from adaptdrive.learn.evaluate import evaluate_act, summarise
+
+    def evaluate(act: Any, sampler: Any, steps: int) -> dict[str, Any]:
+        rows = evaluate_act(act, sampler, tasks, seed=steps)
+        return {**summarise(rows), "tasks": rows}
+
+    return evaluate
+
+
+def run_sb3(method: str, root: Path, args: argparse.Namespace, *, make_model: Any = None, algorithm: str = "ppo",
+            evaluation: Any = None, budget: int | None = None, config: Path = CONFIG, sets: tuple[str, ...] = ()) -> None:
+    """Stable-Baselines3 on ``make_gym_env`` (state observation), evaluated like adaptdrive's learners.
+
+    Resumed from ``model.zip`` (and an off-policy model's ``replay_buffer.pkl``, saved at each
+    evaluation) when it exists. ``make_model(venv)`` (default: :func:`ppo_model`) of ``algorithm``,
+    ``evaluation(act, sampler, env_steps) -> row`` (default: :func:`seen_evaluation` of the seen
+    tasks), ``budget``, ``config`` and its ``sets`` let another benchmark run its own SB3 methods
+    the same way (``benchmarks/generalization.py``).
+    """
     import numpy as np
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
     from adaptdrive import make_gym_env
     from adaptdrive.config import load_config
-    from adaptdrive.learn.evaluate import evaluate_act, summarise
     from adaptdrive.sampling.factory import make_sampler
     from adaptdrive.tasks import load_taskset
 
     torch.set_num_threads(1)
-    cfg = load_config(CONFIG)
+    cfg = load_config(config, list(sets))
+    budget = args.budget if budget is None else budget
     run_dir = root / method
     run_dir.mkdir(parents=True, exist_ok=True)
     model_path, log_path = run_dir / "model.zip", run_dir / "evals.jsonl"
     # the whole env config of the regime: observation, reward weights (with the terminal terms), episode
     # ends; sb3-paper-reward is the first SB3 run, whose env got the observation only (the paper's
     # reward without MetaDrive's terminal +10 / -5 / -5), kept for the record
-    env_data = cfg.env if method == "sb3" else {"observation": cfg.env.observation}
-    tasks = load_taskset(cfg.tasks).seen[: 2 if args.quick else None]
+    env_data = {"observation": cfg.env.observation} if method == "sb3-paper-reward" else cfg.env
+    evaluation = evaluation or seen_evaluation(load_taskset(cfg.tasks).seen[: 2 if args.quick else None])
     venv = SubprocVecEnv([lambda i=i: make_gym_env(cfg.tasks, env=env_data, seed=i, worker_index=i) for i in range(2)],
                          start_method="forkserver")
     eval_sampler = make_sampler(cfg.env, cfg.sampler, 0)
     try:
         if model_path.exists():
-            model = PPO.load(model_path, env=venv, device="cpu")
+            model = _load_sb3(model_path, venv, algorithm)
         else:
-            model = PPO("MlpPolicy", venv, n_steps=512, batch_size=64, n_epochs=10, learning_rate=3e-4, gamma=0.99,
-                        gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=0, device="cpu", verbose=0,
-                        policy_kwargs={"net_arch": {"pi": [256, 256], "vf": [256, 256]}})
+            model = (make_model or ppo_model)(venv)
 
         def act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict]:
             a, _ = model.predict(obs, deterministic=True)
@@ -186,13 +220,15 @@ def run_sb3(method: str, root: Path, args: argparse.Namespace) -> None:
                 return
             done_at.append(int(model.num_timesteps))
             t0 = time.time()
-            rows = evaluate_act(act, eval_sampler, tasks, seed=int(model.num_timesteps))
-            row = {"kind": "eval-summary", "env_steps": int(model.num_timesteps), "eval_s": round(time.time() - t0, 2),
-                   **summarise(rows), "tasks": rows}
+            row = {"kind": "eval-summary", "env_steps": int(model.num_timesteps),
+                   **evaluation(act, eval_sampler, int(model.num_timesteps))}
+            row["eval_s"] = round(time.time() - t0, 2)
             with log_path.open("a") as f:
                 f.write(json.dumps(row) + "\n")
             model.save(model_path)
-            print(f"sb3 @ {model.num_timesteps}: mean-action success {row['success_rate']:.2f} "
+            if hasattr(model, "save_replay_buffer"):
+                model.save_replay_buffer(model_path.with_name("replay_buffer.pkl"))
+            print(f"{method} @ {model.num_timesteps}: mean-action success {row['success_rate']:.2f} "
                   f"route {row['route_completion']:.2f}", flush=True)
 
         class EvalEvery(BaseCallback):
@@ -208,7 +244,7 @@ def run_sb3(method: str, root: Path, args: argparse.Namespace) -> None:
 
         if model.num_timesteps == 0 and not log_path.exists():
             evaluate()
-        left = args.budget - int(model.num_timesteps)
+        left = budget - int(model.num_timesteps)
         if left > 0:
             t0 = time.time()
             model.learn(total_timesteps=left, callback=EvalEvery(), reset_num_timesteps=False)
@@ -217,6 +253,17 @@ def run_sb3(method: str, root: Path, args: argparse.Namespace) -> None:
     finally:
         venv.close()
         eval_sampler.close()
+
+
+def _load_sb3(path: Path, venv: Any, algorithm: str) -> Any:
+    """A saved SB3 model (``ppo`` or ``sac``) on ``venv``; an off-policy one with its replay buffer when saved."""
+    from stable_baselines3 import PPO, SAC
+
+    model = {"ppo": PPO, "sac": SAC}[algorithm].load(path, env=venv, device="cpu")
+    buffer = path.with_name("replay_buffer.pkl")
+    if buffer.exists() and hasattr(model, "load_replay_buffer"):
+        model.load_replay_buffer(buffer)
+    return model
 
 
 def _add_wall(run_dir: Path, seconds: float) -> None:

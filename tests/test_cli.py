@@ -278,3 +278,39 @@ def test_adapt_rule_of_pre_adam_is_adam_at_pretrain_step_sizes():
     assert (rule.optimizer, rule.lr, rule.critic_lr, rule.max_kl) == ("adam", 0.002, 0.004, 0.01)
     cfg.adapt.finetune_lr = 0.0005
     assert exp.adapt_rule("pre-adam").lr == 0.0005
+
+
+POINT_FAMILY = """\
+name: point-drawn
+backend: point
+defaults: {horizon: 60, route: {length: 15}}
+seen:
+  family: {count: 6, seed: 1, ranges: {vehicle.engine_force: [700, 900]}, pool: {seeds: [0, 499]}}
+unseen:
+  - {name: u-slippery, vehicle: {tyre_friction: 0.5}, map: {pool: {seeds: [2000, 2999]}}}
+heldout:
+  family: {count: 3, seed: 2, ranges: {vehicle.engine_force: [700, 900]}, pool: {seeds: [1000, 1999]}}
+"""
+
+
+def test_training_evaluates_held_out_groups_on_distinct_maps(tmp_path):
+    tasks = tmp_path / "point-drawn.yaml"
+    tasks.write_text(POINT_FAMILY)
+    root = tmp_path / "runs"
+    for phase, name in (("pretrain", "pre"), ("meta-train", "mt")):
+        assert main([phase, *tiny(root, f"tasks={tasks}", f"run.name={name}", "pretrain.env_step_budget=120",
+                                  "run.eval_every=2", "run.eval_tasks=1", "run.eval_groups=[heldout, unseen]",
+                                  "run.eval_group_episodes=5")]) == 0
+        rows = RunDir(root / name).rows()
+        summaries = [r for r in rows if r["kind"] == "eval-group-summary"]
+        assert {r["group"] for r in summaries} == {"heldout", "unseen"}
+        assert all(r["episodes"] == 5 and r["maps"] == 5 and r["adapted"] == (phase == "meta-train") for r in summaries)
+        assert all(0 <= r["success_interval"][0] <= r["success_rate"] <= r["success_interval"][1] <= 1 for r in summaries)
+        episodes = [r for r in rows if r["kind"] == "eval-group" and r["group"] == "heldout"]
+        assert all(1000 <= r["map_seed"] <= 1999 for r in episodes) and all(r["length"] for r in episodes)
+        assert {r["task"] for r in episodes} == {"heldout-000", "heldout-001", "heldout-002"}
+        # the same scenarios at every evaluation point
+        points = sorted({r["iteration"] for r in episodes})
+        assert len(points) >= 1
+        first = [r["map_seed"] for r in episodes if r["iteration"] == points[0]]
+        assert all([r["map_seed"] for r in episodes if r["iteration"] == p] == first for p in points)

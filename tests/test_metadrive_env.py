@@ -348,3 +348,71 @@ def test_every_urban_task_sets_and_resets(sim: dict) -> None:
         assert row["obs_ok"], row
         assert "traffic.pedestrians" not in row["not_exact"]
     assert {r["name"]: r["blocks"] for r in urban}["unseen-dense-clear"] == "CT"
+
+
+# ------------------------------------------------------------------------------ drawn scenarios
+_DRAWN = _PRELUDE + """
+from adaptdrive.tasks import draw_scenario, episode_horizon
+R = {}
+env = make_env(EnvConfig(backend="metadrive", observation="state", map_cache=2))
+fixed = T(map={"blocks": "SX", "seed": 2}, traffic={"vehicle_density": 0.1}, horizon=200)
+def drive(n=30):
+    return [env.step(env.expert_action())[1] for _ in range(n)]
+env.set_task(fixed); env.reset(seed=5); before = drive()
+pooled = T(map={"pool": {"seeds": [100, 105], "num_blocks": [1, 3], "spawn_lanes": [1, 1]}}, horizon=1600,
+           horizon_per_m=2.0, horizon_min=200, traffic={"vehicle_density": 0.05})
+env.set_task(pooled)
+rows = []
+for s in range(8):
+    _, info = env.reset(seed=s)
+    st = env.sim_state()
+    want = draw_scenario(pooled, s)
+    rows.append(dict(map_seed=info["map_seed"], want_seed=want.map.seed, blocks=st["blocks"], want_blocks=want.map.num_blocks,
+                     horizon=info["horizon"], want_horizon=episode_horizon(want, info["route_length_m"]),
+                     lane=st["spawn_lane"], stored=info["map_stored"], cached=st["map_cache"]["cached_maps"]))
+R["draws"] = rows
+R["stats"] = env.runtime_stats()
+env.set_task(fixed); env.reset(seed=5); R["fixed_replays"] = drive() == before  # MetaDrive's own spawn lane again
+short = T(map={"pool": {"seeds": [100, 100]}}, horizon=1600, horizon_per_m=0.01, horizon_min=15)
+env.set_task(short); env.reset(seed=0)
+R["short"] = [env.step([0.0, 0.0])[2:4] for _ in range(15)]
+emit(R)
+"""
+
+
+@pytest.fixture(scope="module")
+def drawn(isolated: Any) -> dict:
+    (out,) = isolated(_DRAWN, timeout=300)
+    return out
+
+
+@pytest.mark.metadrive
+def test_each_reset_builds_the_scenario_drawn_from_its_seed(drawn: dict) -> None:
+    rows = drawn["draws"]
+    assert all(r["map_seed"] == r["want_seed"] and len(r["blocks"]) == r["want_blocks"] for r in rows), rows
+    assert len({r["map_seed"] for r in rows}) >= 4  # the episodes drew different maps
+    assert all(r["horizon"] == r["want_horizon"] and 200 <= r["horizon"] <= 1600 for r in rows)
+    assert len({r["horizon"] for r in rows}) >= 3  # the horizon follows the drawn route
+    assert all(r["lane"] == 1 for r in rows)  # the drawn spawn lane
+    assert drawn["fixed_replays"]  # a fixed task afterwards runs as before (MetaDrive draws its lane again)
+
+
+@pytest.mark.metadrive
+def test_the_map_cache_is_a_bounded_lru_with_its_hits_counted(drawn: dict) -> None:
+    rows = drawn["draws"]
+    assert max(r["cached"] for r in rows) <= 2  # env.map_cache=2 maps besides the current one
+    seen = [2]  # the fixed task's map came first
+    for r in rows:  # a hit exactly when the map is one of the 3 most recent ones (the current one and 2 cached)
+        recent = list(dict.fromkeys(reversed(seen)))[:3]
+        assert r["stored"] == (r["map_seed"] in recent), (r, seen)
+        seen.append(r["map_seed"])
+    assert any(r["stored"] for r in rows) and not all(r["stored"] for r in rows)
+    st = drawn["stats"]  # after the fixed task's reset and the 8 drawn ones
+    assert st["resets"] == 9 and st["hits"] == sum(r["stored"] for r in rows) and st["misses"] == 9 - st["hits"]
+    assert st["map_cache"] == 2 and st["reset_s_miss_mean"] > st["reset_s_hit_mean"] > 0
+
+
+@pytest.mark.metadrive
+def test_a_route_horizon_truncates_at_its_floor(drawn: dict) -> None:
+    flags = drawn["short"]
+    assert flags[-1] == [False, True] and all(f == [False, False] for f in flags[:-1])

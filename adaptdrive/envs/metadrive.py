@@ -413,6 +413,9 @@ class MetaDriveEnv(gym.Env):
         self._scenario_seed: int | None = None
         self._rng = np.random.default_rng([self.worker_index, 0x5EED])
         self._expert: Any = None
+        #: target speed of the scripted expert in km/h (None: MetaDrive's IDMPolicy default, 30); read
+        #: when the expert is made, i.e. at the first expert_action() of an episode
+        self.expert_speed_kmh: float | None = None
         self._expert_seed = 0
         self._fields: dict[str, str] = dict(self._plan.fields)
         self._t = 0
@@ -508,11 +511,12 @@ class MetaDriveEnv(gym.Env):
             manager.unload_map(manager.current_map)  # detached; still in manager.maps
         self._map_cache.pop(old_key, None)
         self._map_cache[old_key] = manager.maps  # most recently used last
+        stored = self._map_cache.pop(sim.map_key(), None)  # taken out before the oldest are dropped
         while self._map_cache and _built_maps(self._map_cache) > self.cfg.map_cache:
             _destroy_maps(self._map_cache.popitem(last=False)[1])
         window = range(sim.start_seed, sim.start_seed + SEED_WINDOW)
         manager.start_seed, manager.env_num = sim.start_seed, SEED_WINDOW
-        manager.maps = self._map_cache.pop(sim.map_key(), None) or {seed: None for seed in window}
+        manager.maps = stored or {seed: None for seed in window}
 
     def _close_md(self) -> None:
         if self._md is not None:
@@ -770,6 +774,8 @@ class MetaDriveEnv(gym.Env):
             from metadrive.policy.idm_policy import IDMPolicy
 
             self._expert = IDMPolicy(self._md.agent, self._expert_seed)
+            if self.expert_speed_kmh is not None:
+                self._expert.NORMAL_SPEED = self._expert.target_speed = float(self.expert_speed_kmh)
         return np.clip(np.asarray(self._expert.act(), dtype=np.float32), -1.0, 1.0)
 
     def render_frame(self, size: int = 256) -> np.ndarray:

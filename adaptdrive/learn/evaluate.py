@@ -5,11 +5,18 @@ itself does; :func:`evaluate_policy` runs the mean action (the Gaussian's mean, 
 whole episode per (task, repeat). :func:`evaluate_adapted` is MAML's post-adaptation test on seen
 tasks: one inner step (eq. 5-8) on a fresh segment of each task, then the mean-action episode of
 theta'_i.
+
+:func:`evaluate_episodes` runs one episode per concrete scenario (e.g. :func:`adaptdrive.tasks.distinct_draws`
+of a held-out group: a hundred episodes on a hundred maps) at a bounded cost: the scenarios run
+in rounds of as many as the sampler has envs, each round in chunks of ``chunk`` steps that
+continue the same episodes (``reset=False``) until every episode of the round has ended, so a
+round costs its longest episode (rounded up to a chunk), not the longest horizon of the group.
 """
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+import math
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -18,7 +25,7 @@ from adaptdrive.envs.base import LANE_KEYS
 from adaptdrive.learn.common import derive_seeds, leaf_copies
 from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
-from adaptdrive.sampling.base import ActFn, Sampler
+from adaptdrive.sampling.base import ActFn, Sampler, reset_seed
 from adaptdrive.tasks import DrivingTask
 
 #: Fields of an evaluation row taken from the episode record.
@@ -74,6 +81,21 @@ def evaluate_adapted(nets: Networks, theta: Params, phi: Params, sampler: Sample
     meta-training (:class:`~adaptdrive.learn.meta.MetaLearner`); the adapted theta'_i then drives
     :func:`evaluate_policy`. Rows carry ``adapted: True``.
     """
+    thetas = adapted_params(nets, theta, phi, sampler, tasks, inner, seed=seed)
+    rows = evaluate_policy(nets, thetas, sampler, tasks, seed=derive_seeds(seed, inner.steps + 2)[inner.steps],
+                           episodes=episodes)
+    for r in rows:
+        r["adapted"] = True
+    return rows
+
+
+def adapted_params(nets: Networks, theta: Params, phi: Params, sampler: Sampler, tasks: Sequence[DrivingTask],
+                   inner: InnerConfig, *, seed: int) -> list[Params]:
+    """theta'_i of each task: ``inner.steps`` inner steps (eq. 5-8) from (theta, phi), each on a fresh segment.
+
+    The adaptation half of :func:`evaluate_adapted` (the same seeds), for evaluations that drive
+    the adapted policies some other way (:func:`evaluate_episodes`).
+    """
     import torch
 
     seeds = derive_seeds(seed, inner.steps + 2)
@@ -88,10 +110,67 @@ def evaluate_adapted(nets: Networks, theta: Params, phi: Params, sampler: Sample
             res = inner_step(nets, leaf_copies(th), leaf_copies(ph), segment_tensors(s, nets), inner)
             nxt.append(({k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}))
         cur = nxt
-    rows = evaluate_policy(nets, [th for th, _ in cur], sampler, tasks, seed=seeds[inner.steps], episodes=episodes)
-    for r in rows:
-        r["adapted"] = True
+    return [th for th, _ in cur]
+
+
+def evaluate_episodes(make_act: Callable[[Sequence[int]], ActFn], sampler: Sampler,
+                      scenarios: Sequence[DrivingTask], *, seed: int, chunk: int = 64) -> list[dict[str, Any]]:
+    """One mean-action episode per scenario, in rounds of ``sampler.num_envs``, each round until all its episodes end.
+
+    Args:
+        make_act: ``make_act(indices)`` gives the actor of a round whose runs are the scenarios at
+            ``indices`` (its ``task_ids`` index that list), e.g. ``lambda ix: make_act_fn(nets,
+            [theta] * len(ix), deterministic=True)``.
+        sampler: any sampler that continues an env's episode with ``reset=False`` when the same
+            tasks come again in the same order (inline, process).
+        scenarios: concrete tasks, one episode each (a scenario with a map pool draws its map).
+        seed: seeds the resets (each chunk's collection is seeded; later chunks only continue).
+        chunk: env steps per collection inside a round.
+
+    Returns:
+        One row per scenario, in order: ``task``, ``episode`` (its index) and :data:`EPISODE_FIELDS`
+        (``reward``, ``length`` so named).
+    """
+    width = max(1, int(getattr(sampler, "num_envs", 1)))
+    rows: list[dict[str, Any]] = []
+    for start in range(0, len(scenarios), width):
+        idx = list(range(start, min(len(scenarios), start + width)))
+        tasks = [scenarios[i] for i in idx]
+        act = make_act(idx)
+        first: dict[int, dict[str, Any]] = {}
+        cap, done = max(int(t.horizon) for t in tasks), 0
+        while len(first) < len(idx) and done < cap:
+            steps = min(chunk, cap - done)
+            # seeded throughout: a continuing chunk moves no unseeded reset counter of the sampler
+            segs = sampler.collect(act, tasks, steps, envs_per_task=1, reset=done == 0,
+                                   seed=reset_seed(seed, start, done, 7))
+            for j, seg in enumerate(segs):
+                if j not in first and seg.episodes:
+                    first[j] = seg.episodes[0]
+            done += steps
+        for j, i in enumerate(idx):
+            ep = first.get(j, {})
+            row = {"task": scenarios[i].name, "episode": i, **{f: ep.get(f) for f in EPISODE_FIELDS}}
+            row["reward"], row["length"] = row.pop("episode_reward"), row.pop("episode_length")
+            rows.append(row)
     return rows
+
+
+def group_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """:func:`summarise` of a group's evaluation rows with the success rate's 95 % interval and the maps driven."""
+    wins = sum(bool(r.get("success")) for r in rows)
+    return {**summarise(rows), "success_interval": list(proportion_interval(wins, len(rows))),
+            "maps": len({r.get("map_seed") for r in rows})}
+
+
+def proportion_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) of a proportion ``successes / n``; (0, 1) when ``n`` is 0."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, float]:

@@ -1,0 +1,314 @@
+"""Generalization benchmark (issue 22): train on the ``drawn`` suite's seen family, evaluate on held-out maps.
+
+Every method trains on the seen family (200 conditions drawing their maps from 1,000 seeds,
+``adaptdrive/suites/drawn.yaml``) with the same env, reward and episode ends as the learning
+benchmark (``configs/learning.yaml``), and every ``--eval-every`` env steps drives the mean action
+on **100 episodes per group** (``--episodes``): ``heldout`` (seen-range conditions on 1,000 maps
+outside the seen pool), ``unseen`` (conditions outside the seen ranges, on held-out maps) and
+``seen`` (the seen conditions on seen maps). The episodes of a group are the same for every
+method, seed and evaluation point (:func:`adaptdrive.experiment.group_scenarios`: distinct maps),
+and the success rate comes with its 95 % Wilson interval; lane discipline (fraction of steps in the
+opposite lane, on the centre line, on the sidewalk; clean success) is in every row.
+
+Methods (each one run directory under ``--root``, resumed where it stopped):
+
+* ``pre``, ``pre-s1``: Pre-RL on the state observation, the learning regime (``configs/learning.yaml``)
+  on the family, seeds 0 and 1;
+* ``meta``: Meta-RL (the learning benchmark's ``meta`` overrides), evaluated after its inner step on
+  each evaluation scenario (MAML's post-adaptation test);
+* ``sb3-ppo``, ``sb3-sac``: Stable-Baselines3 PPO (the learning benchmark's) and SAC (MLP 256x256,
+  replay buffer 200k, batch 256, one gradient step per vector step of 2 envs) on
+  :func:`adaptdrive.make_gym_env` (the same env, reward and tasks);
+* ``pre-cnn``: Pre-RL with the CNN on the 64 px top-down view (the learning benchmark's ``pre-cnn``);
+* ``pre-lane``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
+  ``sidewalk_step`` 0.2, envs/reward.py), to see what it does to learning and to lane discipline;
+* ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
+  pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
+
+**Evaluation cost, bounded:** a group's 100 episodes run in rounds of as many as the sampler has
+workers, each round only until its episodes end (:func:`adaptdrive.learn.evaluate.evaluate_episodes`),
+so a point costs about 3 x 100 x 1.2 x the mean episode length (~140k env steps at ~380 steps) of
+mean-action driving, never more than 3 x 100 x the 1,600-step horizon cap; the points are
+``--eval-every`` apart (default: every 100k env steps, at most ``MAX_POINTS`` points per run, so a
+3M-step run evaluates every 200k). Each point's ``eval_s`` is in the run's metrics.
+
+    python benchmarks/generalization.py --methods pre               # one method (its default budget)
+    python benchmarks/generalization.py --methods pre-pool8 pre-pool100 pre-pool1000   # the sweep
+    python benchmarks/generalization.py --report-only               # JSON + figure from the runs so far
+    python benchmarks/generalization.py --quick                     # every part at toy scale
+
+Writes ``benchmarks/results/generalization.json`` and ``generalization.png`` (``_quick`` for --quick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import RESULTS, write_result  # noqa: E402
+from learning import OVERRIDES, ROOT, _wall, ppo_model, run_adaptdrive, run_sb3  # noqa: E402
+
+#: The groups evaluated at every point, in table order.
+GROUPS = ("heldout", "unseen", "seen")
+#: At most this many evaluation points per run (--eval-every grows for long budgets).
+MAX_POINTS = 15
+#: What every adaptdrive method adds to its learning-benchmark overrides: the family and its evaluation.
+FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5"]
+#: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
+METHODS: dict[str, dict[str, Any]] = {
+    "pre": {"overrides": OVERRIDES["pre"], "budget": 3_000_000},
+    "pre-s1": {"overrides": [*OVERRIDES["pre"], "seed=1"], "budget": 3_000_000},
+    "meta": {"overrides": OVERRIDES["meta"], "budget": 2_000_000},
+    "sb3-ppo": {"algorithm": "ppo", "budget": 2_000_000},
+    "sb3-sac": {"algorithm": "sac", "budget": 1_000_000},
+    "pre-cnn": {"overrides": OVERRIDES["pre-cnn"], "budget": 300_000},
+    "pre-lane": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=0.2", "env.reward.sidewalk_step=0.2"],
+                 "budget": 3_000_000},
+    **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
+}
+MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
+#: Toy scale for --quick: small segments and batches, 3 episodes per group, 2 evaluation points.
+QUICK = ["pretrain.segment_steps=128", "pretrain.tasks_per_iteration=4", "meta.meta_batch=2",
+         "inner.segment_steps=64", "meta.outer_minibatches=2"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--methods", nargs="+", default=list(MAIN), choices=list(METHODS),
+                    help="methods to train (default: the six compared; pre-lane and the pool sweep on request)")
+    ap.add_argument("--budget", type=int, default=0, help="env steps per method (0: each method's default)")
+    ap.add_argument("--sweep-budget", type=int, default=1_000_000, help="env steps of each pool-sweep run")
+    ap.add_argument("--eval-every", type=int, default=100_000, help="env steps between evaluations (at least "
+                                                                   f"budget / {MAX_POINTS})")
+    ap.add_argument("--episodes", type=int, default=100, help="evaluation episodes per group (distinct maps)")
+    ap.add_argument("--tasks", default="drawn", help="the suite (a built-in name or a task file with these groups)")
+    ap.add_argument("--root", default=str(ROOT / "runs" / "generalization"))
+    ap.add_argument("--quick", action="store_true", help="toy budgets, 3 episodes per group (a few minutes)")
+    ap.add_argument("--report-only", action="store_true", help="no training: collect the runs' evaluations")
+    args = ap.parse_args()
+    if args.quick:
+        args.episodes, args.root, args.sweep_budget = 3, str(ROOT / "runs" / "generalization-quick"), 1024
+        if args.methods == list(MAIN):
+            args.methods = [*MAIN, "pre-pool8"]
+    root = Path(args.root)
+    root.mkdir(parents=True, exist_ok=True)
+    walls: dict[str, float] = {}
+    if not args.report_only:
+        for m in args.methods:
+            t0 = time.time()
+            train(m, root, args)
+            walls[m] = round(time.time() - t0, 1)
+    return publish(root, args, walls)
+
+
+# ---------------------------------------------------------------------------------------- training
+def budget_of(method: str, args: argparse.Namespace) -> int:
+    """The env-step budget of a method: --budget, the sweep budget, or the method's default (toy with --quick)."""
+    spec = METHODS[method]
+    if args.quick:
+        return 512 if method == "pre-cnn" else 1024
+    if args.budget:
+        return args.budget
+    return args.sweep_budget if spec.get("pool") else spec["budget"]
+
+
+def eval_every(method: str, args: argparse.Namespace) -> int:
+    """Env steps between evaluation points: --eval-every, stretched so a run has at most MAX_POINTS."""
+    return max(args.eval_every, budget_of(method, args) // MAX_POINTS) if not args.quick else 512
+
+
+def tasks_file(method: str, root: Path, args: argparse.Namespace) -> str:
+    """The suite of a method: --tasks, or for the pool sweep a copy whose seen pool has the first N seeds."""
+    pool = METHODS[method].get("pool")
+    if not pool:
+        return args.tasks
+    from adaptdrive.tasks import TaskSet, load_taskset
+
+    data = load_taskset(args.tasks).to_dict()
+    lo = data["seen"]["family"]["pool"]["seeds"][0]
+    data["seen"] = copy.deepcopy(data["seen"])
+    data["seen"]["family"]["pool"]["seeds"] = [lo, lo + pool - 1]
+    data["name"] = f"{data['name']}-pool{pool}"
+    path = root / f"{data['name']}.yaml"
+    TaskSet.from_dict(data).to_yaml(path)  # validated: the pools stay disjoint
+    return str(path)
+
+
+def train(method: str, root: Path, args: argparse.Namespace) -> None:
+    """Train one method with its evaluations (resumed when its run exists)."""
+    spec = METHODS[method]
+    tasks = tasks_file(method, root, args)
+    sets = [f"tasks={tasks}", "run.eval_groups=[" + ", ".join(GROUPS) + "]", f"run.eval_group_episodes={args.episodes}"]
+    sets += QUICK if args.quick else []
+    budget = budget_of(method, args)
+    ns = argparse.Namespace(**{**vars(args), "eval_every": eval_every(method, args)})
+    if "algorithm" in spec:
+        sac = lambda venv: sac_model(venv, quick=args.quick)  # noqa: E731
+        run_sb3(method, root, ns, make_model=sac if spec["algorithm"] == "sac" else ppo_model,
+                algorithm=spec["algorithm"], evaluation=group_evaluation(tasks, args.episodes), budget=budget,
+                sets=tuple(sets))
+    else:
+        run_adaptdrive(method, root, ns, overrides=[*spec["overrides"], *FAMILY, *sets], budget=budget)
+
+
+def sac_model(venv: Any, seed: int = 0, quick: bool = False) -> Any:
+    """SB3 SAC: MLP 256x256, replay buffer 200k (saved with each evaluation, for resuming), batch 256, 10k random steps."""
+    from stable_baselines3 import SAC
+
+    return SAC("MlpPolicy", venv, learning_rate=3e-4, buffer_size=200_000, batch_size=256, gamma=0.99, tau=0.005,
+               learning_starts=256 if quick else 10_000, train_freq=1, gradient_steps=1, seed=seed, device="cpu",
+               verbose=0, policy_kwargs={"net_arch": [256, 256]})
+
+
+def group_evaluation(tasks: str, episodes: int) -> Any:
+    """``evaluate(act, sampler, env_steps) -> row`` of another library's policy on the groups' evaluation episodes.
+
+    The same scenarios as adaptdrive's learners drive (:func:`adaptdrive.experiment.group_scenarios`),
+    run by :func:`adaptdrive.learn.evaluate.evaluate_episodes`; the row holds each group's summary
+    under ``groups`` and the held-out group's success and route completion at the top (for the
+    progress line).
+    """
+    from adaptdrive.experiment import group_scenarios
+    from adaptdrive.learn.evaluate import evaluate_episodes, group_summary
+    from adaptdrive.tasks import load_taskset
+
+    taskset = load_taskset(tasks)
+    plans = {g: group_scenarios(taskset, g, episodes) for g in GROUPS}
+
+    def evaluate(act: Any, sampler: Any, steps: int) -> dict[str, Any]:
+        out: dict[str, Any] = {"groups": {}}
+        for g, (scenarios, reset) in plans.items():
+            t0 = time.time()
+            rows = evaluate_episodes(lambda ix: act, sampler, scenarios, seed=reset)
+            out["groups"][g] = {**group_summary(rows), "eval_s": round(time.time() - t0, 2)}
+        head = out["groups"][GROUPS[0]]
+        return {**out, "success_rate": head["success_rate"], "route_completion": head["route_completion"]}
+
+    return evaluate
+
+
+# ---------------------------------------------------------------------------------------- results
+#: Fields of a group's summary kept in the curves and the table.
+FIELDS = ("success_rate", "success_interval", "clean_success_rate", "route_completion", "collision_rate",
+          "off_road_rate", "opposite_lane_fraction", "centre_line_fraction", "sidewalk_fraction", "mean_speed_kmh",
+          "maps", "episodes", "eval_s")
+
+
+def group_curves(root: Path, method: str) -> dict[str, Any]:
+    """Per group, the evaluation points of one method's run (env steps and :data:`FIELDS`), and its map-cache stats."""
+    sb3 = "algorithm" in METHODS[method]
+    path = root / method / ("evals.jsonl" if sb3 else "metrics.jsonl")
+    if not path.exists():
+        return {}
+    rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
+    points: dict[str, list[dict[str, Any]]] = {g: [] for g in GROUPS}
+    for r in rows:
+        if sb3 and r.get("kind") == "eval-summary":
+            for g, s in r.get("groups", {}).items():
+                points.setdefault(g, []).append({"env_steps": r["env_steps"], **s})
+        elif r.get("kind") == "eval-group-summary":
+            points.setdefault(r["group"], []).append(r)
+    out: dict[str, Any] = {"curves": {}}
+    for g, pts in points.items():
+        pts = sorted({p["env_steps"]: p for p in pts}.values(), key=lambda p: p["env_steps"])  # a resume's repeat: last
+        if pts:
+            out["curves"][g] = {k: [p.get(k) for p in pts] for k in ("env_steps", *FIELDS)}
+            out.setdefault("final", {})[g] = {k: pts[-1].get(k) for k in ("env_steps", *FIELDS)}
+    cache = [r for r in rows if r.get("kind") == "env-stats"]
+    if cache:
+        out["map_cache"] = {k: cache[-1].get(k) for k in ("hit_rate", "reset_s_hit_mean", "reset_s_miss_mean",
+                                                           "resets", "map_cache")}
+    wall = _sb3_wall(root, method) if sb3 else _wall(root, method)
+    if wall is not None:
+        out["train_wall_s"] = wall
+    return out
+
+
+def _sb3_wall(root: Path, method: str) -> float | None:
+    p = root / method / "wall.json"
+    return json.loads(p.read_text())["train_s"] if p.exists() else None
+
+
+def table(data: dict[str, Any]) -> str:
+    """Markdown table of every method's last evaluation per group: success [95 %], clean success, lane fractions."""
+    lines = ["| method | env steps | group | success [95%] | clean | route | collision | off road | "
+             "opposite lane | centre line | sidewalk | maps |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m, c in data["methods"].items():
+        for g, f in (c.get("final") or {}).items():
+            lo, hi = f["success_interval"] or (None, None)
+            lines.append(f"| {m} | {f['env_steps']} | {g} | {f['success_rate']:.2f} [{lo:.2f}, {hi:.2f}] | "
+                         f"{_num(f.get('clean_success_rate'))} | {_num(f['route_completion'])} | "
+                         f"{_num(f['collision_rate'])} | {_num(f['off_road_rate'])} | "
+                         f"{_num(f.get('opposite_lane_fraction'), 3)} | {_num(f.get('centre_line_fraction'), 3)} | "
+                         f"{_num(f.get('sidewalk_fraction'), 3)} | {f['maps']} |")
+    return "\n".join(lines)
+
+
+def _num(v: Any, digits: int = 2) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def sweep(data: dict[str, Any]) -> dict[str, Any]:
+    """The pool-size sweep: per pool size, the held-out and seen success of its last evaluation."""
+    out = {}
+    for m, c in data["methods"].items():
+        pool = METHODS[m].get("pool")
+        if pool and c.get("final"):
+            out[str(pool)] = {g: {k: c["final"][g][k] for k in ("env_steps", "success_rate", "success_interval")}
+                              for g in c["final"]}
+    return out
+
+
+def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> int:
+    """Collect every method's evaluations into the JSON, the table and the figure."""
+    data: dict[str, Any] = {"suite": args.tasks, "episodes_per_group": args.episodes, "groups": list(GROUPS),
+                            "root": str(root), "this_invocation_wall_s": walls,
+                            "methods": {m: {"budget": budget_of(m, args), "eval_every": eval_every(m, args),
+                                            **group_curves(root, m)} for m in METHODS}}
+    data["sweep"] = sweep(data)
+    data["table"] = table(data)
+    name = "generalization_quick" if args.quick else "generalization"
+    path = write_result(name, data)
+    plot(data, RESULTS / f"{name}.png")
+    print(data["table"])
+    print(f"wrote {path}")
+    return 0
+
+
+def plot(data: dict[str, Any], out: Path) -> None:
+    """Mean-action success (95 % band) against env steps, one panel per group, every method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(GROUPS), figsize=(5.2 * len(GROUPS), 4.0), sharey=True)
+    for ax, g in zip(axes, GROUPS, strict=True):
+        for m, c in data["methods"].items():
+            cur = c.get("curves", {}).get(g)
+            if not cur:
+                continue
+            x = cur["env_steps"]
+            (line,) = ax.plot(x, cur["success_rate"], "-", marker=".", label=m)
+            ax.fill_between(x, [i[0] for i in cur["success_interval"]], [i[1] for i in cur["success_interval"]],
+                            color=line.get_color(), alpha=0.12)
+        ax.set_title(f"{g} ({data['episodes_per_group']} episodes, distinct maps)", fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("success rate (mean action), 95% interval")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
