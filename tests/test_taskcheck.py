@@ -72,3 +72,72 @@ def test_tasks_check_bad_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFix
     town.write_text(TINY.replace("map: {seed: 0}", "map: {town: Town01, blocks: null}"))
     assert main(["tasks", "check", str(town)]) == 2
     assert "plain-straight" in (err := capsys.readouterr().err) and "map.town" in err
+
+
+class _FakeEnv:
+    """Finishes an episode only at a target speed of 20 km/h or less (as the IDM driver in a tight roundabout)."""
+
+    def __init__(self) -> None:
+        self.expert_speed_kmh = None
+        self.speeds: list = []
+
+    def reset(self, seed: int):
+        self.speeds.append(self.expert_speed_kmh)
+        self.t = 0
+        return None, {"map_seed": 40 + seed, "route_length_m": 100.0, "horizon": 200}
+
+    def expert_action(self):
+        return [0.0, 1.0]
+
+    def step(self, action):
+        self.t += 1
+        slow = self.expert_speed_kmh is not None and self.expert_speed_kmh <= 20
+        done = self.t >= (150 if slow else 40)
+        return None, 0.0, done, False, {"success": done and slow, "collision": False, "off_road": done and not slow,
+                                         "route_completion": 0.95 if slow else 0.4, "episode_length": self.t}
+
+
+def test_a_failed_episode_is_driven_again_at_the_retry_speed() -> None:
+    from adaptdrive.taskcheck import drive_episode
+
+    env = _FakeEnv()
+    once = drive_episode(env, 3)
+    assert once["end"] == "off_road" and once["first_end"] == "off_road" and once["idm_speed"] is None
+    again = drive_episode(env, 3, speeds=(None, 20.0))
+    assert again["end"] == "arrived" and again["first_end"] == "off_road" and again["idm_speed"] == 20.0
+    assert again["map_seed"] == 43 and again["length"] == 150 and env.speeds == [None, None, 20.0]
+    assert env.expert_speed_kmh is None  # left as it was
+
+
+def test_a_family_row_counts_its_draws_and_maps() -> None:
+    from adaptdrive.taskcheck import family_draws, summarise_family
+
+    tasks = [DrivingTask(name=f"c{i}", horizon=900) for i in range(3)]
+    assert family_draws(tasks, 5, seed=10) == [(0, 10), (1, 11), (2, 12), (0, 13), (1, 14)]
+    eps = [{"end": "arrived", "first_end": "arrived", "success": True, "route_completion": 0.95, "length": 200,
+            "seed": s, "map_seed": s, "blocks": "SC", "route_length_m": 160.0, "horizon": 320} for s in range(9)]
+    eps.append({"end": "arrived", "first_end": "off_road", "success": True, "route_completion": 0.95, "length": 300,
+                "seed": 9, "map_seed": 9, "blocks": "O", "route_length_m": 150.0, "horizon": 300})
+    row = summarise_family("heldout", tasks, eps)
+    assert row["feasible"] and row["feasible_fraction"] == 1.0 and row["first_try_success_rate"] == 0.9
+    assert row["draws"] == 10 and row["maps"] == 10 and row["conditions"] == 3 and row["idm_steps_per_m"] == 2.0
+    text = format_table([row])
+    assert "family heldout: 100.0% of 10 draws feasible; 90.0% at the first speed" in text and "tasks feasible" not in text
+
+
+@pytest.mark.metadrive
+def test_tasks_check_on_a_family(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    tasks = tmp_path / "fam.yaml"
+    tasks.write_text(TINY.replace("seen:\n  - {name: plain-straight, map: {seed: 0}}",
+                                  "seen:\n  family: {count: 2, base: {route: {kind: any}}, "
+                                  "pool: {seeds: [100, 199]}}"))
+    out_json = tmp_path / "check.json"
+    assert main(["tasks", "check", str(tasks), "--groups", "seen", "--draws", "3", "--workers", "2",
+                 "--observation", "state", "--json", str(out_json)]) == 0
+    out = capsys.readouterr().out
+    assert "family seen: 100.0% of 3 draws feasible" in out, out
+    (row,) = json.loads(out_json.read_text())["tasks"]
+    assert row["family"] and row["draws"] == 3 and row["conditions"] == 2
+    assert [e["task"] for e in row["per_episode"]] == ["seen-000", "seen-001", "seen-000"]
+    assert len({e["map_seed"] for e in row["per_episode"]}) == 3 and all(100 <= e["map_seed"] <= 199
+                                                                         for e in row["per_episode"])

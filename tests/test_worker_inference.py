@@ -144,3 +144,21 @@ def test_a_seeded_collection_does_not_depend_on_which_worker_took_a_pair() -> No
         again = s.collect(act, tasks, 30, seed=9)
         assert s.stats["task_switches"] <= 1  # a free worker took a pair of the task its env holds
     assert_same_segments(first, again)
+
+
+def test_held_out_evaluation_rounds_continue_their_episodes_in_the_acting_workers() -> None:
+    from adaptdrive.learn.evaluate import evaluate_episodes
+    from adaptdrive.tasks import distinct_draws, expand_family
+
+    nets, theta = _nets()
+    tasks, _ = expand_family("heldout", {"count": 2, "base": {"horizon": 80, "route": {"length": 15}},
+                                          "pool": {"seeds": [0, 99]}})
+    scenarios = distinct_draws(tasks, 5, seed=2)
+    make = lambda ix: make_act_fn(nets, [theta] * len(ix), deterministic=True)  # noqa: E731
+    with ProcessSampler(STATE, num_workers=2, seed=3) as learner_side, \
+            ProcessSampler(STATE, num_workers=2, seed=3, inference="worker", rollout_chunk=5) as worker_side:
+        want = evaluate_episodes(make, learner_side, scenarios, seed=1, chunk=9)
+        got = evaluate_episodes(make, worker_side, scenarios, seed=1, chunk=9)
+    assert [(r["episode"], r["map_seed"], r["length"], r["success"]) for r in got] == \
+        [(r["episode"], r["map_seed"], r["length"], r["success"]) for r in want]
+    assert all(r["length"] for r in got)

@@ -124,7 +124,9 @@ def evaluate_episodes(make_act: Callable[[Sequence[int]], ActFn], sampler: Sampl
         sampler: any sampler that continues an env's episode with ``reset=False`` when the same
             tasks come again in the same order (inline, process).
         scenarios: concrete tasks, one episode each (a scenario with a map pool draws its map).
-        seed: seeds the resets (each chunk's collection is seeded; later chunks only continue).
+        seed: seeds the resets (each chunk's collection is seeded; later chunks only continue). A
+            round's reset seeds follow from ``seed`` and the round's place, so samplers of the
+            same width (``num_envs``) drive the same episodes.
         chunk: env steps per collection inside a round.
 
     Returns:
