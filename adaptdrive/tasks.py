@@ -1,19 +1,30 @@
-"""Driving tasks: the distribution p(T) of driving conditions, split into seen, unseen and validation.
+"""Driving tasks: the distribution p(T) of driving conditions, in groups (seen, unseen, validation, ...).
 
 A :class:`DrivingTask` is backend-neutral: it describes a map/town, a route, traffic, weather and
 lighting, vehicle characteristics and a horizon. A backend realises each field exactly,
 approximately or refuses it (and records which in ``info``; see ``envs/base.py``).
 
+**A task is a condition; its scenario may be drawn.** With ``map.pool`` (:class:`MapPool`) a task
+is a driving condition whose map (map seed, layout, spawn lane; on MetaDrive the route and traffic
+follow from the map seed) is drawn per episode from the episode's reset seed by the pure
+:func:`draw_scenario`; the backend builds what it is handed. Without a pool the task is one fixed
+scenario, exactly as before pools existed. :func:`episode_horizon` is the step limit of an episode
+whose route length is known (``horizon_per_m``). See docs/tasks.md.
+
 A :class:`TaskSet` holds named tasks in two evaluated groups, ``seen`` (meta-training; Meta-World's
-``train_tasks``) and ``unseen`` (test-time adaptation; ``test_tasks``), and an optional third,
-``validation``: tasks of neither evaluated group, for choosing hyperparameters (a test-time step
-size, a trust region) without looking at the tasks the claims are measured on, and an optional
-fourth, ``sampled``: a second unseen distribution, tasks drawn by ``adaptdrive tasks sample`` from
-ranges outside the seen ones (so that "unseen" is not only a hand-picked list). Task sets load from
-and write back to YAML, and :func:`sample_tasks` draws random tasks from ranges under a seed.
+``train_tasks``) and ``unseen`` (test-time adaptation; ``test_tasks``), and optional ones:
+``validation`` (tasks of neither evaluated group, for choosing hyperparameters without looking at
+the tasks the claims are measured on), ``sampled`` (a second unseen distribution, drawn by
+``adaptdrive tasks sample`` from ranges outside the seen ones) and ``heldout`` (seen-range
+conditions on maps outside the other groups' pools: map generalisation alone). A group is a list
+of tasks or a *family* (``{family: {count, seed, base, ranges, pool}}``, :func:`expand_family`),
+expanded at load into named conditions sharing one map pool and written back as its spec. The map
+pools of different groups are disjoint (checked at load). Task sets load from and write back to
+YAML, and :func:`sample_tasks` draws random tasks from ranges under a seed.
 
 Vocabulary: a *task* is one driving condition; an *episode* is one drive from start to target,
-collision or horizon under one task; conditions may change between episodes (``env.set_task``).
+collision or horizon under one task (on one drawn scenario); conditions may change between
+episodes (``env.set_task``).
 """
 
 from __future__ import annotations

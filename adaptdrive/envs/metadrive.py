@@ -16,7 +16,9 @@ Importing this module does not import MetaDrive (it is imported when the first e
 
 * map: ``blocks`` -> ``map_config`` ``block_sequence``, ``num_blocks`` -> ``block_num``,
   ``lane_num``, ``lane_width``; the map seed is MetaDrive's scenario seed (block shapes, spawn
-  lane, destination, traffic all follow from it).
+  lane, destination, traffic all follow from it). ``spawn_lane`` fixes the spawn lane instead
+  (MetaDrive's ``random_spawn_lane_index`` off for that episode). ``pool``: each reset plans and
+  builds the scenario :func:`adaptdrive.tasks.draw_scenario` draws from the reset seed.
 * route: MetaDrive's route runs from the first block to an exit of the last, chosen by the seed.
   For ``straight``/``left``/``right`` the backend takes the first scenario seed in
   ``[map.seed, map.seed + SEED_WINDOW)`` whose start-to-goal heading change matches (straight:
@@ -38,9 +40,12 @@ about 160 MB per rebuild in 0.4.3, so a task switch reconfigures the live engine
 lanes, traffic density and obstacle probability are read from the global config (the map when it
 is generated, traffic at every reset), and a new seed window renews MetaDrive's scenario-index
 bounds (:meth:`MetaDriveEnv._reconfigure`). MetaDrive keeps the maps it generated
-(``store_map=True``) and the process keeps those of its last :data:`MAP_CACHE` map layouts across
-task switches (:meth:`MetaDriveEnv._swap_maps`), so an episode reset, or a switch back to a task
-built before, does not generate the map again (generation was ~70 % of a reset's ~0.1 s).
+(``store_map=True``) and the process keeps the generated maps of past layouts across task switches,
+at most ``EnvConfig.map_cache`` of them, least recently used out first (:meth:`MetaDriveEnv._swap_maps`;
+with map pools every drawn map is its own layout, so this is a per-map LRU), so an episode reset,
+or a switch back to a task or map built before, does not generate the map again (generation was
+~70 % of a reset's ~0.1 s). :meth:`MetaDriveEnv.runtime_stats` counts the hits and misses and
+times the resets.
 Vehicle dynamics go through the agent config at each reset. ``MetaDriveEnv.REBUILD = True``
 restores the rebuild path.
 
@@ -48,11 +53,13 @@ restores the rebuild path.
 :class:`~adaptdrive.envs.base.StepEvents` from the simulator each step (remaining route length,
 speed, a collision impulse proxy, sidewalk and opposite-lane proxies, arrival) go through
 :class:`~adaptdrive.envs.base.EpisodeTracker`. Episodes terminate at the target, on a collision or
-off road (``EnvConfig.terminate_off_road``), and truncate at ``task.horizon`` (MetaDrive's own
-horizon is off).
+off road (``EnvConfig.terminate_off_road``), and truncate at the episode's horizon
+(:func:`adaptdrive.tasks.episode_horizon`: ``task.horizon``, or with ``horizon_per_m`` one that
+follows the route's length; MetaDrive's own horizon is off).
 
-**Seeds.** The map and traffic follow from the task; the ``reset`` seed seeds what randomness
-remains (the perception effects and the scripted expert). The same seed and actions give the same
+**Seeds.** The map and traffic follow from the task (with a pool: from the map drawn from the
+reset seed); the ``reset`` seed seeds what randomness remains (the perception effects and the
+scripted expert). The same seed and actions give the same
 observations and rewards, in a fresh process and (objects are rebuilt each episode,
 ``force_destroy=True``) when a seed is revisited in the same process.
 """
