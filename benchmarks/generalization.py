@@ -53,7 +53,16 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import RESULTS, write_result  # noqa: E402
-from learning import OVERRIDES, ROOT, _wall, ppo_model, run_adaptdrive, run_sb3  # noqa: E402
+from learning import (  # noqa: E402
+    OVERRIDES,
+    ROOT,
+    _wall,
+    finish_success_figure,
+    ppo_model,
+    run_adaptdrive,
+    run_sb3,
+    train_all,
+)
 
 #: The groups evaluated at every point, in table order.
 GROUPS = ("heldout", "unseen", "seen")
@@ -98,14 +107,7 @@ def main() -> int:
         if args.methods == list(MAIN):
             args.methods = [*MAIN, "pre-pool8"]
     root = Path(args.root)
-    root.mkdir(parents=True, exist_ok=True)
-    walls: dict[str, float] = {}
-    if not args.report_only:
-        for m in args.methods:
-            t0 = time.time()
-            train(m, root, args)
-            walls[m] = round(time.time() - t0, 1)
-    return publish(root, args, walls)
+    return publish(root, args, train_all(root, args, train))
 
 
 # ---------------------------------------------------------------------------------------- training
@@ -300,14 +302,7 @@ def plot(data: dict[str, Any], out: Path) -> None:
             ax.fill_between(x, [i[0] for i in cur["success_interval"]], [i[1] for i in cur["success_interval"]],
                             color=line.get_color(), alpha=0.12)
         ax.set_title(f"{g} ({data['episodes_per_group']} episodes, distinct maps)", fontsize=10)
-        ax.set_xlabel("env steps")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("success rate (mean action), 95% interval")
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    finish_success_figure(fig, axes, "success rate (mean action), 95% interval", out)
 
 
 if __name__ == "__main__":

@@ -90,14 +90,20 @@ def main() -> int:
     if args.quick:
         args.budget, args.eval_every, args.root = 4096, 2048, str(ROOT / "runs" / "learning-quick")
     root = Path(args.root)
+    walls = train_all(root, args, lambda m, root, args: (run_sb3 if m.startswith("sb3") else run_adaptdrive)(m, root, args))
+    return publish(root, args, walls)
+
+
+def train_all(root: Path, args: argparse.Namespace, train: Any) -> dict[str, float]:
+    """``train(method, root, args)`` for each of ``args.methods`` (none with ``--report-only``); wall seconds each."""
     root.mkdir(parents=True, exist_ok=True)
     walls: dict[str, float] = {}
     if not args.report_only:
         for m in args.methods:
             t0 = time.time()
-            (run_sb3 if m.startswith("sb3") else run_adaptdrive)(m, root, args)
+            train(m, root, args)
             walls[m] = round(time.time() - t0, 1)
-    return publish(root, args, walls)
+    return walls
 
 
 # ---------------------------------------------------------------------------------------- adaptdrive
@@ -374,12 +380,20 @@ def plot(data: dict[str, Any], out: Path) -> None:
             if cur:
                 ax.plot(cur["env_steps"], cur["success_rate"], "-", marker=".", lw=2 if m in ("pre", "meta") else 1,
                         label=LABELS.get(m, m))
-        ax.set_xlabel("env steps")
         ax.set_title(title, fontsize=10)
+    finish_success_figure(fig, axes, "success rate (mean action, 8 seen tasks)", out)
+
+
+def finish_success_figure(fig: Any, axes: Any, ylabel: str, out: Path) -> None:
+    """Success-rate panels against env steps: labels, a 0-1 axis, grid and legend on each; saved and closed."""
+    import matplotlib.pyplot as plt
+
+    for ax in axes:
+        ax.set_xlabel("env steps")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    axes[0].set_ylabel("success rate (mean action, 8 seen tasks)")
+    axes[0].set_ylabel(ylabel)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)

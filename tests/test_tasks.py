@@ -105,16 +105,21 @@ GOOD = {"name": "x", "seen": [{"name": "a"}], "unseen": [{"name": "b", "traffic"
     (lambda d: d["seen"][0].pop("name"), "seen[0].name: required key is missing"),
 ])
 def test_bad_task_files_name_file_field_value(tmp_path, mutate, fragment):
+    path, msg = _load_error(tmp_path, GOOD, mutate)
+    assert str(path) in msg
+    assert fragment in msg
+
+
+def _load_error(tmp_path, data, mutate):
+    """The file written from ``data`` after ``mutate``, and the one-line error loading it raises."""
     import copy
 
-    data = copy.deepcopy(GOOD)
+    data = copy.deepcopy(data)
     mutate(data)
     path = _write(tmp_path, data)
     with pytest.raises(ConfigError) as info:
         TaskSet.from_yaml(path)
-    msg = str(info.value)
-    assert str(path) in msg
-    assert fragment in msg
+    return path, str(info.value)
 
 
 def test_not_yaml_and_missing_file(tmp_path):
@@ -325,14 +330,7 @@ def test_a_family_expands_deterministically_and_round_trips(tmp_path):
     (lambda d: d["defaults"].update(horizon_min=1000), "horizon_min = 1000: must be <= horizon (900)"),
 ])
 def test_bad_family_files_name_the_key(tmp_path, mutate, fragment):
-    import copy
-
-    data = copy.deepcopy(FAMILY_FILE)
-    mutate(data)
-    path = _write(tmp_path, data)
-    with pytest.raises(ConfigError) as info:
-        TaskSet.from_yaml(path)
-    msg = str(info.value)
+    path, msg = _load_error(tmp_path, FAMILY_FILE, mutate)
     assert str(path) in msg and fragment in msg and "\n" not in msg
 
 
