@@ -5,10 +5,17 @@
 #               MetaDrive's default block distribution: C S r R X T O)
 #   heldout     100 conditions from the same ranges, on 1,000 other maps (10000-10999): map
 #               generalisation alone
-#   unseen      10 conditions outside the seen ranges, on held-out maps (20000-20999)
+#   unseen      11 conditions outside the seen ranges, on held-out maps (20000-20999)
 #   validation  50 conditions from the seen ranges, on maps of their own (30000-30999), for tuning
 # Horizon: 2 steps per metre of the drawn route, at least 200, at most 1,600 (docs/tasks.md, "The
-# horizon rule").
+# horizon rule"): 1.4x the IDM driver's 95th-percentile 1.32 steps per metre is 1.85.
+#
+# Feasibility, measured (benchmarks/results/taskcheck_drawn.json; `adaptdrive tasks check drawn
+# --observation state --retry-speed 20`, 100 draws per family on 98 distinct maps each): the share
+# of draws MetaDrive's IDM driver finishes within the horizon at 30 km/h, or driven again at 20 km/h
+# where it did not (at 30 km/h it grazes the kerb in roundabouts, which counts as off road):
+#   seen 0.97 (0.92 at 30 km/h), heldout 0.95 (0.84), validation 0.91 (0.81), unseen 129 of 130
+#   (every condition >= 0.95; 0.92 at 30 km/h). Infeasible training draws are kept (docs/tasks.md).
 name: drawn
 backend: metadrive
 description: >-
@@ -52,11 +59,17 @@ validation:
     ranges: *seen_ranges
     pool: {seeds: [30000, 30999], num_blocks: [1, 3]}
 unseen:
-  # each one outside the seen ranges in one or two ways; every one on the held-out maps 20000-20999
+  # each one outside the seen ranges in one or two ways; every one on the held-out maps 20000-20999.
+  # IDM driver, 10 episodes each (20 for dense and aggressive), 30 then 20 km/h: all 10/10 but aggressive
+  # 19/20. Dense *and* aggressive traffic was tried and dropped: at density 0.3 the IDM driver finished
+  # 7/10, at 0.22 16/20 (collisions), and dense normal traffic at 0.25 16/20 (collisions, and jams that
+  # 2 steps per metre truncated); so dense is 0.2 with 3 steps per metre (the IDM driver waits in
+  # traffic: up to 1,110 steps), aggressive (45 km/h, 0.8 s gaps) is 0.12, each beyond the seen traffic.
   - {name: unseen-ice,         vehicle: {tyre_friction: 0.4}, traffic: {vehicle_density: 0.05}, map: &unseen_maps {pool: {seeds: [20000, 20999], num_blocks: [1, 3]}}}
   - {name: unseen-heavy,       vehicle: {mass: 2200, engine_force: 900}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
   - {name: unseen-weak,        vehicle: {engine_force: 450, brake_force: 80}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
-  - {name: unseen-dense-aggressive, traffic: {vehicle_density: 0.3, behaviour: aggressive}, map: *unseen_maps}
+  - {name: unseen-dense,       traffic: {vehicle_density: 0.2}, horizon_per_m: 3.0, map: *unseen_maps}
+  - {name: unseen-aggressive,  traffic: {vehicle_density: 0.12, behaviour: aggressive}, map: *unseen_maps}
   - {name: unseen-night,       weather: {preset: night}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
   - {name: unseen-fog,         weather: {preset: fog, fog_density: 80}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
   - {name: unseen-heavy-rain,  weather: {preset: heavy_rain}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
