@@ -25,6 +25,13 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
+**Map cache:** every run keeps up to 500 generated maps per worker (``env.map_cache``, about 3 MB each,
+1.5 GB per worker), half the seen pool, so the map-cache hit rate of training climbs towards one half
+(at the default 16 maps a 1,000-map pool hits 2 % of its resets and Pre-RL runs at 0.79x the
+fixed-task loop; at a 0.41 hit rate 0.85x: ``benchmarks/iteration.py --pool``). The evaluation
+episodes run on the training workers and push training maps out of the cache; the runs log the hit
+rate as ``env-stats`` rows.
+
 **Evaluation cost, bounded:** a group's 100 episodes run in rounds of as many as the sampler has
 workers, each round only until its episodes end (:func:`adaptdrive.learn.evaluate.evaluate_episodes`),
 so a point costs about 3 x 100 x 1.2 x the mean episode length (~140k env steps at ~380 steps) of
@@ -83,6 +90,10 @@ METHODS: dict[str, dict[str, Any]] = {
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
+#: Generated maps each worker keeps (env.map_cache): about 3 MB each (benchmarks/results/memory_metadrive_pool1000.json),
+#: so 1.5 GB per worker; half of the seen pool, so about half the training resets find their map stored
+#: (at a 0.41 hit rate Pre-RL ran at 0.85x the fixed-task loop, at the default 16 maps 0.79x: iteration_pool*.json).
+MAP_CACHE = 500
 #: Toy scale for --quick: small segments and batches, 3 episodes per group, 2 evaluation points.
 QUICK = ["pretrain.segment_steps=128", "pretrain.tasks_per_iteration=4", "meta.meta_batch=2",
          "inner.segment_steps=64", "meta.outer_minibatches=2"]
@@ -147,7 +158,8 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
     """Train one method with its evaluations (resumed when its run exists)."""
     spec = METHODS[method]
     tasks = tasks_file(method, root, args)
-    sets = [f"tasks={tasks}", "run.eval_groups=[" + ", ".join(GROUPS) + "]", f"run.eval_group_episodes={args.episodes}"]
+    sets = [f"tasks={tasks}", "run.eval_groups=[" + ", ".join(GROUPS) + "]", f"run.eval_group_episodes={args.episodes}",
+            f"env.map_cache={MAP_CACHE}"]
     sets += QUICK if args.quick else []
     budget = budget_of(method, args)
     ns = argparse.Namespace(**{**vars(args), "eval_every": eval_every(method, args)})

@@ -31,7 +31,7 @@ def test_urban_unseen_differs_in_hidden_dynamics():
     assert max(t.traffic.vehicle_density for t in urban.unseen) > max(t.traffic.vehicle_density for t in urban.seen)
 
 
-@pytest.mark.parametrize("suite", ["urban", "carla-corl", "point"])
+@pytest.mark.parametrize("suite", ["urban", "carla-corl", "point", "drawn"])
 def test_round_trip(tmp_path, suite):
     ts = load_taskset(suite)
     path = tmp_path / "t.yaml"
@@ -359,3 +359,17 @@ def test_bad_family_file_exits_2_at_the_cli(tmp_path, capsys):
     assert main(["tasks", "validate", str(_write(tmp_path, FAMILY_FILE))]) == 0
     out = capsys.readouterr().out
     assert "40 seen, 1 unseen tasks, 5 heldout; families seen: 40 conditions on map seeds [0, 999]" in out
+
+
+def test_the_drawn_suite_has_its_groups_on_disjoint_pools():
+    ts = load_taskset("drawn")
+    assert (len(ts.seen), len(ts.heldout), len(ts.validation)) == (200, 100, 50) and len(ts.unseen) >= 8
+    assert set(ts.families) == {"seen", "heldout", "validation"}
+    pools = {g: {t.map.seed_range() for t in ts.group(g)} for g in ("seen", "heldout", "validation", "unseen")}
+    assert pools["seen"] == {(0, 999)} and all(len(p) == 1 for p in pools.values())
+    assert all(t.map.pool.num_blocks == [1, 3] for _, t in ts.all_tasks())
+    # unseen conditions lie outside the seen ranges
+    seen_friction = min(t.vehicle.tyre_friction for t in ts.seen)
+    assert ts.get("unseen-ice")[0].vehicle.tyre_friction < seen_friction
+    assert ts.get("unseen-dense")[0].traffic.vehicle_density > max(t.traffic.vehicle_density for t in ts.seen)
+    assert max(t.weather.fog_density for t in ts.seen) < ts.get("unseen-fog")[0].weather.fog_density
