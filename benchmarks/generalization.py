@@ -75,8 +75,9 @@ from learning import (  # noqa: E402
 GROUPS = ("heldout", "unseen", "seen")
 #: At most this many evaluation points per run (--eval-every grows for long budgets).
 MAX_POINTS = 15
-#: What every adaptdrive method adds to its learning-benchmark overrides: the family and its evaluation.
-FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5"]
+#: What every adaptdrive method adds to its learning-benchmark overrides (besides the family's suite and evaluation):
+#: the workers act themselves (Pre-RL's loop at 0.92x raw instead of 0.65x, benchmarks/results/iteration_metadrive_state.json).
+FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5", "sampler.inference=worker"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
 METHODS: dict[str, dict[str, Any]] = {
     "pre": {"overrides": OVERRIDES["pre"], "budget": 3_000_000},
