@@ -144,9 +144,10 @@ class AdaptConfig:
     optimizer_state: Literal["fresh", "checkpoint"] = field(
         "fresh", doc="Adam rules: a fresh Adam, or the checkpoint's Adam state (Meta-RL's outer, Pre-RL's own), "
                      "both at adapt.lr / adapt.critic_lr")
-    groups: list[Literal["unseen", "seen", "validation", "sampled"]] = field(
+    groups: list[Literal["unseen", "seen", "validation", "sampled", "heldout"]] = field(
         doc="task groups to adapt on (validation: the task set's validation tasks, for choosing hyperparameters "
-            "on tasks of neither evaluated group; sampled: its second unseen group, drawn by 'tasks sample')",
+            "on tasks of neither evaluated group; sampled: its second unseen group, drawn by 'tasks sample'; "
+            "heldout: seen-range conditions on held-out maps)",
         factory=lambda: ["unseen", "seen"])
     tasks_per_group: int = field(0, doc="tasks per group to adapt on (0: all)", ge=0)
     seen_tasks: int = field(0, doc="tasks of the seen group to adapt on (0: as tasks_per_group)", ge=0)
@@ -230,6 +231,11 @@ class RunConfig:
                                    "meta-train/pretrain (0: none; always once at the end when set)", ge=0)
     eval_episodes: int = field(1, doc="mean-action evaluation episodes per seen task", ge=1, le=100)
     eval_tasks: int = field(0, doc="seen tasks evaluated (0: all)", ge=0)
+    eval_groups: list[Literal["seen", "unseen", "validation", "sampled", "heldout"]] = field(
+        doc="task groups also evaluated at each run.eval_every point: run.eval_group_episodes mean-action episodes "
+            "per group, each on its own map where the pools allow (tasks.distinct_draws; Meta-RL after its inner "
+            "step); empty: none", factory=list)
+    eval_group_episodes: int = field(100, doc="episodes per group of run.eval_groups", ge=1, le=10000)
     tensorboard: bool = field(True, doc="write TensorBoard event files")
 
 

@@ -80,7 +80,7 @@ def measure(name: str, episodes: int, groups: list[str] | None = None) -> dict[s
     exp = open_experiment(cfg, "evaluate", quiet=True)
     try:
         theta, phi, _ = load_init(state, exp.networks(cfg.seed), cfg.seed)
-        groups = groups or [g for g in ("seen", "unseen", "validation", "sampled") if exp.taskset.group(g)]
+        groups = groups or [g for g in ("seen", "heldout", "unseen", "validation", "sampled") if exp.taskset.group(g)]
         tasks = [(g, t) for g in groups for t in exp.taskset.group(g)]
         rows = evaluate(exp, theta, phi, tasks, episodes, cfg.seed)
         exp.run.update_info(finished=True)

@@ -29,7 +29,8 @@ from adaptdrive.report.load import GROUPS, METHODS, Key, label, ordered
 from adaptdrive.report.stats import rolling_curves
 
 COLORS: dict[str, str] = {"meta": "#d62728", "pre": "#1f77b4", "pre-ft": "#17becf", "pre-adam": "#9467bd", "rand": "#2ca02c"}
-GROUP_COLORS: dict[str, str] = {"seen": "#4c72b0", "unseen": "#dd8452", "sampled": "#8172b3", "validation": "#55a868"}
+GROUP_COLORS: dict[str, str] = {"seen": "#4c72b0", "unseen": "#dd8452", "sampled": "#8172b3", "validation": "#55a868",
+                               "heldout": "#c44e52"}
 SEED_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b")
 BAND_ALPHA = 0.12
 TRAIN_SMOOTH = 5  # iterations in the training figure's rolling mean

@@ -20,7 +20,7 @@ from adaptdrive.errors import UserError
 METHODS: tuple[str, ...] = ("meta", "pre", "pre-ft", "pre-adam", "rand")
 LABELS: dict[str, str] = {"meta": "Meta-RL", "pre": "Pre-RL", "pre-ft": "Pre-RL + fine-tuning", "pre-adam": "Pre-RL + Adam",
                          "rand": "Rand-RL"}
-GROUPS: tuple[str, ...] = ("unseen", "sampled", "seen", "validation")
+GROUPS: tuple[str, ...] = ("unseen", "sampled", "heldout", "seen", "validation")
 Pair = tuple[str, int]  # (task, seed)
 Key = tuple[str, str]  # (method, group)
 
