@@ -90,8 +90,37 @@ class MetaConfig:
                                     "steps), every step after the first re-running the inner step from the current "
                                     "theta (ProMP-style; 1 and 1: MAML's single step)", ge=1, le=100)
     outer_clip: float = field(0.2, doc="PPO ratio clip of the outer surrogate from the second outer step on", ge=0, le=10)
-    outer_minibatches: int = field(1, doc="outer steps per epoch of meta.outer_steps, each on a disjoint set of the "
-                                          "meta-batch's tasks (1: the whole meta-batch per step)", ge=1, le=1024)
+    outer_minibatches: int = field(1, doc="outer steps per epoch of meta.outer_steps, each on a disjoint part of the "
+                                          "iteration's data (meta.outer_minibatch_by; 1: all of it per step)",
+                                   ge=1, le=1024)
+    outer_minibatch_by: Literal["tasks", "rows"] = field(
+        "tasks", doc="how meta.outer_minibatches splits the data: tasks (disjoint sets of the meta-batch's tasks, at "
+                     "most one minibatch per task) or rows (every task in every step, each with a disjoint random "
+                     "part of its validation rows and, with meta.pre_update_weight, of its pre-update rows; "
+                     "any count, e.g. 16 with 8 tasks for Pre-RL's 10 x 16 Adam steps; docs/meta.md)")
+    lr_schedule: Literal["constant", "linear"] = field(
+        "constant", doc="beta and meta.critic_lr over meta.env_step_budget: constant, or linear (decayed to 0 at the "
+                        "budget, as pretrain.lr_schedule; needs meta.env_step_budget > 0)")
+    pre_update_weight: float = field(
+        0.0, doc="weight of the pre-update data's own actor-critic (PPO-clipped after the first outer step) loss at "
+                 "theta, phi added to the outer loss (0: MAML's objective, which scores only the adapted policy on "
+                 "the validation data; the pre-update data enter through the inner step; docs/meta.md)", ge=0, le=100)
+    critic: Literal["meta", "regress"] = field(
+        "meta", doc="outer update of phi: meta (the adapted critic's validation TD error through the inner step) "
+                    "or regress (like Pre-RL's critic: regression of V_phi to value targets of phi computed once per "
+                    "iteration on all its data, pre-update and validation; docs/meta.md)")
+
+    def validate(self, path: str = "meta") -> None:
+        """Cross-field checks: a linear schedule needs a budget to decay over.
+
+        Raises:
+            ConfigError: naming the offending key.
+        """
+        path = path or "meta"
+        if self.lr_schedule == "linear" and self.env_step_budget <= 0:
+            raise ConfigError(f"{path}.lr_schedule", self.lr_schedule,
+                              "linear decays to 0 at meta.env_step_budget: set meta.env_step_budget > 0 or use "
+                              "lr_schedule: constant")
 
 
 @dataclass

@@ -184,6 +184,7 @@ def test_pretrain_epochs_learn_and_log_ppo_diagnostics() -> None:
     d = pl.iteration(sampler, ts.seen[:2], seed=0).as_dict()
     assert d["train/rejected"] == 0.0 and 0.0 <= d["train/clip_fraction"] <= 1.0 and d["train/approx_kl"] >= 0.0
     assert "meta/rejected" not in d
+    assert d["critic/loss"] > 0  # the key Meta-RL's outer critic loss is logged under too (test_meta_parity)
     assert any(not torch.equal(before[k], v) for k, v in pl.theta.items())
     assert pl.opt_theta.state_dict()["state"][0]["step"] == 12  # 3 epochs x 4 minibatches
     sampler.close()

@@ -41,6 +41,7 @@ from adaptdrive.learn.common import (
     UpdateGuard,
     derive_seeds,
     global_norm,
+    lr_scale,
     segment_summary,
 )
 from adaptdrive.learn.inner import SegmentTensors, segment_tensors
@@ -88,7 +89,7 @@ class PretrainLearner(LearnerState):
 
     def lr_scale(self) -> float:
         """The step-size multiplier of the schedule now: 1 (constant) or 1 - progress (linear)."""
-        return 1.0 - self.progress if self.pretrain.lr_schedule == "linear" else 1.0
+        return lr_scale(self.pretrain.lr_schedule, self.progress)
 
     def state_dict(self) -> dict[str, Any]:
         """theta, phi, both Adam states, the generator, backoff and the iteration count."""

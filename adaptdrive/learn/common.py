@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from adaptdrive.errors import NonFiniteError
+from adaptdrive.errors import ConfigError, NonFiniteError
 from adaptdrive.learn.policy import Params
 from adaptdrive.sampling.base import Segment
 
@@ -32,6 +32,22 @@ def segment_summary(segs: Sequence[Segment]) -> tuple[float, float | None]:
     ret = float(np.mean([s.rewards.sum() / s.rewards.shape[1] for s in segs]))
     eps = [e for s in segs for e in s.episodes]
     return ret, (float(np.mean([bool(e.get("success")) for e in eps])) if eps else None)
+
+
+def lr_scale(schedule: str, progress: float) -> float:
+    """The step-size multiplier of a schedule at ``progress`` (fraction of the env-step budget done).
+
+    ``constant``: 1; ``linear``: 1 - progress (0 at the budget). Pre-RL (``pretrain.lr_schedule``)
+    and Meta-RL (``meta.lr_schedule``: beta and the outer critic step size) both use it.
+
+    Raises:
+        ConfigError: an unknown schedule.
+    """
+    if schedule == "constant":
+        return 1.0
+    if schedule == "linear":
+        return 1.0 - min(1.0, max(0.0, float(progress)))
+    raise ConfigError("lr_schedule", schedule, "must be 'constant' or 'linear'")
 
 
 def global_norm(tensors: Sequence[Tensor | None]) -> float:
@@ -123,7 +139,8 @@ class LearnerState:
     def set_progress(self, fraction: float) -> None:
         """The fraction of the env-step budget done (0..1), reported by the trainer before each iteration.
 
-        Pre-RL scales its step sizes by it under ``pretrain.lr_schedule: linear``; Meta-RL ignores it.
+        Pre-RL scales its step sizes by it under ``pretrain.lr_schedule: linear``, Meta-RL under
+        ``meta.lr_schedule: linear`` (:func:`lr_scale`). It is part of the checkpoint.
         """
         self.progress = min(1.0, max(0.0, float(fraction)))
 
@@ -138,7 +155,7 @@ class LearnerState:
                 "opt_theta": copy.deepcopy(self.opt_theta.state_dict()),
                 "opt_phi": copy.deepcopy(self.opt_phi.state_dict()),
                 "generator": self.generator.get_state(), "outer": self.outer.state_dict(),
-                "iterations": self.iterations}
+                "iterations": self.iterations, "progress": self.progress}
 
     def _apply_step(self, pol: Sequence[Tensor], val: Sequence[Tensor], max_norm: float, lr: float,
                     critic_lr: float) -> None:
@@ -160,6 +177,7 @@ class LearnerState:
         self.generator.set_state(state["generator"])
         self.outer.load_state_dict(state["outer"])
         self.iterations = int(state["iterations"])
+        self.progress = float(state.get("progress", 0.0))  # checkpoints before the schedules were saved: 0
 
 
 @dataclass

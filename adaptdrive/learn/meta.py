@@ -59,11 +59,23 @@ from adaptdrive.learn.common import (
     derive_seeds,
     global_norm,
     load_params,
+    lr_scale,
     params_finite,
     segment_summary,
 )
-from adaptdrive.learn.inner import InnerResult, SegmentTensors, actor_critic_losses, inner_step, segment_tensors
-from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist
+from adaptdrive.learn.inner import (
+    InnerResult,
+    SegmentTensors,
+    actor_critic_losses,
+    advantages,
+    critic_loss,
+    inner_step,
+    policy_objective,
+    segment_tensors,
+    td_errors,
+)
+from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist, values
+from adaptdrive.learn.rules import FlatBatch, flatten_for_epochs
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
 
@@ -125,7 +137,8 @@ def dice_weights(val_batches: Sequence[SegmentTensors], normalize: bool) -> list
 
 def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors, inner: InnerConfig,
                       pre_logp_mean: Tensor | None = None, dice_weight: float = 0.0,
-                      old_logp: Tensor | None = None, clip: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+                      old_logp: Tensor | None = None, clip: float = 0.0,
+                      rows: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Outer losses of one task: (policy loss = -surrogate of R_{T_i}(theta'_i) [+ DiCE], critic loss).
 
     Args:
@@ -138,16 +151,32 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
         old_logp: for a later outer step on the same validation segment, log pi of the policy
             that collected it (:func:`~adaptdrive.learn.inner.policy_objective`).
         clip: the ratio clip with ``old_logp``.
+        rows: flat row indices of ``val`` that this outer step scores (``meta.outer_minibatch_by:
+            rows``; ``old_logp`` is then the whole segment's). The TD errors and their
+            standardisation are still those of the whole segment (n-step/GAE targets need it);
+            only the means of both losses are taken over these rows. None: every row.
 
     Returns:
-        (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the validation segment).
+        (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the scored rows).
     """
-    losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0,
-                                 old_logp=old_logp, clip=clip)
-    surrogate = losses.objective
+    if rows is None:
+        losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0,
+                                     old_logp=old_logp, clip=clip)
+        surrogate, critic, logp = losses.objective, losses.critic, losses.logp
+    else:
+        _, deltas = td_errors(nets, adapted.phi, val, inner, adapted.theta)
+        adv = advantages(deltas, inner)[rows]
+        surrogate, logp = policy_objective(nets, adapted.theta, val.obs[rows], val.actions[rows], adv, 0.0,
+                                           None if old_logp is None else old_logp[rows], clip)
+        critic = critic_loss(deltas.reshape(-1)[rows])
+    return _with_dice(surrogate, pre_logp_mean, dice_weight), critic, logp
+
+
+def _with_dice(surrogate: Tensor, pre_logp_mean: Tensor | None, dice_weight: float) -> Tensor:
+    """-(surrogate + the DiCE term) (the policy outer loss of one task)."""
     if pre_logp_mean is not None and dice_weight:
         surrogate = surrogate + (magic_box(pre_logp_mean) - 1.0) * dice_weight
-    return -surrogate, losses.critic, losses.logp
+    return -surrogate
 
 
 def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Sequence[SegmentTensors],
@@ -191,6 +220,10 @@ def adapt_task(nets: Networks, theta: Params, phi: Params, batches: Sequence[Seg
 #: in the graph of theta and phi.
 TaskJob = Callable[[Networks], tuple[InnerResult, "Tensor | None"]]
 
+#: One task's losses on theta and phi themselves, outside the inner step: given the networks to
+#: run on, (policy loss or None, critic loss or None), in the graph of the learner's leaves.
+ExtraLoss = Callable[[Networks], tuple["Tensor | None", "Tensor | None"]]
+
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _LOCAL = threading.local()
 
@@ -220,7 +253,9 @@ def task_pool(threads: int) -> ThreadPoolExecutor:
 def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[TaskJob],
                    val_batches: Sequence[SegmentTensors], inner: InnerConfig, dice: bool,
                    old_logps: Sequence[Tensor] | None = None, clip: float = 0.0,
-                   logps_out: list[Tensor] | None = None, threads: int = 1) -> dict[str, float]:
+                   logps_out: list[Tensor] | None = None, threads: int = 1,
+                   val_rows: Sequence[Tensor | None] | None = None, extras: Sequence[ExtraLoss] | None = None,
+                   adapted_critic: bool = True) -> dict[str, float]:
     """Per-task outer losses and their gradients, accumulated into ``.grad`` of ``leaves`` in task order.
 
     Each task's job (its inner step(s) when they are still to run, then its outer losses and
@@ -235,17 +270,35 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
 
     ``old_logps`` / ``clip``: behaviour log-probs of the validation segments for a later outer
     step (clipped surrogate); ``logps_out`` receives this step's detached log-probs per task.
+    ``val_rows``: per task, the validation rows this step scores (:func:`task_outer_losses`).
+    ``extras``: per task, more losses on theta and phi themselves (:data:`ExtraLoss`: the
+    pre-update term of ``meta.pre_update_weight``, the regression of ``meta.critic: regress``).
+    ``adapted_critic=False`` leaves the adapted critic's validation loss out of the gradient
+    (``meta.critic: regress``; it is still computed and reported as ``adapted_critic_loss``).
+
+    Returns:
+        Means over the tasks: ``loss`` (the policy outer loss incl. DiCE), ``critic_loss`` (the
+        critic loss this step minimises), ``adapted_critic_loss`` (phi'_i's on the validation
+        rows) and, with extras, ``extra_policy_loss``.
     """
     m = len(jobs)
     weights = dice_weights(val_batches, inner.normalize_delta) if dice else [0.0] * m
 
-    def run(i: int) -> tuple[tuple[Tensor | None, ...], float, float, Tensor]:
+    def run(i: int) -> tuple[tuple[Tensor | None, ...], float, float, Tensor, float, float]:
         tn = thread_networks(nets)
         res, s = jobs[i](tn)
-        pl, cl, logp = task_outer_losses(tn, res, val_batches[i], inner, s if dice else None, weights[i],
-                                         None if old_logps is None else old_logps[i], clip)
-        grads = torch.autograd.grad((pl + cl) / m, list(leaves), allow_unused=True)
-        return grads, float(pl.detach()), float(cl.detach()), logp.detach()
+        pl, acl, logp = task_outer_losses(tn, res, val_batches[i], inner, s if dice else None, weights[i],
+                                          None if old_logps is None else old_logps[i], clip,
+                                          None if val_rows is None else val_rows[i])
+        cl = acl if adapted_critic else None
+        epl = None
+        if extras is not None:
+            epl, ecl = extras[i](tn)
+            cl = ecl if cl is None else (cl if ecl is None else cl + ecl)
+        total = pl + (0.0 if epl is None else epl) + (0.0 if cl is None else cl)
+        grads = torch.autograd.grad(total / m, list(leaves), allow_unused=True)
+        return (grads, float(pl.detach()), float(acl.detach() if cl is None else cl.detach()), logp.detach(),
+                float(acl.detach()), 0.0 if epl is None else float(epl.detach()))
 
     outs = list(task_pool(threads).map(run, range(m))) if threads > 1 and m > 1 else [run(i) for i in range(m)]
     for j, p in enumerate(leaves):
@@ -255,7 +308,11 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
                 p.grad = g if p.grad is None else p.grad + g
     if logps_out is not None:
         logps_out.extend(o[3] for o in outs)
-    return {"loss": sum(o[1] for o in outs) / m, "critic_loss": sum(o[2] for o in outs) / m}
+    out = {"loss": sum(o[1] for o in outs) / m, "critic_loss": sum(o[2] for o in outs) / m,
+           "adapted_critic_loss": sum(o[4] for o in outs) / m}
+    if extras is not None:
+        out["extra_policy_loss"] = sum(o[5] for o in outs) / m
+    return out
 
 
 class MetaLearner(LearnerState):
@@ -283,6 +340,7 @@ class MetaLearner(LearnerState):
                  seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5) -> None:
         if torch.device(device) != nets.device:
             raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
+        meta.validate("meta")
         self.nets, self.inner, self.meta = nets, inner, meta
         self.spec = variant_spec(nets, meta.variant)
         self.envs_per_task = int(envs_per_task)
@@ -406,22 +464,49 @@ class MetaLearner(LearnerState):
         The first step uses the inner results already computed (MAML's step exactly when there is
         one minibatch); every later one adapts its tasks again from the moved theta (ProMP-style)
         and uses the clipped surrogate against the validation segments' behaviour log-probs.
-        Minibatches are disjoint sets of tasks, drawn anew each epoch. The tasks of a minibatch
-        run side by side on the learner's torch threads (:func:`outer_backward`).
+        ``meta.outer_minibatch_by: tasks``: minibatches are disjoint sets of tasks, drawn anew each
+        epoch. ``rows``: every step takes every task, each scored on a disjoint random part of
+        its validation rows (and pre-update rows, for the terms below), drawn anew each epoch, so
+        an epoch uses every row once whatever the number of minibatches. The tasks of a step run
+        side by side on the learner's torch threads (:func:`outer_backward`).
+
+        ``meta.pre_update_weight`` w > 0 adds, per task, w x the pre-update segment's own loss at
+        (theta, phi): -J (eq. 7-8, PPO-clipped against the collecting policy, advantages and
+        targets of phi fixed at the iteration's start, as Pre-RL's epochs) plus, with
+        ``meta.critic: meta``, L_V of phi (eq. 5-6). ``meta.critic: regress`` steps phi on the
+        regression of V_phi to those fixed targets on the pre-update and validation rows instead
+        of the adapted critic's validation loss.
         """
         m = len(val_batches)
+        meta = self.meta
         with torch.no_grad():  # behaviour log-probs of every task, from the policies that collected the data
             behaviour = [policy_dist(self.nets, r.theta, val.obs).log_prob(val.actions)
                          for r, val in zip(results, val_batches, strict=True)]
-        chunks_n = min(self.meta.outer_minibatches, m)
+        regress = meta.critic == "regress"
+        w = meta.pre_update_weight
+        pre_flat = ([flatten_for_epochs(self.nets, self.theta, self.phi, [b], self.inner) for b in step_batches[0]]
+                    if (w > 0 or regress) else None)
+        val_targets = None
+        if regress:
+            with torch.no_grad():
+                val_targets = [td_errors(self.nets, self.phi, b, self.inner, self.theta)[0].reshape(-1)
+                               for b in val_batches]
+        by_rows = meta.outer_minibatch_by == "rows"
+        chunks_n = meta.outer_minibatches if by_rows else min(meta.outer_minibatches, m)
         threads = torch.get_num_threads()
         leaves = [*self.theta.values(), *self.lrs.values(), *self.phi.values(), *self.value_lrs.values()]
         v: dict[str, float] = {}
         step = 0
-        for _ in range(self.meta.outer_steps):
-            order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
-            for chunk in np.array_split(np.array(order), chunks_n):
-                idx = [int(i) for i in chunk]
+        for _ in range(meta.outer_steps):
+            if by_rows:
+                val_parts = [self._row_parts(b.steps, chunks_n) for b in val_batches]
+                pre_parts = ([self._row_parts(f.rows, chunks_n) for f in pre_flat] if pre_flat is not None
+                             else None)
+                minibatches = [(list(range(m)), c) for c in range(chunks_n)]
+            else:
+                order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
+                minibatches = [([int(i) for i in chunk], None) for chunk in np.array_split(np.array(order), chunks_n)]
+            for idx, c in minibatches:
                 if step == 0:
                     jobs = [(lambda _tn, r=results[i], s=s_pre[i]: (r, s)) for i in idx]
                 else:
@@ -429,33 +514,74 @@ class MetaLearner(LearnerState):
                     # collected (step_batches holds one entry per inner step)
                     jobs = [(lambda tn, i=i: adapt_task(tn, self.theta, self.phi, [b[i] for b in step_batches],
                                                         self.inner, self.spec, self.lrs, self.value_lrs,
-                                                        self.meta.dice)) for i in idx]
+                                                        meta.dice)) for i in idx]
+                val_rows = None if c is None else [val_parts[i][c] for i in idx]
+                extras = None
+                if pre_flat is not None:
+                    extras = [self._extra_loss(pre_flat[i], None if c is None else pre_parts[i][c],
+                                               val_batches[i], None if val_targets is None else val_targets[i],
+                                               None if val_rows is None else val_rows[k])
+                              for k, i in enumerate(idx)]
                 self.opt_theta.zero_grad(set_to_none=True)
                 self.opt_phi.zero_grad(set_to_none=True)
                 first = step == 0 and chunks_n == 1
                 losses = outer_backward(self.nets, leaves, jobs, [val_batches[i] for i in idx], self.inner,
-                                        self.meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
-                                        clip=0.0 if first else self.meta.outer_clip, threads=threads)
+                                        meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
+                                        clip=0.0 if first else meta.outer_clip, threads=threads,
+                                        val_rows=val_rows, extras=extras, adapted_critic=not regress)
                 v = self._step(losses)
                 step += 1
                 if v["meta/rejected"]:
                     return v
+        v["meta/outer_updates"] = float(step)
         return v
+
+    def _row_parts(self, rows: int, parts: int) -> list[Tensor]:
+        """A random split of ``rows`` flat row indices into ``parts`` disjoint parts (from the learner's generator)."""
+        perm = torch.randperm(rows, generator=self.generator, device=self.nets.device)
+        return list(torch.tensor_split(perm, parts))
+
+    def _extra_loss(self, pre: FlatBatch, pre_rows: Tensor | None, val: SegmentTensors, val_targets: Tensor | None,
+                    val_rows: Tensor | None) -> ExtraLoss:
+        """One task's :data:`ExtraLoss`: the pre-update term and/or the critic regression (:meth:`_outer_steps`)."""
+        w, clip, regress = self.meta.pre_update_weight, self.meta.outer_clip, self.meta.critic == "regress"
+        rp = slice(None) if pre_rows is None else pre_rows
+        rv = slice(None) if val_rows is None else val_rows
+
+        def loss(tn: Networks) -> tuple[Tensor | None, Tensor | None]:
+            pl = cl = None
+            if w > 0:
+                obj, _ = policy_objective(tn, self.theta, pre.obs[rp], pre.actions[rp], pre.adv[rp], 0.0,
+                                          pre.old_logp[rp], clip)
+                pl = -w * obj
+                if not regress:
+                    cl = w * critic_loss(pre.targets[rp] - values(tn, self.phi, pre.obs[rp], self.theta))
+            if regress:
+                obs = torch.cat([pre.obs[rp], val.obs[rv]], 0)
+                targets = torch.cat([pre.targets[rp], val_targets[rv]], 0)
+                cl = critic_loss(targets - values(tn, self.phi, obs, self.theta))
+            return pl, cl
+
+        return loss
 
     def _step(self, losses: dict[str, float]) -> dict[str, float]:
         pol = list(self.theta.values()) + list(self.lrs.values())
         val = list(self.phi.values()) + list(self.value_lrs.values())
         gn, cgn = global_norm([p.grad for p in pol]), global_norm([p.grad for p in val])
         out = {"meta/loss": losses["loss"], "critic/loss": losses["critic_loss"], "meta/grad_norm": gn,
-               "critic/grad_norm": cgn}
+               "critic/grad_norm": cgn, "critic/adapted_loss": losses.get("adapted_critic_loss", losses["critic_loss"])}
+        if "extra_policy_loss" in losses:
+            out["meta/pre_update_loss"] = losses["extra_policy_loss"]
         # a NaN or inf entry of any gradient makes its global norm NaN or inf
         finite = (np.isfinite(losses["loss"]) and np.isfinite(losses["critic_loss"]) and np.isfinite(gn)
                   and np.isfinite(cgn))
         if not finite:
             return self._reject(out)
-        self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta, self.meta.critic_lr)
+        scale = lr_scale(self.meta.lr_schedule, self.progress)
+        self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta * scale, self.meta.critic_lr * scale)
         out["meta/rejected"] = 0.0
         out["meta/lr_backoff"] = self.outer.backoff
+        out["meta/lr_scale"] = scale
         return out
 
     def _reject(self, out: dict[str, float]) -> dict[str, float]:
