@@ -266,6 +266,14 @@ class RunConfig:
             "step); empty: none", factory=list)
     eval_group_episodes: int = field(100, doc="episodes per group of run.eval_groups", ge=1, le=10000)
     tensorboard: bool = field(True, doc="write TensorBoard event files")
+    collapse_window: int = field(5, doc="collapse check of meta-train/pretrain per seed (adaptdrive/health.py): a "
+                                        "run is collapsed when in each of its last N iterations at most "
+                                        "run.collapse_episodes episodes ended and its reward per env step spanned "
+                                        "at most run.collapse_reward_range (0: no check)", ge=0, le=10000)
+    collapse_episodes: int = field(2, doc="collapse check: episodes ended per iteration that still count as none",
+                                   ge=0, le=100000)
+    collapse_reward_range: float = field(0.02, doc="collapse check: largest max - min of the reward per env step "
+                                                   "over the window that counts as flat", ge=0)
 
 
 @dataclass

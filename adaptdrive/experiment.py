@@ -28,6 +28,7 @@ import numpy as np
 
 from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config
 from adaptdrive.errors import UserError, WorkerError
+from adaptdrive.health import CollapseRule, collapse_check
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
 from adaptdrive.tasks import GROUPS, DrivingTask, TaskSet, distinct_draws, load_taskset
 
@@ -145,6 +146,11 @@ class Experiment:
             return theta, phi, env_steps
         self.run.truncate_metrics(lambda r: not (r.get("phase") == phase and r.get("seed") == seed
                                                  and r.get("iteration", -1) >= it))
+        rule = CollapseRule.from_config(self.cfg.run)
+        history = [r for r in self.run.rows() if r.get("kind") == "iteration" and r.get("phase") == phase
+                   and r.get("seed") == seed]
+        history.sort(key=lambda r: r.get("iteration", 0))
+        collapsed = collapse_check(history, rule)["collapsed"]
         max_iters, batch = self._phase_limits(phase, budget_steps)
         total = budget_steps or max_iters
         bar = self.progress(total, f"{phase} seed {seed}")
@@ -159,7 +165,14 @@ class Experiment:
                 dt = time.perf_counter() - t0
                 env_steps += stats.env_steps
                 wall += dt
-                self._log_iteration(phase, seed, it, env_steps, wall, stats)
+                values = stats.as_dict()
+                check = collapse_check([*history, values], rule)
+                history.append(values)
+                self._log_iteration(phase, seed, it, env_steps, wall, stats,
+                                    {"health/collapsed": float(check["collapsed"])})
+                if check["collapsed"] != collapsed:
+                    collapsed = check["collapsed"]
+                    self._log_collapse(phase, seed, it, env_steps, check)
                 it += 1
                 bar.update(stats.env_steps if budget_steps else 1)
                 bar.set_postfix_str(_postfix(stats))
@@ -176,6 +189,11 @@ class Experiment:
         if self.cfg.run.eval_every and it % self.cfg.run.eval_every != 0:
             self.evaluate_training(phase, seed, learner, it, env_steps)
         self._checkpoint(phase, seed, learner, it, env_steps, wall)
+        final = collapse_check(history, rule)
+        self.run.update_info(collapsed={**self.run.info().get("collapsed", {}), f"{phase}/seed{seed}": final})
+        if final["collapsed"]:
+            self._warn(f"{phase} seed {seed} ended collapsed: {final['reason']} (run.json 'collapsed'; the report "
+                       "lists it per seed)")
         self.run.mark_done(stage)
         self.say(f"{phase} seed {seed}: {it} iterations, {env_steps} env steps, {wall:.0f} s")
         theta, phi = learner.params()
@@ -273,9 +291,24 @@ class Experiment:
             raise UserError("pretrain needs an env-step budget: set pretrain.env_step_budget or run compare")
         return 10**9, self.cfg.pretrain.tasks_per_iteration
 
-    def _log_iteration(self, phase: str, seed: int, it: int, env_steps: int, wall: float, stats: Any) -> None:
+    def _log_collapse(self, phase: str, seed: int, it: int, env_steps: int, check: dict[str, Any]) -> None:
+        """A ``collapse`` row when a run becomes collapsed (or recovers), and a warning line (:mod:`adaptdrive.health`)."""
+        self.run.log({"kind": "collapse", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
+                      **check})
+        if check["collapsed"]:
+            self._warn(f"{phase} seed {seed} collapsed at iteration {it} ({env_steps} env steps): {check['reason']}")
+        else:
+            self._warn(f"{phase} seed {seed} recovered from a collapse at iteration {it}: {check['reason']}")
+
+    @staticmethod
+    def _warn(text: str) -> None:
+        """A warning line on stderr (shown even when quiet: a collapsed seed must not pass unseen)."""
+        print(f"WARNING: {text}", file=sys.stderr, flush=True)
+
+    def _log_iteration(self, phase: str, seed: int, it: int, env_steps: int, wall: float, stats: Any,
+                       extra: dict[str, float] | None = None) -> None:
         row = {"kind": "iteration", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
-               "wall_s": round(wall, 3), **stats.as_dict()}
+               "wall_s": round(wall, 3), **stats.as_dict(), **(extra or {})}
         self.run.log(row)
         for ep in stats.episodes:
             self.run.log({"kind": "episode", "phase": phase, "seed": seed, "iteration": it, "group": "seen",

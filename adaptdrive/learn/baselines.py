@@ -120,7 +120,7 @@ class PretrainLearner(LearnerState):
         segs = sampler.collect(act, chosen, steps, envs_per_task=self.envs_per_task, reset=False, seed=seed_collect)
         stats.time_sample = time.perf_counter() - t0
         for s in segs:
-            stats.env_steps += s.steps
+            stats.add_segment(s)
             for e in s.episodes:
                 rec = dict(e)
                 rec.setdefault("task", s.task.name)

@@ -194,12 +194,20 @@ class IterationStats:
     time_inner: float = 0.0
     time_outer: float = 0.0
     values: dict[str, float] = field(default_factory=dict)
+    reward_sum: float = 0.0  # sum of every reward collected (all envs, all segments)
+
+    def add_segment(self, seg: Segment) -> None:
+        """Count a collected segment's env steps and rewards (``rollout/reward_per_step``)."""
+        self.env_steps += seg.steps
+        self.reward_sum += float(seg.rewards.sum())
 
     def as_dict(self) -> dict[str, float]:
         """Namespaced scalars: ``meta/...``, ``critic/...``, ``rollout/...``, ``time/...``."""
         out = dict(self.values)
         out["rollout/env_steps"] = float(self.env_steps)
         out["rollout/episodes"] = float(len(self.episodes))
+        if self.env_steps:
+            out["rollout/reward_per_step"] = self.reward_sum / self.env_steps
         if self.episodes:
             out["rollout/episode_reward"] = float(np.mean([float(e.get("episode_reward") or 0.0)
                                                            for e in self.episodes]))

@@ -596,7 +596,7 @@ class MetaLearner(LearnerState):
     @staticmethod
     def _record(stats: MetaStats, segs: Sequence[Segment], phase: str, step: int) -> None:
         for s in segs:
-            stats.env_steps += s.steps
+            stats.add_segment(s)
             for e in s.episodes:
                 rec = dict(e)
                 rec.setdefault("task", s.task.name)

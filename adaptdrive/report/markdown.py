@@ -283,6 +283,42 @@ def _fmt_duration(seconds: float | None) -> str:
     return f"{seconds / 3600:,.2f} h"
 
 
+def collapsed_seeds(summary: Mapping[str, Any]) -> list[tuple[str, str]]:
+    """(phase, seed) of every training run the collapse check flagged (:mod:`adaptdrive.health`)."""
+    return [(phase, seed) for phase, seeds in (summary.get("training") or {}).items()
+            for seed, t in seeds.items() if (t.get("health") or {}).get("collapsed")]
+
+
+def _collapse_warning(summary: Mapping[str, Any]) -> list[str]:
+    bad = collapsed_seeds(summary)
+    if not bad:
+        return []
+    return [f"**Warning: collapsed training seed(s): {', '.join(f'{p} seed {s}' for p, s in bad)}** (no episode "
+            "ends, reward flat; section *Training per seed*). The pooled numbers below include their adaptation "
+            "runs; read the per-seed rows.", ""]
+
+
+def _training_md(summary: Mapping[str, Any]) -> list[str]:
+    training = summary.get("training") or {}
+    if not training:
+        return []
+    body = []
+    for phase, seeds in training.items():
+        for seed, t in seeds.items():
+            h = t.get("health") or {}
+            body.append([phase, str(seed), str(t["iterations"]), _fmt(t.get("env_steps")),
+                         _fmt(h.get("episodes_per_iteration"), 1), _fmt(h.get("reward_per_step"), 4),
+                         _fmt(h.get("critic_loss"), 3),
+                         ("**collapsed**: " + str(h.get("reason", ""))) if h.get("collapsed") else "no"])
+    window = next((t.get("health", {}).get("window") for ss in training.values() for t in ss.values()), None)
+    return (["## Training per seed", "",
+             f"Over each run's last {window} iterations: episodes ended per iteration, reward per env step and "
+             "`critic/loss` (Pre-RL: its critic's loss; Meta-RL: the loss its outer critic step minimised), and the "
+             "collapse check (`adaptdrive/health.py`).", ""]
+            + _table(["Phase", "Seed", "Iterations", "Env steps", "Episodes / it.", "Reward / step", "Critic loss",
+                      "Collapsed"], body) + [""])
+
+
 def _compute_md(summary: Mapping[str, Any]) -> list[str]:
     comp = summary["compute"]
     if not comp:
@@ -328,6 +364,7 @@ def _figures_md(figures: Mapping[str, str], summary: Mapping[str, Any]) -> list[
 def render_markdown(summary: Mapping[str, Any], figures: Mapping[str, str], run_dir: Path,
                     notes: Sequence[str] = ()) -> str:
     """report.md text from a :func:`summarize` result and the figures written."""
-    parts = [_md_header(summary, run_dir, notes), _claims_md(summary), _results_md(summary), _gap_md(summary),
-             _few_shot_md(summary), _evaluations_md(summary), _updates_md(summary), _compute_md(summary), _figures_md(figures, summary)]
+    parts = [_md_header(summary, run_dir, notes), _collapse_warning(summary), _claims_md(summary),
+             _results_md(summary), _gap_md(summary), _few_shot_md(summary), _evaluations_md(summary),
+             _updates_md(summary), _training_md(summary), _compute_md(summary), _figures_md(figures, summary)]
     return "\n".join(line for part in parts for line in part)

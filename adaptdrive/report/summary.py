@@ -11,6 +11,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from adaptdrive.errors import UserError
+from adaptdrive.health import EPISODES_KEY, REWARD_KEY, CollapseRule, collapse_check
 from adaptdrive.report.claims import claim1, claim2, generalization_gaps
 from adaptdrive.report.load import GROUPS, METHODS, Pair, adapt_episodes, group_pairs, ordered
 from adaptdrive.report.stats import (
@@ -89,8 +90,17 @@ def run_settings(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any])
             "max_env_steps_seen": seen_max}
 
 
-def _training(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
-    """Per training phase and seed: iterations, final env steps / wall time and last stats."""
+def _training(rows: Sequence[Mapping[str, Any]],
+              recorded: Mapping[str, Any] | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per training phase and seed: iterations, final env steps / wall time, last stats and health.
+
+    ``health``: the collapse check over the seed's iteration rows (:func:`adaptdrive.health.collapse_check`)
+    and, over its last ``rule.window`` iterations (all when the check is off), the mean episodes
+    ended per iteration, reward per env step and ``critic/loss`` (Pre-RL's critic loss and
+    Meta-RL's outer critic loss share that key), so seeds are read one by one, never only averaged.
+    The check runs with the settings the trainer recorded for that phase and seed in run.json
+    (``collapsed``; ``recorded``), else the defaults.
+    """
     out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
     by: dict[tuple[str, Any], list] = defaultdict(list)
     for row in rows:
@@ -100,9 +110,20 @@ def _training(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str
         its.sort(key=lambda r: (r.get("iteration", 0), r.get("env_steps", 0)))
         last = its[-1]
         stats = {k: v for k, v in last.items() if "/" in k and isinstance(v, (int, float))}
+        rule = CollapseRule.from_record((recorded or {}).get(f"{phase}/seed{seed}"))
+        tail = its[-rule.window:] if rule.window > 0 else its
         out[phase][str(seed)] = {"iterations": len(its), "env_steps": last.get("env_steps"),
-                                 "wall_s": last.get("wall_s"), "last": stats}
+                                 "wall_s": last.get("wall_s"), "last": stats,
+                                 "health": {**collapse_check(its, rule),
+                                            **{name: _mean_of(tail, key) for name, key in (
+                                                ("episodes_per_iteration", EPISODES_KEY),
+                                                ("reward_per_step", REWARD_KEY), ("critic_loss", "critic/loss"))}}}
     return dict(out)
+
+
+def _mean_of(rows: Sequence[Mapping[str, Any]], key: str) -> float | None:
+    vals = [float(r[key]) for r in rows if isinstance(r.get(key), (int, float))]
+    return sum(vals) / len(vals) if vals else None
 
 
 def _compute(run_info: Mapping[str, Any], training: Mapping[str, Any],
@@ -263,7 +284,7 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
             "per_seed": {s: _group_stats({p: e for p, e in pairs.items() if p[1] == s}, cfg, ("grid", "mean"))
                          for s in seeds}}
     gaps = generalization_gaps(table)
-    training = _training(rows)
+    training = _training(rows, run_info.get("collapsed") or {})
     decided = [("claim1", claim1(table)), ("claim2", claim2(table, gaps))]
     if "sampled" in groups:  # the second unseen distribution: both claims again, by the same rule
         decided += [("claim1_sampled", claim1(table, "sampled")),
