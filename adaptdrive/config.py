@@ -98,6 +98,11 @@ class MetaConfig:
                      "most one minibatch per task) or rows (every task in every step, each with a disjoint random "
                      "part of its validation rows and, with meta.pre_update_weight, of its pre-update rows; "
                      "any count, e.g. 16 with 8 tasks for Pre-RL's 10 x 16 Adam steps; docs/meta.md)")
+    outer_readapt: Literal["step", "pass"] = field(
+        "step", doc="when a later outer step re-runs the inner step from the moved theta: step (every outer step, "
+                    "exact for every variant) or pass (once per pass of meta.outer_steps, the inner update then held "
+                    "fixed for the pass's minibatches: theta'_i = theta + Delta_i; first_order only, no DiCE; "
+                    "docs/meta.md)")
     lr_schedule: Literal["constant", "linear"] = field(
         "constant", doc="beta and meta.critic_lr over meta.env_step_budget: constant, or linear (decayed to 0 at the "
                         "budget, as pretrain.lr_schedule; needs meta.env_step_budget > 0)")
@@ -111,12 +116,16 @@ class MetaConfig:
                     "iteration on all its data, pre-update and validation; docs/meta.md)")
 
     def validate(self, path: str = "meta") -> None:
-        """Cross-field checks: a linear schedule needs a budget to decay over.
+        """Cross-field checks: a linear schedule needs a budget to decay over; outer_readapt: pass is first-order.
 
         Raises:
             ConfigError: naming the offending key.
         """
         path = path or "meta"
+        if self.outer_readapt == "pass" and (self.variant != "first_order" or self.dice):
+            raise ConfigError(f"{path}.outer_readapt", self.outer_readapt,
+                              "pass holds each inner update fixed, a constant only for meta.variant: first_order "
+                              f"without DiCE (here variant {self.variant}, dice {self.dice}); use outer_readapt: step")
         if self.lr_schedule == "linear" and self.env_step_budget <= 0:
             raise ConfigError(f"{path}.lr_schedule", self.lr_schedule,
                               "linear decays to 0 at meta.env_step_budget: set meta.env_step_budget > 0 or use "

@@ -168,3 +168,29 @@ def test_outer_critic_loss_is_logged_under_pre_rls_name() -> None:
         assert d["critic/loss"] > 0 and d["critic/adapted_loss"] > 0
         if critic == "meta":
             assert d["critic/loss"] == d["critic/adapted_loss"]
+
+
+# ------------------------------------------------------------------ the cheaper re-adaptation
+def test_readapt_per_pass_equals_per_step_with_one_step_per_pass_and_adapts_once_per_pass(monkeypatch) -> None:
+    import adaptdrive.learn.meta as meta_mod
+
+    nets = tiny_nets(torch.float32)
+    out = {}
+    for readapt in ("step", "pass"):
+        ml = MetaLearner(nets, SMALL, MetaConfig(beta=1e-2, outer_steps=3, variant="first_order",
+                                                 outer_readapt=readapt), seed=0)
+        ml.iteration(SyntheticSampler(), TASKS, seed=0)
+        out[readapt] = {k: v.detach().clone() for k, v in ml.theta.items()}
+    for k in out["step"]:  # one step per pass: the held update is the one the step would compute
+        torch.testing.assert_close(out["pass"][k], out["step"][k], rtol=1e-5, atol=1e-6)
+    calls = []
+    real = meta_mod.adapt_task
+    monkeypatch.setattr(meta_mod, "adapt_task", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    for readapt, want in (("step", 3 * (2 * 4 - 1)), ("pass", 3 * (2 - 1))):
+        calls.clear()
+        ml = MetaLearner(nets, SMALL, MetaConfig(beta=1e-2, outer_steps=2, outer_minibatches=4, variant="first_order",
+                                                 outer_minibatch_by="rows", outer_readapt=readapt), seed=0)
+        d = ml.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()
+        assert d["meta/outer_updates"] == 8 and len(calls) == want, readapt  # 3 tasks, 8 steps, 2 passes
+    with pytest.raises(ConfigError, match="meta.outer_readapt"):
+        MetaLearner(nets, SMALL, MetaConfig(outer_readapt="pass"))

@@ -475,7 +475,8 @@ class MetaLearner(LearnerState):
         targets of phi fixed at the iteration's start, as Pre-RL's epochs) plus, with
         ``meta.critic: meta``, L_V of phi (eq. 5-6). ``meta.critic: regress`` steps phi on the
         regression of V_phi to those fixed targets on the pre-update and validation rows instead
-        of the adapted critic's validation loss.
+        of the adapted critic's validation loss. ``meta.outer_readapt: pass`` re-runs the inner
+        steps once per pass instead of once per step (:meth:`_held_updates`).
         """
         m = len(val_batches)
         meta = self.meta
@@ -497,7 +498,10 @@ class MetaLearner(LearnerState):
         leaves = [*self.theta.values(), *self.lrs.values(), *self.phi.values(), *self.value_lrs.values()]
         v: dict[str, float] = {}
         step = 0
-        for _ in range(meta.outer_steps):
+        held: list[tuple[Params, Params]] | None = None
+        for epoch in range(meta.outer_steps):
+            if meta.outer_readapt == "pass":
+                held = self._held_updates(results, step_batches, epoch == 0)
             if by_rows:
                 val_parts = [self._row_parts(b.steps, chunks_n) for b in val_batches]
                 pre_parts = ([self._row_parts(f.rows, chunks_n) for f in pre_flat] if pre_flat is not None
@@ -509,6 +513,8 @@ class MetaLearner(LearnerState):
             for idx, c in minibatches:
                 if step == 0:
                     jobs = [(lambda _tn, r=results[i], s=s_pre[i]: (r, s)) for i in idx]
+                elif held is not None:  # theta'_i = theta + Delta_i with this pass's Delta_i (first-order)
+                    jobs = [(lambda _tn, d=held[i], r=results[i]: (self._shifted(d, r), None)) for i in idx]
                 else:
                     # the k inner steps again from the moved theta and phi, on the segments already
                     # collected (step_batches holds one entry per inner step)
@@ -535,6 +541,35 @@ class MetaLearner(LearnerState):
                     return v
         v["meta/outer_updates"] = float(step)
         return v
+
+    def _held_updates(self, results: Sequence[InnerResult], step_batches: Sequence[Sequence[SegmentTensors]],
+                      first: bool) -> list[tuple[Params, Params]]:
+        """``meta.outer_readapt: pass``: each task's inner update (Delta theta_i, Delta phi_i) from the current theta, phi.
+
+        The first pass takes it from the inner results already computed; later passes run the
+        ``inner.steps`` inner steps again from the moved theta (first-order, so the update is a
+        constant) and hold it for the pass's minibatches.
+        """
+        out = []
+        for i, r in enumerate(results):
+            if first:
+                th, ph = r.theta, r.phi
+            else:
+                th0 = {k: v.detach().requires_grad_(True) for k, v in self.theta.items()}
+                ph0 = {k: v.detach().requires_grad_(True) for k, v in self.phi.items()}
+                res, _ = adapt_task(self.nets, th0, ph0, [b[i] for b in step_batches], self.inner, self.spec,
+                                    None, None, False)
+                th, ph = res.theta, res.phi
+            out.append(({k: (th[k] - self.theta[k]).detach() for k in self.theta},
+                        {k: (ph[k] - self.phi[k]).detach() for k in self.phi}))
+        return out
+
+    def _shifted(self, delta: tuple[Params, Params], like: InnerResult) -> InnerResult:
+        """The task's adapted parameters theta + Delta theta_i, phi + Delta phi_i in the graph of the learner's leaves (d theta'/d theta = I)."""
+        th = {k: v + delta[0][k] for k, v in self.theta.items()}
+        ph = {k: v + delta[1][k] for k, v in self.phi.items()}
+        return InnerResult(theta=th, phi=ph, logp=like.logp, critic_loss=like.critic_loss, objective=like.objective,
+                           grad_norm=like.grad_norm)
 
     def _row_parts(self, rows: int, parts: int) -> list[Tensor]:
         """A random split of ``rows`` flat row indices into ``parts`` disjoint parts (from the learner's generator)."""
