@@ -98,6 +98,13 @@ class MetaConfig:
                      "most one minibatch per task) or rows (every task in every step, each with a disjoint random "
                      "part of its validation rows and, with meta.pre_update_weight, of its pre-update rows; "
                      "any count, e.g. 16 with 8 tasks for Pre-RL's 10 x 16 Adam steps; docs/meta.md)")
+    inner_procedure: Literal["maml", "testtime"] = field(
+        "maml", doc="the inner loop: maml (inner.steps steps on inner.segment_steps-step segments) or testtime (the "
+                    "test-time procedure of Meta-RL's rule, adapt.for_method('meta'): meta.testtime_updates NN-"
+                    "controller SGD updates at its step sizes, each on a fresh adapt.steps_per_update-step batch "
+                    "continuing the episodes; the validation segment stays inner.segment_steps; docs/meta.md)")
+    testtime_updates: int = field(10, doc="meta.inner_procedure: testtime: test-time updates in the inner loop",
+                                  ge=1, le=1000)
     outer_readapt: Literal["step", "pass"] = field(
         "step", doc="when a later outer step re-runs the inner step from the moved theta: step (every outer step, "
                     "exact for every variant) or pass (once per pass of meta.outer_steps, the inner update then held "

@@ -278,7 +278,7 @@ class Experiment:
             from adaptdrive.learn.meta import MetaLearner
 
             return MetaLearner(nets, self.cfg.inner, self.cfg.meta, device=self.device, seed=seed,
-                               envs_per_task=self.cfg.sampler.envs_per_task)
+                               envs_per_task=self.cfg.sampler.envs_per_task, adapt=self.adapt_rule("meta"))
         from adaptdrive.learn.baselines import PretrainLearner
 
         return PretrainLearner(nets, self.cfg.inner, self.cfg.pretrain, device=self.device, seed=seed,
@@ -643,7 +643,8 @@ def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict,
     if state["phase"] == "meta-train":
         from adaptdrive.learn.meta import MetaLearner
 
-        learner: Any = MetaLearner(nets, saved.inner, saved.meta, device="cpu", seed=seed)
+        learner: Any = MetaLearner(nets, saved.inner, saved.meta, device="cpu", seed=seed,
+                                   adapt=saved.adapt.for_method("meta"))
     else:
         from adaptdrive.learn.baselines import PretrainLearner
 

@@ -110,7 +110,7 @@ def main() -> int:
             for ln in LEARNERS:
                 c = cfg[ln]
                 nets = build_networks(env_cfg.obs_shape, c.model, seed=0)
-                learners[m, ln] = (MetaLearner(nets, c.inner, c.meta, seed=0) if ln == "meta-train"
+                learners[m, ln] = (MetaLearner(nets, c.inner, c.meta, seed=0, adapt=c.adapt.for_method("meta")) if ln == "meta-train"
                                    else PretrainLearner(nets, c.inner, c.pretrain, seed=0))
                 _iteration(learners[m, ln], ln, sampler, tasks, c, 0)  # untimed: builds the maps
         for it in range(1, args.iterations + 1):

@@ -194,3 +194,74 @@ def test_readapt_per_pass_equals_per_step_with_one_step_per_pass_and_adapts_once
         assert d["meta/outer_updates"] == 8 and len(calls) == want, readapt  # 3 tasks, 8 steps, 2 passes
     with pytest.raises(ConfigError, match="meta.outer_readapt"):
         MetaLearner(nets, SMALL, MetaConfig(outer_readapt="pass"))
+
+
+# ------------------------------------------------------------------ the test-time procedure as the inner loop
+def test_testtime_inner_loop_is_the_test_time_rule_update_for_update() -> None:
+    import numpy as np
+    from test_meta_gradient import synthetic_segment
+
+    from adaptdrive.config import AdaptConfig
+    from adaptdrive.learn.inner import segment_tensors
+    from adaptdrive.learn.rules import make_rule
+
+    nets = tiny_nets()
+    adapt = AdaptConfig(steps_per_update=6, lr=0.2, critic_lr=0.1)
+    meta = MetaConfig(variant="first_order", inner_procedure="testtime", testtime_updates=3)
+    ml = MetaLearner(nets, SMALL, meta, seed=0, adapt=adapt)
+    assert (ml.inner.steps, ml.inner.segment_steps, ml.inner.alpha, ml.inner.omega) == (3, 6, 0.2, 0.1)
+    assert ml.inner.fresh_data and ml.val_steps == SMALL.segment_steps
+    rng = np.random.default_rng(0)
+    batches = [segment_tensors(synthetic_segment(TASKS[0], rng, T=6, E=1), nets) for _ in range(3)]
+    res, _ = adapt_task(nets, ml.theta, ml.phi, batches, ml.inner, ml.spec, None, None, False)
+    rule = make_rule(nets, ml.theta, ml.phi, SMALL, adapt)  # what `adaptdrive adapt` runs for Meta-RL
+    for b in batches:
+        assert rule.update(b) is not None
+    for k in ml.theta:
+        torch.testing.assert_close(res.theta[k], rule.theta[k], rtol=0, atol=1e-12)
+    for k in ml.phi:
+        torch.testing.assert_close(res.phi[k], rule.phi[k], rtol=0, atol=1e-12)
+    # an iteration: 3 fresh 6-step batches per task, then the 8-step validation segment
+    ml32 = MetaLearner(tiny_nets(torch.float32), SMALL, meta, seed=0, adapt=adapt)
+    d = ml32.iteration(SyntheticSampler(), TASKS, seed=0).as_dict()
+    assert d["rollout/env_steps"] == 3 * (3 * 6 + 8) and d["meta/rejected"] == 0.0
+
+
+@pytest.mark.parametrize(("adapt_kw", "key"), [({"rule": "ppo", "lr": 1e-4, "critic_lr": 1e-4}, "adapt.rule"),
+                                               ({"optimizer": "adam"}, "adapt.optimizer"),
+                                               ({"max_kl": 0.01}, "adapt.max_kl"),
+                                               ({"critic_warmup_steps": 100}, "adapt.critic_warmup_steps")])
+def test_testtime_inner_loop_refuses_rules_it_cannot_run(adapt_kw: dict, key: str) -> None:
+    from adaptdrive.config import AdaptConfig
+
+    meta = MetaConfig(variant="first_order", inner_procedure="testtime")
+    with pytest.raises(ConfigError, match=key):
+        MetaLearner(tiny_nets(torch.float32), SMALL, meta, adapt=AdaptConfig(**adapt_kw))
+    with pytest.raises(ConfigError, match="meta.inner_procedure"):
+        MetaLearner(tiny_nets(torch.float32), SMALL, meta)
+
+
+def test_meta_train_runs_the_testtime_inner_loop_and_its_checkpoint_loads(tmp_path) -> None:
+    from test_cli import tiny
+
+    from adaptdrive.cli import main
+    from adaptdrive.experiment import load_init
+    from adaptdrive.rundir import RunDir, load_checkpoint_file
+
+    root = tmp_path / "runs"
+    sets = ["run.name=tt", "meta.inner_procedure=testtime", "meta.variant=first_order", "meta.testtime_updates=2",
+            "meta.outer_minibatch_by=rows", "meta.outer_minibatches=3", "meta.pre_update_weight=1.0",
+            "meta.critic=regress", "meta.lr_schedule=linear", "meta.env_step_budget=280"]
+    assert main(["meta-train", *tiny(root, *sets)]) == 0
+    its = [r for r in RunDir(root / "tt").rows() if r["kind"] == "iteration"]
+    # 2 tasks x (2 test-time batches of adapt.steps_per_update 20 + the 30-step validation segment)
+    assert [r["rollout/env_steps"] for r in its] == [140.0, 140.0]
+    assert its[1]["meta/lr_scale"] == pytest.approx(0.5) and its[0]["meta/outer_updates"] == 3
+    state = load_checkpoint_file(RunDir(root / "tt").checkpoint_path("meta-train", 0))
+    from adaptdrive.config import ExperimentConfig
+    from adaptdrive.learn.policy import build_networks
+    from adaptdrive.schema import from_dict
+
+    cfg = from_dict(ExperimentConfig, state["config"])
+    theta, _, method = load_init(state, build_networks(cfg.env.obs_shape, cfg.model), 0)
+    assert method == "meta" and theta

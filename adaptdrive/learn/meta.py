@@ -40,6 +40,7 @@ Non-finite meta-losses or meta-gradients are rejected (:class:`MetaLearner` docs
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -50,7 +51,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from adaptdrive.config import InnerConfig, MetaConfig
+from adaptdrive.config import AdaptConfig, InnerConfig, MetaConfig
 from adaptdrive.errors import ConfigError
 from adaptdrive.learn.common import (
     IterationStats,
@@ -75,7 +76,7 @@ from adaptdrive.learn.inner import (
     td_errors,
 )
 from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist, values
-from adaptdrive.learn.rules import FlatBatch, flatten_for_epochs
+from adaptdrive.learn.rules import FlatBatch, flatten_for_epochs, step_sizes
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
 
@@ -315,6 +316,37 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
     return out
 
 
+def testtime_inner(inner: InnerConfig, meta: MetaConfig, adapt: AdaptConfig | None) -> InnerConfig:
+    """The inner loop of ``meta.inner_procedure: testtime``: the test-time rule's own updates (eq. 5-8).
+
+    Test time runs the NN controller (:class:`~adaptdrive.learn.rules.NNControllerRule`, SGD):
+    each update one :func:`~adaptdrive.learn.inner.inner_step` at the rule's step sizes
+    (:func:`~adaptdrive.learn.rules.step_sizes`) on the last ``adapt.steps_per_update`` env steps,
+    collected by the policy of the update before. Meta-training with this inner config runs
+    exactly that for ``meta.testtime_updates`` updates (``inner.steps``, ``fresh_data``), so the
+    initialisation is meta-learned for the procedure test time runs; its meta-gradient is the
+    variant's (``first_order`` is first-order MAML through all the updates; ``second_order``
+    differentiates through every one of them).
+
+    Raises:
+        ConfigError: no test-time rule, or a rule the inner loop cannot run (``ppo``, Adam, a
+            trust region, a critic warm-up), naming its key.
+    """
+    if adapt is None:
+        raise ConfigError("meta.inner_procedure", "testtime", "needs the test-time rule of Meta-RL (adapt)")
+    for key, bad, why in (("adapt.rule", adapt.rule != "nn-controller", "nn-controller"),
+                          ("adapt.optimizer", adapt.optimizer != "sgd", "sgd"),
+                          ("adapt.max_kl", adapt.max_kl > 0, "0 (no trust region)"),
+                          ("adapt.critic_warmup_steps", adapt.critic_warmup_steps > 0, "0 (no critic warm-up)")):
+        if bad:
+            raise ConfigError(key, getattr(adapt, key.split(".")[1]),
+                              f"meta.inner_procedure: testtime runs the NN controller's SGD step as the inner loop; "
+                              f"set Meta-RL's rule to {why} or use inner_procedure: maml")
+    lr, critic_lr = step_sizes(adapt, inner)
+    return dataclasses.replace(inner, alpha=lr, omega=critic_lr, steps=meta.testtime_updates,
+                               segment_steps=adapt.steps_per_update, fresh_data=True)
+
+
 class MetaLearner(LearnerState):
     """MAML meta-training of the policy and critic initialisations (eq. 9); see the module docstring.
 
@@ -326,6 +358,9 @@ class MetaLearner(LearnerState):
         seed: initialisation seed of theta and phi.
         envs_per_task: parallel envs per task in each collection (``SamplerConfig.envs_per_task``).
         max_rejections: consecutive non-finite updates tolerated before :class:`NonFiniteError`.
+        adapt: Meta-RL's test-time rule (``adapt.for_method('meta')``), needed by
+            ``meta.inner_procedure: testtime`` (:func:`testtime_inner`; ``self.inner`` is then the
+            derived inner loop and ``self.val_steps`` the validation segment's length).
 
     Example::
 
@@ -337,10 +372,15 @@ class MetaLearner(LearnerState):
     """
 
     def __init__(self, nets: Networks, inner: InnerConfig, meta: MetaConfig, *, device: str | torch.device = "cpu",
-                 seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5) -> None:
+                 seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5,
+                 adapt: AdaptConfig | None = None) -> None:
         if torch.device(device) != nets.device:
             raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
         meta.validate("meta")
+        self.val_steps = inner.segment_steps
+        self.testtime = meta.inner_procedure == "testtime"
+        if self.testtime:
+            inner = testtime_inner(inner, meta, adapt)
         self.nets, self.inner, self.meta = nets, inner, meta
         self.spec = variant_spec(nets, meta.variant)
         self.envs_per_task = int(envs_per_task)
@@ -380,9 +420,10 @@ class MetaLearner(LearnerState):
 
     # ------------------------------------------------------------------ iteration
     def _collect(self, sampler: Sampler, thetas: Sequence[Params], tasks: Sequence[DrivingTask],
-                 seed: int) -> list[Segment]:
+                 seed: int, steps: int | None = None, reset: bool = True) -> list[Segment]:
         act = make_act_fn(self.nets, thetas, generator=self.generator)
-        return sampler.collect(act, tasks, self.inner.segment_steps, envs_per_task=self.envs_per_task, seed=seed)
+        return sampler.collect(act, tasks, steps or self.inner.segment_steps, envs_per_task=self.envs_per_task,
+                               reset=reset, seed=seed)
 
     def iteration(self, sampler: Sampler, tasks: Sequence[DrivingTask], seed: int) -> MetaStats:
         """One meta-iteration on ``tasks`` (the meta-batch); reproducible given ``seed`` and the state.
@@ -408,7 +449,9 @@ class MetaLearner(LearnerState):
         for step in range(k):
             if step == 0 or self.inner.fresh_data:
                 t0 = time.perf_counter()
-                segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[step])
+                # testtime: the batches after the first continue the episodes, as a test-time stream does
+                segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[step],
+                                     reset=not (self.testtime and step > 0))
                 stats.time_sample += time.perf_counter() - t0
                 self._record(stats, segs, "pre", step)
                 if step == 0:
@@ -433,7 +476,8 @@ class MetaLearner(LearnerState):
             self.iterations += 1
             return stats
         t0 = time.perf_counter()
-        val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k])
+        val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k], self.val_steps,
+                                 reset=not self.testtime)
         stats.time_sample += time.perf_counter() - t0
         self._record(stats, val_segs, "post", k)
         post_summary = segment_summary(val_segs)

@@ -37,7 +37,9 @@ Who uses what, so that each rule exists once:
   default single step, eq. 5-8 with Adam) or :func:`ppo_epochs` (``pretrain.epochs`` x
   ``pretrain.minibatches``), stepping its own Adam under its step-size schedule;
 * the inner loop of meta-training (:mod:`adaptdrive.learn.meta`): the NN controller's functional
-  SGD step :func:`~adaptdrive.learn.inner.inner_step` (differentiable, for the meta-gradient);
+  SGD step :func:`~adaptdrive.learn.inner.inner_step` (differentiable, for the meta-gradient); its
+  outer loop's pre-update term and regressed critic (``meta.pre_update_weight``,
+  ``meta.critic: regress``) fix advantages and targets with :func:`flatten_for_epochs`, as Pre-RL;
 * test-time adaptation (:mod:`adaptdrive.learn.adapt`): one :func:`make_rule` per stream.
 """
 
