@@ -214,7 +214,8 @@ class Experiment:
         rows = [dict(r, adapted=False) for r in evaluate_policy(learner.nets, [theta] * len(tasks), self.sampler,
                                                                tasks, seed=eval_seed, episodes=n)]
         if phase == "meta-train":
-            rows += evaluate_adapted(learner.nets, theta, phi, self.sampler, tasks, self.cfg.inner,
+            # the learner's own inner loop (meta.inner_procedure: testtime: the test-time updates)
+            rows += evaluate_adapted(learner.nets, theta, phi, self.sampler, tasks, learner.inner,
                                      seed=eval_seed + 1, episodes=n)
         for r in rows:
             self.run.log({"kind": "eval-train", "phase": phase, "seed": seed, "iteration": it,
@@ -258,7 +259,7 @@ class Experiment:
         scenarios, reset = group_scenarios(self.taskset, group, self.cfg.run.eval_group_episodes)
         theta, phi = learner.params()
         adapted = phase == "meta-train"
-        thetas = (adapted_params(learner.nets, theta, phi, self.sampler, scenarios, self.cfg.inner,
+        thetas = (adapted_params(learner.nets, theta, phi, self.sampler, scenarios, learner.inner,
                                  seed=derive_seed(seed, it, 31, GROUPS.index(group))) if adapted
                   else [theta] * len(scenarios))
         rows = evaluate_episodes(lambda ix: make_act_fn(learner.nets, [thetas[i] for i in ix], deterministic=True),

@@ -251,12 +251,15 @@ def test_meta_train_runs_the_testtime_inner_loop_and_its_checkpoint_loads(tmp_pa
     root = tmp_path / "runs"
     sets = ["run.name=tt", "meta.inner_procedure=testtime", "meta.variant=first_order", "meta.testtime_updates=2",
             "meta.outer_minibatch_by=rows", "meta.outer_minibatches=3", "meta.pre_update_weight=1.0",
-            "meta.critic=regress", "meta.lr_schedule=linear", "meta.env_step_budget=280"]
+            "meta.critic=regress", "meta.lr_schedule=linear", "meta.env_step_budget=280", "run.eval_every=2",
+            "run.eval_tasks=1"]
     assert main(["meta-train", *tiny(root, *sets)]) == 0
     its = [r for r in RunDir(root / "tt").rows() if r["kind"] == "iteration"]
     # 2 tasks x (2 test-time batches of adapt.steps_per_update 20 + the 30-step validation segment)
     assert [r["rollout/env_steps"] for r in its] == [140.0, 140.0]
     assert its[1]["meta/lr_scale"] == pytest.approx(0.5) and its[0]["meta/outer_updates"] == 3
+    # the evaluation after the inner loop ran the learner's (test-time) inner loop
+    assert any(r["kind"] == "eval-train" and r["adapted"] for r in RunDir(root / "tt").rows())
     state = load_checkpoint_file(RunDir(root / "tt").checkpoint_path("meta-train", 0))
     from adaptdrive.config import ExperimentConfig
     from adaptdrive.learn.policy import build_networks
