@@ -100,6 +100,20 @@ def test_row_parts_average_to_the_whole_segment_meta_gradient(variant: str) -> N
     for k in whole:
         assert whole[k].numel(), k
         torch.testing.assert_close(acc[k], whole[k], rtol=1e-9, atol=1e-12)
+    # advantages and targets held from the same adapted parameters (outer_readapt: pass) give the same part
+    from adaptdrive.learn.inner import advantages
+
+    fixed = []
+    for b, v in zip(pre, val, strict=True):
+        res, _ = adapt_task(nets, ml.theta, ml.phi, [b], INNER, ml.spec, None, None, False)
+        with torch.no_grad():
+            targets, deltas = td_errors(nets, {k: x.detach() for k, x in res.phi.items()}, v, INNER,
+                                        {k: x.detach() for k, x in res.theta.items()})
+        fixed.append((advantages(deltas, INNER), targets.reshape(-1)))
+    held = _grads(ml, jobs=_jobs(ml, pre, INNER), val_batches=val, inner=INNER, dice=False,
+                  val_rows=[part] * len(val), fixed=fixed)
+    for k in held:
+        torch.testing.assert_close(held[k], g[k], rtol=1e-9, atol=1e-12)
 
 
 # ------------------------------------------------------------------ 3. the pre-update term

@@ -139,7 +139,8 @@ def dice_weights(val_batches: Sequence[SegmentTensors], normalize: bool) -> list
 def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors, inner: InnerConfig,
                       pre_logp_mean: Tensor | None = None, dice_weight: float = 0.0,
                       old_logp: Tensor | None = None, clip: float = 0.0,
-                      rows: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                      rows: Tensor | None = None,
+                      fixed: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Outer losses of one task: (policy loss = -surrogate of R_{T_i}(theta'_i) [+ DiCE], critic loss).
 
     Args:
@@ -156,11 +157,20 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
             rows``; ``old_logp`` is then the whole segment's). The TD errors and their
             standardisation are still those of the whole segment (n-step/GAE targets need it);
             only the means of both losses are taken over these rows. None: every row.
+        fixed: (advantages, value targets) of ``val``'s flat rows held for this step
+            (``meta.outer_readapt: pass``, computed at the pass's start): only the scored rows
+            are then evaluated, the critic loss against the held targets.
 
     Returns:
         (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the scored rows).
     """
-    if rows is None:
+    if fixed is not None:
+        r = slice(None) if rows is None else rows
+        adv, targets = fixed
+        surrogate, logp = policy_objective(nets, adapted.theta, val.obs[r], val.actions[r], adv[r], 0.0,
+                                           None if old_logp is None else old_logp[r], clip)
+        critic = critic_loss(targets[r] - values(nets, adapted.phi, val.obs[r], adapted.theta))
+    elif rows is None:
         losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0,
                                      old_logp=old_logp, clip=clip)
         surrogate, critic, logp = losses.objective, losses.critic, losses.logp
@@ -256,7 +266,8 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
                    old_logps: Sequence[Tensor] | None = None, clip: float = 0.0,
                    logps_out: list[Tensor] | None = None, threads: int = 1,
                    val_rows: Sequence[Tensor | None] | None = None, extras: Sequence[ExtraLoss] | None = None,
-                   adapted_critic: bool = True) -> dict[str, float]:
+                   adapted_critic: bool = True,
+                   fixed: Sequence[tuple[Tensor, Tensor] | None] | None = None) -> dict[str, float]:
     """Per-task outer losses and their gradients, accumulated into ``.grad`` of ``leaves`` in task order.
 
     Each task's job (its inner step(s) when they are still to run, then its outer losses and
@@ -271,7 +282,8 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
 
     ``old_logps`` / ``clip``: behaviour log-probs of the validation segments for a later outer
     step (clipped surrogate); ``logps_out`` receives this step's detached log-probs per task.
-    ``val_rows``: per task, the validation rows this step scores (:func:`task_outer_losses`).
+    ``val_rows``: per task, the validation rows this step scores, and ``fixed``, its held
+    advantages and targets (:func:`task_outer_losses`).
     ``extras``: per task, more losses on theta and phi themselves (:data:`ExtraLoss`: the
     pre-update term of ``meta.pre_update_weight``, the regression of ``meta.critic: regress``).
     ``adapted_critic=False`` leaves the adapted critic's validation loss out of the gradient
@@ -290,7 +302,8 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
         res, s = jobs[i](tn)
         pl, acl, logp = task_outer_losses(tn, res, val_batches[i], inner, s if dice else None, weights[i],
                                           None if old_logps is None else old_logps[i], clip,
-                                          None if val_rows is None else val_rows[i])
+                                          None if val_rows is None else val_rows[i],
+                                          None if fixed is None else fixed[i])
         cl = acl if adapted_critic else None
         epl = None
         if extras is not None:
@@ -542,10 +555,10 @@ class MetaLearner(LearnerState):
         leaves = [*self.theta.values(), *self.lrs.values(), *self.phi.values(), *self.value_lrs.values()]
         v: dict[str, float] = {}
         step = 0
-        held: list[tuple[Params, Params]] | None = None
+        held: list[tuple[Params, Params, tuple[Tensor, Tensor]]] | None = None
         for epoch in range(meta.outer_steps):
             if meta.outer_readapt == "pass":
-                held = self._held_updates(results, step_batches, epoch == 0)
+                held = self._held_updates(results, step_batches, val_batches, epoch == 0)
             if by_rows:
                 val_parts = [self._row_parts(b.steps, chunks_n) for b in val_batches]
                 pre_parts = ([self._row_parts(f.rows, chunks_n) for f in pre_flat] if pre_flat is not None
@@ -558,7 +571,7 @@ class MetaLearner(LearnerState):
                 if step == 0:
                     jobs = [(lambda _tn, r=results[i], s=s_pre[i]: (r, s)) for i in idx]
                 elif held is not None:  # theta'_i = theta + Delta_i with this pass's Delta_i (first-order)
-                    jobs = [(lambda _tn, d=held[i], r=results[i]: (self._shifted(d, r), None)) for i in idx]
+                    jobs = [(lambda _tn, d=held[i][:2], r=results[i]: (self._shifted(d, r), None)) for i in idx]
                 else:
                     # the k inner steps again from the moved theta and phi, on the segments already
                     # collected (step_batches holds one entry per inner step)
@@ -578,7 +591,8 @@ class MetaLearner(LearnerState):
                 losses = outer_backward(self.nets, leaves, jobs, [val_batches[i] for i in idx], self.inner,
                                         meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
                                         clip=0.0 if first else meta.outer_clip, threads=threads,
-                                        val_rows=val_rows, extras=extras, adapted_critic=not regress)
+                                        val_rows=val_rows, extras=extras, adapted_critic=not regress,
+                                        fixed=None if held is None or step == 0 else [held[i][2] for i in idx])
                 v = self._step(losses)
                 step += 1
                 if v["meta/rejected"]:
@@ -587,12 +601,15 @@ class MetaLearner(LearnerState):
         return v
 
     def _held_updates(self, results: Sequence[InnerResult], step_batches: Sequence[Sequence[SegmentTensors]],
-                      first: bool) -> list[tuple[Params, Params]]:
-        """``meta.outer_readapt: pass``: each task's inner update (Delta theta_i, Delta phi_i) from the current theta, phi.
+                      val_batches: Sequence[SegmentTensors],
+                      first: bool) -> list[tuple[Params, Params, tuple[Tensor, Tensor]]]:
+        """``meta.outer_readapt: pass``: per task (Delta theta_i, Delta phi_i, (advantages, targets)).
 
-        The first pass takes it from the inner results already computed; later passes run the
-        ``inner.steps`` inner steps again from the moved theta (first-order, so the update is a
-        constant) and hold it for the pass's minibatches.
+        The first pass takes the update from the inner results already computed; later passes run
+        the ``inner.steps`` inner steps again from the moved theta (first-order, so the update is a
+        constant) and hold it for the pass's minibatches, with the validation segment's
+        advantages and value targets of the adapted critic at the pass's start (as PPO holds
+        them for a batch's epochs).
         """
         out = []
         for i, r in enumerate(results):
@@ -604,8 +621,13 @@ class MetaLearner(LearnerState):
                 res, _ = adapt_task(self.nets, th0, ph0, [b[i] for b in step_batches], self.inner, self.spec,
                                     None, None, False)
                 th, ph = res.theta, res.phi
-            out.append(({k: (th[k] - self.theta[k]).detach() for k in self.theta},
-                        {k: (ph[k] - self.phi[k]).detach() for k in self.phi}))
+            th = {k: v.detach() for k, v in th.items()}
+            ph = {k: v.detach() for k, v in ph.items()}
+            with torch.no_grad():
+                targets, deltas = td_errors(self.nets, ph, val_batches[i], self.inner, th)
+            out.append(({k: th[k] - self.theta[k].detach() for k in self.theta},
+                        {k: ph[k] - self.phi[k].detach() for k in self.phi},
+                        (advantages(deltas, self.inner), targets.reshape(-1))))
         return out
 
     def _shifted(self, delta: tuple[Params, Params], like: InnerResult) -> InnerResult:
