@@ -12,7 +12,8 @@ Methods, each on the `urban` suite's seen tasks with the same env, reward and en
 
 The other methods (``pre-v1``, ``pre-std061``, ``pre-std037``, ``pre-std037-g995``, ``meta-v1``,
 ``meta-outer10``, ``sb3-paper-reward``) are the measured steps that led to the regime, each with
-its overrides in :data:`OVERRIDES`; they train only when named in ``--methods``.
+its overrides in :data:`OVERRIDES`; they train only when named in ``--methods``. ``meta-parity``
+is Meta-RL at parity with Pre-RL's training (issue 23, docs/meta.md), on request too.
 
 Every method is evaluated by the same procedure (:func:`adaptdrive.learn.evaluate.evaluate_act`):
 one mean-action episode per seen task every ``--eval-every`` env steps. Each method's run lives
@@ -42,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, write_result  # noqa: E402
 
 METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std061", "pre-std037", "pre-std037-g995",
-           "meta-outer10", "sb3-paper-reward")
+           "meta-outer10", "sb3-paper-reward", "meta-parity")
 #: The methods compared; the others are the measured steps that led to the regime (trained on request).
 MAIN = ("pre", "meta", "sb3", "pre-cnn")
 CONFIG = ROOT / "configs" / "learning.yaml"
@@ -65,6 +66,19 @@ OVERRIDES: dict[str, list[str]] = {
     "meta": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
              "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "meta.outer_minibatches=4",
              "sampler.inference=worker", "model.init_log_std=-1.0", "inner.gamma=0.99"],
+    # Meta-RL at parity with Pre-RL (issue 23, docs/meta.md): 8 tasks x 256 + 256 steps (4,096 per
+    # iteration, as Pre-RL's 8 x 512), 10 passes x 16 row minibatches = Pre-RL's 160 Adam steps per
+    # iteration, every task in each; first-order with the inner update held per pass (outer steps
+    # per iteration, benchmarks/outer_steps.py: 5.7 s for this outer loop, 42.6 s second-order at
+    # 10 x 16, 2.5-2.6 s for meta's 40; docs/meta.md); Pre-RL's
+    # step sizes and linear decay; the pre-update data in the outer loss (weight 1); the critic
+    # regressed like Pre-RL's; sigma0 0.22 and gamma 0.995 as Pre-RL (configs/learning.yaml)
+    "meta-parity": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
+                    "inner.omega=0.05", "meta.beta=0.0003", "meta.critic_lr=0.001", "meta.lr_schedule=linear",
+                    "meta.outer_steps=10", "meta.outer_minibatches=16", "meta.outer_minibatch_by=rows",
+                    "meta.variant=first_order", "meta.outer_readapt=pass", "meta.pre_update_weight=1.0",
+                    "meta.critic=regress",
+                    "sampler.inference=worker"],
     # the same with one full-batch step per pass (10 outer steps per iteration instead of 40)
     "meta-outer10": ["meta.iterations=100000", "meta.meta_batch=8", "inner.segment_steps=256", "inner.alpha=0.1",
                      "inner.omega=0.05", "meta.beta=0.001", "meta.outer_steps=10", "sampler.inference=worker",
@@ -141,7 +155,8 @@ def _steps_per_iteration(method: str, phase: str, overrides: list[str] | None = 
     """Env steps one iteration of ``method`` collects (to turn ``--eval-every`` into iterations)."""
     from adaptdrive.config import load_config
 
-    c = load_config(CONFIG, OVERRIDES[method] if overrides is None else overrides)
+    # a budget, so that a linear schedule validates (the run itself gets --budget)
+    c = load_config(CONFIG, ["meta.env_step_budget=1", *(OVERRIDES[method] if overrides is None else overrides)])
     if phase == "pretrain":
         return c.pretrain.tasks_per_iteration * (c.pretrain.segment_steps or c.inner.segment_steps)
     collections = 1 + (c.inner.steps if c.inner.fresh_data else 1)
@@ -360,10 +375,11 @@ LABELS = {"pre": "Pre-RL (state, MLP)", "sb3": "SB3 PPO (state, MLP)", "meta": "
           "pre-cnn": "Pre-RL (top-down 64 px, CNN)", "pre-v1": "v1: 2 tasks per update, constant lr, sigma 0.61",
           "pre-std061": "sigma 0.61, gamma 0.99", "pre-std037": "sigma 0.37, gamma 0.99",
           "pre-std037-g995": "sigma 0.37, gamma 0.995",
-          "meta-outer10": "10 full-batch outer steps", "sb3-paper-reward": "SB3 PPO, the paper's reward alone", "meta-v1": "v1: 2 tasks, 1 outer step"}
+          "meta-outer10": "10 full-batch outer steps", "sb3-paper-reward": "SB3 PPO, the paper's reward alone", "meta-v1": "v1: 2 tasks, 1 outer step",
+          "meta-parity": "at parity with Pre-RL (160 outer steps, linear decay)"}
 PANELS = (("the methods", ("pre", "sb3", "meta", "pre-cnn", "sb3-paper-reward")),
           ("Pre-RL variants", ("pre", "pre-v1", "pre-std061", "pre-std037", "pre-std037-g995")),
-          ("Meta-RL variants (after 1 inner step)", ("meta", "meta-outer10", "meta-v1")))
+          ("Meta-RL variants (after 1 inner step)", ("meta", "meta-outer10", "meta-v1", "meta-parity")))
 
 
 def plot(data: dict[str, Any], out: Path) -> None:
