@@ -76,6 +76,9 @@ def test_row_minibatches_take_every_task_and_as_many_steps_as_asked() -> None:
     # 5 minibatches with 3 tasks: impossible by tasks (at most 3), here 2 passes x 5
     assert ml.opt_theta.state_dict()["state"][0]["step"] == 10 and d["meta/outer_updates"] == 10
     assert d["meta/rejected"] == 0.0 and any(not torch.equal(before[k], ml.theta[k]) for k in before)
+    with pytest.raises(ConfigError, match="meta.outer_minibatches"):  # 8-step segments cannot give 9 parts
+        MetaLearner(nets, SMALL, MetaConfig(outer_minibatches=9, outer_minibatch_by="rows")).iteration(
+            SyntheticSampler(), TASKS, seed=0)
     parts = ml._row_parts(37, 5)
     assert sorted(torch.cat(parts).tolist()) == list(range(37)) and len(parts) == 5
 

@@ -35,6 +35,15 @@ env and b its mean over the meta-batch (a baseline; standardised by the meta-bat
 (R_i - b) grad S_i. With a meta-batch of one task the term is 0. Using the per-step mean (not the
 sum) of log pi is a documented rescaling that keeps the term on the surrogate's scale.
 
+Parity with Pre-RL (issue 23, docs/meta.md; :meth:`MetaLearner._outer_steps`):
+``MetaConfig.outer_minibatch_by: rows`` splits each task's rows instead of the task set, so the
+outer Adam steps per iteration can equal Pre-RL's; ``outer_readapt: pass`` holds each task's
+(first-order) inner update for a pass; ``lr_schedule: linear`` decays beta and the critic step as
+Pre-RL's schedule does; ``pre_update_weight`` adds the pre-update data's own actor-critic loss
+(eq. 5-8 at theta, phi) to eq. 9's; ``critic: regress`` fits phi by regression to fixed value
+targets (eq. 6 / GAE) on all the iteration's rows. ``inner_procedure: testtime`` makes the inner
+loop the test-time rule's updates (:func:`testtime_inner`).
+
 Non-finite meta-losses or meta-gradients are rejected (:class:`MetaLearner` docs).
 """
 
@@ -551,6 +560,12 @@ class MetaLearner(LearnerState):
                                for b in val_batches]
         by_rows = meta.outer_minibatch_by == "rows"
         chunks_n = meta.outer_minibatches if by_rows else min(meta.outer_minibatches, m)
+        if by_rows:
+            fewest = min([b.steps for b in val_batches] + [f.rows for f in pre_flat or []])
+            if fewest < chunks_n:
+                raise ConfigError("meta.outer_minibatches", chunks_n,
+                                  f"with outer_minibatch_by: rows each part needs a row, and a task's segment has "
+                                  f"{fewest}; use at most {fewest} or longer segments")
         threads = torch.get_num_threads()
         leaves = [*self.theta.values(), *self.lrs.values(), *self.phi.values(), *self.value_lrs.values()]
         v: dict[str, float] = {}
