@@ -92,3 +92,14 @@ def test_report_lists_a_collapsed_seed_per_seed_with_a_warning(tmp_path) -> None
     results = json.loads((run / "report" / "results.json").read_text())
     assert results["training"]["meta-train"]["1"]["health"]["collapsed"] is True
     assert results["training"]["meta-train"]["0"]["health"]["collapsed"] is False
+
+
+def test_training_figure_draws_critic_loss_per_seed_and_marks_a_collapsed_one() -> None:
+    from adaptdrive.report.figures import _critic_panel, new_figure
+
+    seeds = {s: [{"env_steps": 4096 * (i + 1), "critic/loss": 20.0 + 400 * s, "health/collapsed": float(s and i == 4)}
+                 for i in range(5)] for s in (0, 1)}
+    _, axes = new_figure(1)
+    _critic_panel(axes[0, 0], "meta-train", seeds)
+    labels = [ln.get_label() for ln in axes[0, 0].get_lines()]
+    assert labels == ["seed 0", "seed 1 (collapsed)"] and axes[0, 0].get_yscale() == "log"

@@ -10,7 +10,8 @@ Every figure is titled with what it shows and the n behind it:
   success AUC, reward AUC and, where the run evaluated it, mean-action success after the last k;
 * ``fewshot.png``: the few-shot table as heat maps (success of the first episode after k updates;
   mean-action success after k updates where evaluated);
-* ``training.png``: training curves per seed (return, and mean-action success on the seen tasks).
+* ``training.png``: training curves per seed (return, mean-action success on the seen tasks, and
+  ``critic/loss`` on one log scale across the phases, so Meta-RL's and Pre-RL's read side by side).
 
 The bar and heat-map figures read only the summary (:func:`~adaptdrive.report.summary.summarize`,
 or a ``results.json`` loaded back), the curves read the rows.
@@ -34,6 +35,8 @@ GROUP_COLORS: dict[str, str] = {"seen": "#4c72b0", "unseen": "#dd8452", "sampled
 SEED_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b")
 BAND_ALPHA = 0.12
 TRAIN_SMOOTH = 5  # iterations in the training figure's rolling mean
+#: Pre-RL's critic loss and Meta-RL's outer critic loss are logged under the same key.
+CRITIC_KEY = "critic/loss"
 
 
 def color(method: str) -> str:
@@ -237,12 +240,20 @@ def _fig_training(rows: Sequence[Mapping[str, Any]], path: Path) -> bool:
     if not its:
         return False
     phases = sorted(its)
-    nrows = 2 if any(evals.get(p) for p in phases) else 1
+    has_eval = any(evals.get(p) for p in phases)
+    has_critic = any(isinstance(r.get(CRITIC_KEY), (int, float)) for p in phases for rs in its[p].values() for r in rs)
+    nrows = 1 + has_eval + has_critic
     fig, axes = new_figure(len(phases), nrows)
     for col, phase in enumerate(phases):
         _return_panel(axes[0, col], phase, its[phase])
-        if nrows == 2:
+        if has_eval:
             _eval_panel(axes[1, col], phase, evals.get(phase) or {})
+        if has_critic:
+            _critic_panel(axes[nrows - 1, col], phase, its[phase])
+    if has_critic and len(phases) > 1:  # one scale, so Meta-RL's and Pre-RL's critic losses read side by side
+        lows, highs = zip(*(axes[nrows - 1, c].get_ylim() for c in range(len(phases))), strict=True)
+        for c in range(len(phases)):
+            axes[nrows - 1, c].set_ylim(min(lows), max(highs))
     _suptitle(fig, "Training curves per seed")
     fig.savefig(path, dpi=110)
     return True
@@ -279,6 +290,26 @@ def _return_panel(ax: Any, phase: str, seeds: Mapping[Any, Sequence[Mapping[str,
     ax.set_ylabel("return")
     ax.grid(alpha=0.3)
     if present:
+        ax.legend(fontsize=7)
+
+
+def _critic_panel(ax: Any, phase: str, seeds: Mapping[Any, Sequence[Mapping[str, Any]]]) -> None:
+    """``critic/loss`` per seed (log scale); a seed the collapse check flagged says so in its label."""
+    for i, seed in enumerate(_seed_order(seeds)):
+        rs = sorted(seeds[seed], key=lambda r: r["env_steps"])
+        pts = [(r["env_steps"], r[CRITIC_KEY]) for r in rs
+               if isinstance(r.get(CRITIC_KEY), (int, float)) and math.isfinite(r[CRITIC_KEY]) and r[CRITIC_KEY] > 0]
+        if pts:
+            x, y = np.array(pts, float).T
+            flag = " (collapsed)" if rs and rs[-1].get("health/collapsed") else ""
+            ax.plot(x, _smooth(y), color=SEED_COLORS[i % len(SEED_COLORS)], linewidth=1.3,
+                    label=f"seed {seed}{flag}")
+    ax.set_yscale("log")
+    ax.set_title(f"{phase}: critic loss per iteration ({CRITIC_KEY}), rolling mean of {TRAIN_SMOOTH}", fontsize=9)
+    ax.set_xlabel("training env steps")
+    ax.set_ylabel("critic loss")
+    ax.grid(alpha=0.3)
+    if ax.get_lines():
         ax.legend(fontsize=7)
 
 
