@@ -90,8 +90,53 @@ class MetaConfig:
                                     "steps), every step after the first re-running the inner step from the current "
                                     "theta (ProMP-style; 1 and 1: MAML's single step)", ge=1, le=100)
     outer_clip: float = field(0.2, doc="PPO ratio clip of the outer surrogate from the second outer step on", ge=0, le=10)
-    outer_minibatches: int = field(1, doc="outer steps per epoch of meta.outer_steps, each on a disjoint set of the "
-                                          "meta-batch's tasks (1: the whole meta-batch per step)", ge=1, le=1024)
+    outer_minibatches: int = field(1, doc="outer steps per epoch of meta.outer_steps, each on a disjoint part of the "
+                                          "iteration's data (meta.outer_minibatch_by; 1: all of it per step)",
+                                   ge=1, le=1024)
+    outer_minibatch_by: Literal["tasks", "rows"] = field(
+        "tasks", doc="how meta.outer_minibatches splits the data: tasks (disjoint sets of the meta-batch's tasks, at "
+                     "most one minibatch per task) or rows (every task in every step, each with a disjoint random "
+                     "part of its validation rows and, with meta.pre_update_weight, of its pre-update rows; "
+                     "any count, e.g. 16 with 8 tasks for Pre-RL's 10 x 16 Adam steps; docs/meta.md)")
+    inner_procedure: Literal["maml", "testtime"] = field(
+        "maml", doc="the inner loop: maml (inner.steps steps on inner.segment_steps-step segments) or testtime (the "
+                    "test-time procedure of Meta-RL's rule, adapt.for_method('meta'): meta.testtime_updates NN-"
+                    "controller SGD updates at its step sizes, each on a fresh adapt.steps_per_update-step batch "
+                    "continuing the episodes; the validation segment stays inner.segment_steps; docs/meta.md)")
+    testtime_updates: int = field(10, doc="meta.inner_procedure: testtime: test-time updates in the inner loop",
+                                  ge=1, le=1000)
+    outer_readapt: Literal["step", "pass"] = field(
+        "step", doc="when a later outer step re-runs the inner step from the moved theta: step (every outer step, "
+                    "exact for every variant) or pass (once per pass of meta.outer_steps, the inner update then held "
+                    "fixed for the pass's minibatches: theta'_i = theta + Delta_i; first_order only, no DiCE; "
+                    "docs/meta.md)")
+    lr_schedule: Literal["constant", "linear"] = field(
+        "constant", doc="beta and meta.critic_lr over meta.env_step_budget: constant, or linear (decayed to 0 at the "
+                        "budget, as pretrain.lr_schedule; needs meta.env_step_budget > 0)")
+    pre_update_weight: float = field(
+        0.0, doc="weight of the pre-update data's own actor-critic (PPO-clipped after the first outer step) loss at "
+                 "theta, phi added to the outer loss (0: MAML's objective, which scores only the adapted policy on "
+                 "the validation data; the pre-update data enter through the inner step; docs/meta.md)", ge=0, le=100)
+    critic: Literal["meta", "regress"] = field(
+        "meta", doc="outer update of phi: meta (the adapted critic's validation TD error through the inner step) "
+                    "or regress (like Pre-RL's critic: regression of V_phi to value targets of phi computed once per "
+                    "iteration on all its data, pre-update and validation; docs/meta.md)")
+
+    def validate(self, path: str = "meta") -> None:
+        """Cross-field checks: a linear schedule needs a budget to decay over; outer_readapt: pass is first-order.
+
+        Raises:
+            ConfigError: naming the offending key.
+        """
+        path = path or "meta"
+        if self.outer_readapt == "pass" and (self.variant != "first_order" or self.dice):
+            raise ConfigError(f"{path}.outer_readapt", self.outer_readapt,
+                              "pass holds each inner update fixed, a constant only for meta.variant: first_order "
+                              f"without DiCE (here variant {self.variant}, dice {self.dice}); use outer_readapt: step")
+        if self.lr_schedule == "linear" and self.env_step_budget <= 0:
+            raise ConfigError(f"{path}.lr_schedule", self.lr_schedule,
+                              "linear decays to 0 at meta.env_step_budget: set meta.env_step_budget > 0 or use "
+                              "lr_schedule: constant")
 
 
 @dataclass
@@ -237,6 +282,14 @@ class RunConfig:
             "step); empty: none", factory=list)
     eval_group_episodes: int = field(100, doc="episodes per group of run.eval_groups", ge=1, le=10000)
     tensorboard: bool = field(True, doc="write TensorBoard event files")
+    collapse_window: int = field(5, doc="collapse check of meta-train/pretrain per seed (adaptdrive/health.py): a "
+                                        "run is collapsed when in each of its last N iterations at most "
+                                        "run.collapse_episodes episodes ended and its reward per env step spanned "
+                                        "at most run.collapse_reward_range (0: no check)", ge=0, le=10000)
+    collapse_episodes: int = field(2, doc="collapse check: episodes ended per iteration that still count as none",
+                                   ge=0, le=100000)
+    collapse_reward_range: float = field(0.02, doc="collapse check: largest max - min of the reward per env step "
+                                                   "over the window that counts as flat", ge=0)
 
 
 @dataclass

@@ -28,6 +28,7 @@ import numpy as np
 
 from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config
 from adaptdrive.errors import UserError, WorkerError
+from adaptdrive.health import CollapseRule, collapse_check
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
 from adaptdrive.tasks import GROUPS, DrivingTask, TaskSet, distinct_draws, load_taskset
 
@@ -145,6 +146,11 @@ class Experiment:
             return theta, phi, env_steps
         self.run.truncate_metrics(lambda r: not (r.get("phase") == phase and r.get("seed") == seed
                                                  and r.get("iteration", -1) >= it))
+        rule = CollapseRule.from_config(self.cfg.run)
+        history = [r for r in self.run.rows() if r.get("kind") == "iteration" and r.get("phase") == phase
+                   and r.get("seed") == seed]
+        history.sort(key=lambda r: r.get("iteration", 0))
+        collapsed = collapse_check(history, rule)["collapsed"]
         max_iters, batch = self._phase_limits(phase, budget_steps)
         total = budget_steps or max_iters
         bar = self.progress(total, f"{phase} seed {seed}")
@@ -159,7 +165,14 @@ class Experiment:
                 dt = time.perf_counter() - t0
                 env_steps += stats.env_steps
                 wall += dt
-                self._log_iteration(phase, seed, it, env_steps, wall, stats)
+                values = stats.as_dict()
+                check = collapse_check([*history, values], rule)
+                history.append(values)
+                self._log_iteration(phase, seed, it, env_steps, wall, stats,
+                                    {"health/collapsed": float(check["collapsed"])})
+                if check["collapsed"] != collapsed:
+                    collapsed = check["collapsed"]
+                    self._log_collapse(phase, seed, it, env_steps, check)
                 it += 1
                 bar.update(stats.env_steps if budget_steps else 1)
                 bar.set_postfix_str(_postfix(stats))
@@ -176,6 +189,11 @@ class Experiment:
         if self.cfg.run.eval_every and it % self.cfg.run.eval_every != 0:
             self.evaluate_training(phase, seed, learner, it, env_steps)
         self._checkpoint(phase, seed, learner, it, env_steps, wall)
+        final = collapse_check(history, rule)
+        self.run.update_info(collapsed={**self.run.info().get("collapsed", {}), f"{phase}/seed{seed}": final})
+        if final["collapsed"]:
+            self._warn(f"{phase} seed {seed} ended collapsed: {final['reason']} (run.json 'collapsed'; the report "
+                       "lists it per seed)")
         self.run.mark_done(stage)
         self.say(f"{phase} seed {seed}: {it} iterations, {env_steps} env steps, {wall:.0f} s")
         theta, phi = learner.params()
@@ -196,7 +214,8 @@ class Experiment:
         rows = [dict(r, adapted=False) for r in evaluate_policy(learner.nets, [theta] * len(tasks), self.sampler,
                                                                tasks, seed=eval_seed, episodes=n)]
         if phase == "meta-train":
-            rows += evaluate_adapted(learner.nets, theta, phi, self.sampler, tasks, self.cfg.inner,
+            # the learner's own inner loop (meta.inner_procedure: testtime: the test-time updates)
+            rows += evaluate_adapted(learner.nets, theta, phi, self.sampler, tasks, learner.inner,
                                      seed=eval_seed + 1, episodes=n)
         for r in rows:
             self.run.log({"kind": "eval-train", "phase": phase, "seed": seed, "iteration": it,
@@ -240,7 +259,7 @@ class Experiment:
         scenarios, reset = group_scenarios(self.taskset, group, self.cfg.run.eval_group_episodes)
         theta, phi = learner.params()
         adapted = phase == "meta-train"
-        thetas = (adapted_params(learner.nets, theta, phi, self.sampler, scenarios, self.cfg.inner,
+        thetas = (adapted_params(learner.nets, theta, phi, self.sampler, scenarios, learner.inner,
                                  seed=derive_seed(seed, it, 31, GROUPS.index(group))) if adapted
                   else [theta] * len(scenarios))
         rows = evaluate_episodes(lambda ix: make_act_fn(learner.nets, [thetas[i] for i in ix], deterministic=True),
@@ -260,7 +279,7 @@ class Experiment:
             from adaptdrive.learn.meta import MetaLearner
 
             return MetaLearner(nets, self.cfg.inner, self.cfg.meta, device=self.device, seed=seed,
-                               envs_per_task=self.cfg.sampler.envs_per_task)
+                               envs_per_task=self.cfg.sampler.envs_per_task, adapt=self.adapt_rule("meta"))
         from adaptdrive.learn.baselines import PretrainLearner
 
         return PretrainLearner(nets, self.cfg.inner, self.cfg.pretrain, device=self.device, seed=seed,
@@ -273,9 +292,24 @@ class Experiment:
             raise UserError("pretrain needs an env-step budget: set pretrain.env_step_budget or run compare")
         return 10**9, self.cfg.pretrain.tasks_per_iteration
 
-    def _log_iteration(self, phase: str, seed: int, it: int, env_steps: int, wall: float, stats: Any) -> None:
+    def _log_collapse(self, phase: str, seed: int, it: int, env_steps: int, check: dict[str, Any]) -> None:
+        """A ``collapse`` row when a run becomes collapsed (or recovers), and a warning line (:mod:`adaptdrive.health`)."""
+        self.run.log({"kind": "collapse", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
+                      **check})
+        if check["collapsed"]:
+            self._warn(f"{phase} seed {seed} collapsed at iteration {it} ({env_steps} env steps): {check['reason']}")
+        else:
+            self._warn(f"{phase} seed {seed} recovered from a collapse at iteration {it}: {check['reason']}")
+
+    @staticmethod
+    def _warn(text: str) -> None:
+        """A warning line on stderr (shown even when quiet: a collapsed seed must not pass unseen)."""
+        print(f"WARNING: {text}", file=sys.stderr, flush=True)
+
+    def _log_iteration(self, phase: str, seed: int, it: int, env_steps: int, wall: float, stats: Any,
+                       extra: dict[str, float] | None = None) -> None:
         row = {"kind": "iteration", "phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
-               "wall_s": round(wall, 3), **stats.as_dict()}
+               "wall_s": round(wall, 3), **stats.as_dict(), **(extra or {})}
         self.run.log(row)
         for ep in stats.episodes:
             self.run.log({"kind": "episode", "phase": phase, "seed": seed, "iteration": it, "group": "seen",
@@ -610,7 +644,8 @@ def load_init(state: dict[str, Any] | None, nets: Any, seed: int) -> tuple[dict,
     if state["phase"] == "meta-train":
         from adaptdrive.learn.meta import MetaLearner
 
-        learner: Any = MetaLearner(nets, saved.inner, saved.meta, device="cpu", seed=seed)
+        learner: Any = MetaLearner(nets, saved.inner, saved.meta, device="cpu", seed=seed,
+                                   adapt=saved.adapt.for_method("meta"))
     else:
         from adaptdrive.learn.baselines import PretrainLearner
 

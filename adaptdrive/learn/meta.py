@@ -35,11 +35,21 @@ env and b its mean over the meta-batch (a baseline; standardised by the meta-bat
 (R_i - b) grad S_i. With a meta-batch of one task the term is 0. Using the per-step mean (not the
 sum) of log pi is a documented rescaling that keeps the term on the surrogate's scale.
 
+Parity with Pre-RL (issue 23, docs/meta.md; :meth:`MetaLearner._outer_steps`):
+``MetaConfig.outer_minibatch_by: rows`` splits each task's rows instead of the task set, so the
+outer Adam steps per iteration can equal Pre-RL's; ``outer_readapt: pass`` holds each task's
+(first-order) inner update for a pass; ``lr_schedule: linear`` decays beta and the critic step as
+Pre-RL's schedule does; ``pre_update_weight`` adds the pre-update data's own actor-critic loss
+(eq. 5-8 at theta, phi) to eq. 9's; ``critic: regress`` fits phi by regression to fixed value
+targets (eq. 6 / GAE) on all the iteration's rows. ``inner_procedure: testtime`` makes the inner
+loop the test-time rule's updates (:func:`testtime_inner`).
+
 Non-finite meta-losses or meta-gradients are rejected (:class:`MetaLearner` docs).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -50,7 +60,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from adaptdrive.config import InnerConfig, MetaConfig
+from adaptdrive.config import AdaptConfig, InnerConfig, MetaConfig
 from adaptdrive.errors import ConfigError
 from adaptdrive.learn.common import (
     IterationStats,
@@ -59,11 +69,23 @@ from adaptdrive.learn.common import (
     derive_seeds,
     global_norm,
     load_params,
+    lr_scale,
     params_finite,
     segment_summary,
 )
-from adaptdrive.learn.inner import InnerResult, SegmentTensors, actor_critic_losses, inner_step, segment_tensors
-from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist
+from adaptdrive.learn.inner import (
+    InnerResult,
+    SegmentTensors,
+    actor_critic_losses,
+    advantages,
+    critic_loss,
+    inner_step,
+    policy_objective,
+    segment_tensors,
+    td_errors,
+)
+from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist, values
+from adaptdrive.learn.rules import FlatBatch, flatten_for_epochs, step_sizes
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
 
@@ -125,7 +147,9 @@ def dice_weights(val_batches: Sequence[SegmentTensors], normalize: bool) -> list
 
 def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors, inner: InnerConfig,
                       pre_logp_mean: Tensor | None = None, dice_weight: float = 0.0,
-                      old_logp: Tensor | None = None, clip: float = 0.0) -> tuple[Tensor, Tensor, Tensor]:
+                      old_logp: Tensor | None = None, clip: float = 0.0,
+                      rows: Tensor | None = None,
+                      fixed: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Outer losses of one task: (policy loss = -surrogate of R_{T_i}(theta'_i) [+ DiCE], critic loss).
 
     Args:
@@ -138,16 +162,41 @@ def task_outer_losses(nets: Networks, adapted: InnerResult, val: SegmentTensors,
         old_logp: for a later outer step on the same validation segment, log pi of the policy
             that collected it (:func:`~adaptdrive.learn.inner.policy_objective`).
         clip: the ratio clip with ``old_logp``.
+        rows: flat row indices of ``val`` that this outer step scores (``meta.outer_minibatch_by:
+            rows``; ``old_logp`` is then the whole segment's). The TD errors and their
+            standardisation are still those of the whole segment (n-step/GAE targets need it);
+            only the means of both losses are taken over these rows. None: every row.
+        fixed: (advantages, value targets) of ``val``'s flat rows held for this step
+            (``meta.outer_readapt: pass``, computed at the pass's start): only the scored rows
+            are then evaluated, the critic loss against the held targets.
 
     Returns:
-        (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the validation segment).
+        (policy loss, critic loss, log pi_{theta'_i}(a_t|s_t) on the scored rows).
     """
-    losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0,
-                                 old_logp=old_logp, clip=clip)
-    surrogate = losses.objective
+    if fixed is not None:
+        r = slice(None) if rows is None else rows
+        adv, targets = fixed
+        surrogate, logp = policy_objective(nets, adapted.theta, val.obs[r], val.actions[r], adv[r], 0.0,
+                                           None if old_logp is None else old_logp[r], clip)
+        critic = critic_loss(targets[r] - values(nets, adapted.phi, val.obs[r], adapted.theta))
+    elif rows is None:
+        losses = actor_critic_losses(nets, adapted.theta, adapted.phi, val, inner, entropy_coef=0.0,
+                                     old_logp=old_logp, clip=clip)
+        surrogate, critic, logp = losses.objective, losses.critic, losses.logp
+    else:
+        _, deltas = td_errors(nets, adapted.phi, val, inner, adapted.theta)
+        adv = advantages(deltas, inner)[rows]
+        surrogate, logp = policy_objective(nets, adapted.theta, val.obs[rows], val.actions[rows], adv, 0.0,
+                                           None if old_logp is None else old_logp[rows], clip)
+        critic = critic_loss(deltas.reshape(-1)[rows])
+    return _with_dice(surrogate, pre_logp_mean, dice_weight), critic, logp
+
+
+def _with_dice(surrogate: Tensor, pre_logp_mean: Tensor | None, dice_weight: float) -> Tensor:
+    """-(surrogate + the DiCE term) (the policy outer loss of one task)."""
     if pre_logp_mean is not None and dice_weight:
         surrogate = surrogate + (magic_box(pre_logp_mean) - 1.0) * dice_weight
-    return -surrogate, losses.critic, losses.logp
+    return -surrogate
 
 
 def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Sequence[SegmentTensors],
@@ -191,6 +240,10 @@ def adapt_task(nets: Networks, theta: Params, phi: Params, batches: Sequence[Seg
 #: in the graph of theta and phi.
 TaskJob = Callable[[Networks], tuple[InnerResult, "Tensor | None"]]
 
+#: One task's losses on theta and phi themselves, outside the inner step: given the networks to
+#: run on, (policy loss or None, critic loss or None), in the graph of the learner's leaves.
+ExtraLoss = Callable[[Networks], tuple["Tensor | None", "Tensor | None"]]
+
 _POOLS: dict[int, ThreadPoolExecutor] = {}
 _LOCAL = threading.local()
 
@@ -220,7 +273,10 @@ def task_pool(threads: int) -> ThreadPoolExecutor:
 def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[TaskJob],
                    val_batches: Sequence[SegmentTensors], inner: InnerConfig, dice: bool,
                    old_logps: Sequence[Tensor] | None = None, clip: float = 0.0,
-                   logps_out: list[Tensor] | None = None, threads: int = 1) -> dict[str, float]:
+                   logps_out: list[Tensor] | None = None, threads: int = 1,
+                   val_rows: Sequence[Tensor | None] | None = None, extras: Sequence[ExtraLoss] | None = None,
+                   adapted_critic: bool = True,
+                   fixed: Sequence[tuple[Tensor, Tensor] | None] | None = None) -> dict[str, float]:
     """Per-task outer losses and their gradients, accumulated into ``.grad`` of ``leaves`` in task order.
 
     Each task's job (its inner step(s) when they are still to run, then its outer losses and
@@ -235,17 +291,37 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
 
     ``old_logps`` / ``clip``: behaviour log-probs of the validation segments for a later outer
     step (clipped surrogate); ``logps_out`` receives this step's detached log-probs per task.
+    ``val_rows``: per task, the validation rows this step scores, and ``fixed``, its held
+    advantages and targets (:func:`task_outer_losses`).
+    ``extras``: per task, more losses on theta and phi themselves (:data:`ExtraLoss`: the
+    pre-update term of ``meta.pre_update_weight``, the regression of ``meta.critic: regress``).
+    ``adapted_critic=False`` leaves the adapted critic's validation loss out of the gradient
+    (``meta.critic: regress``; it is still computed and reported as ``adapted_critic_loss``).
+
+    Returns:
+        Means over the tasks: ``loss`` (the policy outer loss incl. DiCE), ``critic_loss`` (the
+        critic loss this step minimises), ``adapted_critic_loss`` (phi'_i's on the validation
+        rows) and, with extras, ``extra_policy_loss``.
     """
     m = len(jobs)
     weights = dice_weights(val_batches, inner.normalize_delta) if dice else [0.0] * m
 
-    def run(i: int) -> tuple[tuple[Tensor | None, ...], float, float, Tensor]:
+    def run(i: int) -> tuple[tuple[Tensor | None, ...], float, float, Tensor, float, float]:
         tn = thread_networks(nets)
         res, s = jobs[i](tn)
-        pl, cl, logp = task_outer_losses(tn, res, val_batches[i], inner, s if dice else None, weights[i],
-                                         None if old_logps is None else old_logps[i], clip)
-        grads = torch.autograd.grad((pl + cl) / m, list(leaves), allow_unused=True)
-        return grads, float(pl.detach()), float(cl.detach()), logp.detach()
+        pl, acl, logp = task_outer_losses(tn, res, val_batches[i], inner, s if dice else None, weights[i],
+                                          None if old_logps is None else old_logps[i], clip,
+                                          None if val_rows is None else val_rows[i],
+                                          None if fixed is None else fixed[i])
+        cl = acl if adapted_critic else None
+        epl = None
+        if extras is not None:
+            epl, ecl = extras[i](tn)
+            cl = ecl if cl is None else (cl if ecl is None else cl + ecl)
+        total = pl + (0.0 if epl is None else epl) + (0.0 if cl is None else cl)
+        grads = torch.autograd.grad(total / m, list(leaves), allow_unused=True)
+        return (grads, float(pl.detach()), float(acl.detach() if cl is None else cl.detach()), logp.detach(),
+                float(acl.detach()), 0.0 if epl is None else float(epl.detach()))
 
     outs = list(task_pool(threads).map(run, range(m))) if threads > 1 and m > 1 else [run(i) for i in range(m)]
     for j, p in enumerate(leaves):
@@ -255,7 +331,42 @@ def outer_backward(nets: Networks, leaves: Sequence[Tensor], jobs: Sequence[Task
                 p.grad = g if p.grad is None else p.grad + g
     if logps_out is not None:
         logps_out.extend(o[3] for o in outs)
-    return {"loss": sum(o[1] for o in outs) / m, "critic_loss": sum(o[2] for o in outs) / m}
+    out = {"loss": sum(o[1] for o in outs) / m, "critic_loss": sum(o[2] for o in outs) / m,
+           "adapted_critic_loss": sum(o[4] for o in outs) / m}
+    if extras is not None:
+        out["extra_policy_loss"] = sum(o[5] for o in outs) / m
+    return out
+
+
+def testtime_inner(inner: InnerConfig, meta: MetaConfig, adapt: AdaptConfig | None) -> InnerConfig:
+    """The inner loop of ``meta.inner_procedure: testtime``: the test-time rule's own updates (eq. 5-8).
+
+    Test time runs the NN controller (:class:`~adaptdrive.learn.rules.NNControllerRule`, SGD):
+    each update one :func:`~adaptdrive.learn.inner.inner_step` at the rule's step sizes
+    (:func:`~adaptdrive.learn.rules.step_sizes`) on the last ``adapt.steps_per_update`` env steps,
+    collected by the policy of the update before. Meta-training with this inner config runs
+    exactly that for ``meta.testtime_updates`` updates (``inner.steps``, ``fresh_data``), so the
+    initialisation is meta-learned for the procedure test time runs; its meta-gradient is the
+    variant's (``first_order`` is first-order MAML through all the updates; ``second_order``
+    differentiates through every one of them).
+
+    Raises:
+        ConfigError: no test-time rule, or a rule the inner loop cannot run (``ppo``, Adam, a
+            trust region, a critic warm-up), naming its key.
+    """
+    if adapt is None:
+        raise ConfigError("meta.inner_procedure", "testtime", "needs the test-time rule of Meta-RL (adapt)")
+    for key, bad, why in (("adapt.rule", adapt.rule != "nn-controller", "nn-controller"),
+                          ("adapt.optimizer", adapt.optimizer != "sgd", "sgd"),
+                          ("adapt.max_kl", adapt.max_kl > 0, "0 (no trust region)"),
+                          ("adapt.critic_warmup_steps", adapt.critic_warmup_steps > 0, "0 (no critic warm-up)")):
+        if bad:
+            raise ConfigError(key, getattr(adapt, key.split(".")[1]),
+                              f"meta.inner_procedure: testtime runs the NN controller's SGD step as the inner loop; "
+                              f"set Meta-RL's rule to {why} or use inner_procedure: maml")
+    lr, critic_lr = step_sizes(adapt, inner)
+    return dataclasses.replace(inner, alpha=lr, omega=critic_lr, steps=meta.testtime_updates,
+                               segment_steps=adapt.steps_per_update, fresh_data=True)
 
 
 class MetaLearner(LearnerState):
@@ -269,6 +380,9 @@ class MetaLearner(LearnerState):
         seed: initialisation seed of theta and phi.
         envs_per_task: parallel envs per task in each collection (``SamplerConfig.envs_per_task``).
         max_rejections: consecutive non-finite updates tolerated before :class:`NonFiniteError`.
+        adapt: Meta-RL's test-time rule (``adapt.for_method('meta')``), needed by
+            ``meta.inner_procedure: testtime`` (:func:`testtime_inner`; ``self.inner`` is then the
+            derived inner loop and ``self.val_steps`` the validation segment's length).
 
     Example::
 
@@ -280,9 +394,15 @@ class MetaLearner(LearnerState):
     """
 
     def __init__(self, nets: Networks, inner: InnerConfig, meta: MetaConfig, *, device: str | torch.device = "cpu",
-                 seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5) -> None:
+                 seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5,
+                 adapt: AdaptConfig | None = None) -> None:
         if torch.device(device) != nets.device:
             raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
+        meta.validate("meta")
+        self.val_steps = inner.segment_steps
+        self.testtime = meta.inner_procedure == "testtime"
+        if self.testtime:
+            inner = testtime_inner(inner, meta, adapt)
         self.nets, self.inner, self.meta = nets, inner, meta
         self.spec = variant_spec(nets, meta.variant)
         self.envs_per_task = int(envs_per_task)
@@ -322,9 +442,10 @@ class MetaLearner(LearnerState):
 
     # ------------------------------------------------------------------ iteration
     def _collect(self, sampler: Sampler, thetas: Sequence[Params], tasks: Sequence[DrivingTask],
-                 seed: int) -> list[Segment]:
+                 seed: int, steps: int | None = None, reset: bool = True) -> list[Segment]:
         act = make_act_fn(self.nets, thetas, generator=self.generator)
-        return sampler.collect(act, tasks, self.inner.segment_steps, envs_per_task=self.envs_per_task, seed=seed)
+        return sampler.collect(act, tasks, steps or self.inner.segment_steps, envs_per_task=self.envs_per_task,
+                               reset=reset, seed=seed)
 
     def iteration(self, sampler: Sampler, tasks: Sequence[DrivingTask], seed: int) -> MetaStats:
         """One meta-iteration on ``tasks`` (the meta-batch); reproducible given ``seed`` and the state.
@@ -350,7 +471,9 @@ class MetaLearner(LearnerState):
         for step in range(k):
             if step == 0 or self.inner.fresh_data:
                 t0 = time.perf_counter()
-                segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[step])
+                # testtime: the batches after the first continue the episodes, as a test-time stream does
+                segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[step],
+                                     reset=not (self.testtime and step > 0))
                 stats.time_sample += time.perf_counter() - t0
                 self._record(stats, segs, "pre", step)
                 if step == 0:
@@ -375,7 +498,8 @@ class MetaLearner(LearnerState):
             self.iterations += 1
             return stats
         t0 = time.perf_counter()
-        val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k])
+        val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k], self.val_steps,
+                                 reset=not self.testtime)
         stats.time_sample += time.perf_counter() - t0
         self._record(stats, val_segs, "post", k)
         post_summary = segment_summary(val_segs)
@@ -406,56 +530,174 @@ class MetaLearner(LearnerState):
         The first step uses the inner results already computed (MAML's step exactly when there is
         one minibatch); every later one adapts its tasks again from the moved theta (ProMP-style)
         and uses the clipped surrogate against the validation segments' behaviour log-probs.
-        Minibatches are disjoint sets of tasks, drawn anew each epoch. The tasks of a minibatch
-        run side by side on the learner's torch threads (:func:`outer_backward`).
+        ``meta.outer_minibatch_by: tasks``: minibatches are disjoint sets of tasks, drawn anew each
+        epoch. ``rows``: every step takes every task, each scored on a disjoint random part of
+        its validation rows (and pre-update rows, for the terms below), drawn anew each epoch, so
+        an epoch uses every row once whatever the number of minibatches. The tasks of a step run
+        side by side on the learner's torch threads (:func:`outer_backward`).
+
+        ``meta.pre_update_weight`` w > 0 adds, per task, w x the pre-update segment's own loss at
+        (theta, phi): -J (eq. 7-8, PPO-clipped against the collecting policy, advantages and
+        targets of phi fixed at the iteration's start, as Pre-RL's epochs) plus, with
+        ``meta.critic: meta``, L_V of phi (eq. 5-6). ``meta.critic: regress`` steps phi on the
+        regression of V_phi to those fixed targets on the pre-update and validation rows instead
+        of the adapted critic's validation loss. ``meta.outer_readapt: pass`` re-runs the inner
+        steps once per pass instead of once per step (:meth:`_held_updates`).
         """
         m = len(val_batches)
+        meta = self.meta
         with torch.no_grad():  # behaviour log-probs of every task, from the policies that collected the data
             behaviour = [policy_dist(self.nets, r.theta, val.obs).log_prob(val.actions)
                          for r, val in zip(results, val_batches, strict=True)]
-        chunks_n = min(self.meta.outer_minibatches, m)
+        regress = meta.critic == "regress"
+        w = meta.pre_update_weight
+        pre_flat = ([flatten_for_epochs(self.nets, self.theta, self.phi, [b], self.inner) for b in step_batches[0]]
+                    if (w > 0 or regress) else None)
+        val_targets = None
+        if regress:
+            with torch.no_grad():
+                val_targets = [td_errors(self.nets, self.phi, b, self.inner, self.theta)[0].reshape(-1)
+                               for b in val_batches]
+        by_rows = meta.outer_minibatch_by == "rows"
+        chunks_n = meta.outer_minibatches if by_rows else min(meta.outer_minibatches, m)
+        if by_rows:
+            fewest = min([b.steps for b in val_batches] + [f.rows for f in pre_flat or []])
+            if fewest < chunks_n:
+                raise ConfigError("meta.outer_minibatches", chunks_n,
+                                  f"with outer_minibatch_by: rows each part needs a row, and a task's segment has "
+                                  f"{fewest}; use at most {fewest} or longer segments")
         threads = torch.get_num_threads()
         leaves = [*self.theta.values(), *self.lrs.values(), *self.phi.values(), *self.value_lrs.values()]
         v: dict[str, float] = {}
         step = 0
-        for _ in range(self.meta.outer_steps):
-            order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
-            for chunk in np.array_split(np.array(order), chunks_n):
-                idx = [int(i) for i in chunk]
+        held: list[tuple[Params, Params, tuple[Tensor, Tensor]]] | None = None
+        for epoch in range(meta.outer_steps):
+            if meta.outer_readapt == "pass":
+                held = self._held_updates(results, step_batches, val_batches, epoch == 0)
+            if by_rows:
+                val_parts = [self._row_parts(b.steps, chunks_n) for b in val_batches]
+                pre_parts = ([self._row_parts(f.rows, chunks_n) for f in pre_flat] if pre_flat is not None
+                             else None)
+                minibatches = [(list(range(m)), c) for c in range(chunks_n)]
+            else:
+                order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
+                minibatches = [([int(i) for i in chunk], None) for chunk in np.array_split(np.array(order), chunks_n)]
+            for idx, c in minibatches:
                 if step == 0:
                     jobs = [(lambda _tn, r=results[i], s=s_pre[i]: (r, s)) for i in idx]
+                elif held is not None:  # theta'_i = theta + Delta_i with this pass's Delta_i (first-order)
+                    jobs = [(lambda _tn, d=held[i][:2], r=results[i]: (self._shifted(d, r), None)) for i in idx]
                 else:
                     # the k inner steps again from the moved theta and phi, on the segments already
                     # collected (step_batches holds one entry per inner step)
                     jobs = [(lambda tn, i=i: adapt_task(tn, self.theta, self.phi, [b[i] for b in step_batches],
                                                         self.inner, self.spec, self.lrs, self.value_lrs,
-                                                        self.meta.dice)) for i in idx]
+                                                        meta.dice)) for i in idx]
+                val_rows = None if c is None else [val_parts[i][c] for i in idx]
+                extras = None
+                if pre_flat is not None:
+                    extras = [self._extra_loss(pre_flat[i], None if c is None else pre_parts[i][c],
+                                               val_batches[i], None if val_targets is None else val_targets[i],
+                                               None if val_rows is None else val_rows[k])
+                              for k, i in enumerate(idx)]
                 self.opt_theta.zero_grad(set_to_none=True)
                 self.opt_phi.zero_grad(set_to_none=True)
                 first = step == 0 and chunks_n == 1
                 losses = outer_backward(self.nets, leaves, jobs, [val_batches[i] for i in idx], self.inner,
-                                        self.meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
-                                        clip=0.0 if first else self.meta.outer_clip, threads=threads)
+                                        meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
+                                        clip=0.0 if first else meta.outer_clip, threads=threads,
+                                        val_rows=val_rows, extras=extras, adapted_critic=not regress,
+                                        fixed=None if held is None or step == 0 else [held[i][2] for i in idx])
                 v = self._step(losses)
                 step += 1
                 if v["meta/rejected"]:
                     return v
+        v["meta/outer_updates"] = float(step)
         return v
+
+    def _held_updates(self, results: Sequence[InnerResult], step_batches: Sequence[Sequence[SegmentTensors]],
+                      val_batches: Sequence[SegmentTensors],
+                      first: bool) -> list[tuple[Params, Params, tuple[Tensor, Tensor]]]:
+        """``meta.outer_readapt: pass``: per task (Delta theta_i, Delta phi_i, (advantages, targets)).
+
+        The first pass takes the update from the inner results already computed; later passes run
+        the ``inner.steps`` inner steps again from the moved theta (first-order, so the update is a
+        constant) and hold it for the pass's minibatches, with the validation segment's
+        advantages and value targets of the adapted critic at the pass's start (as PPO holds
+        them for a batch's epochs).
+        """
+        out = []
+        for i, r in enumerate(results):
+            if first:
+                th, ph = r.theta, r.phi
+            else:
+                th0 = {k: v.detach().requires_grad_(True) for k, v in self.theta.items()}
+                ph0 = {k: v.detach().requires_grad_(True) for k, v in self.phi.items()}
+                res, _ = adapt_task(self.nets, th0, ph0, [b[i] for b in step_batches], self.inner, self.spec,
+                                    None, None, False)
+                th, ph = res.theta, res.phi
+            th = {k: v.detach() for k, v in th.items()}
+            ph = {k: v.detach() for k, v in ph.items()}
+            with torch.no_grad():
+                targets, deltas = td_errors(self.nets, ph, val_batches[i], self.inner, th)
+            out.append(({k: th[k] - self.theta[k].detach() for k in self.theta},
+                        {k: ph[k] - self.phi[k].detach() for k in self.phi},
+                        (advantages(deltas, self.inner), targets.reshape(-1))))
+        return out
+
+    def _shifted(self, delta: tuple[Params, Params], like: InnerResult) -> InnerResult:
+        """The task's adapted parameters theta + Delta theta_i, phi + Delta phi_i in the graph of the learner's leaves (d theta'/d theta = I)."""
+        th = {k: v + delta[0][k] for k, v in self.theta.items()}
+        ph = {k: v + delta[1][k] for k, v in self.phi.items()}
+        return InnerResult(theta=th, phi=ph, logp=like.logp, critic_loss=like.critic_loss, objective=like.objective,
+                           grad_norm=like.grad_norm)
+
+    def _row_parts(self, rows: int, parts: int) -> list[Tensor]:
+        """A random split of ``rows`` flat row indices into ``parts`` disjoint parts (from the learner's generator)."""
+        perm = torch.randperm(rows, generator=self.generator, device=self.nets.device)
+        return list(torch.tensor_split(perm, parts))
+
+    def _extra_loss(self, pre: FlatBatch, pre_rows: Tensor | None, val: SegmentTensors, val_targets: Tensor | None,
+                    val_rows: Tensor | None) -> ExtraLoss:
+        """One task's :data:`ExtraLoss`: the pre-update term and/or the critic regression (:meth:`_outer_steps`)."""
+        w, clip, regress = self.meta.pre_update_weight, self.meta.outer_clip, self.meta.critic == "regress"
+        rp = slice(None) if pre_rows is None else pre_rows
+        rv = slice(None) if val_rows is None else val_rows
+
+        def loss(tn: Networks) -> tuple[Tensor | None, Tensor | None]:
+            pl = cl = None
+            if w > 0:
+                obj, _ = policy_objective(tn, self.theta, pre.obs[rp], pre.actions[rp], pre.adv[rp], 0.0,
+                                          pre.old_logp[rp], clip)
+                pl = -w * obj
+                if not regress:
+                    cl = w * critic_loss(pre.targets[rp] - values(tn, self.phi, pre.obs[rp], self.theta))
+            if regress:
+                obs = torch.cat([pre.obs[rp], val.obs[rv]], 0)
+                targets = torch.cat([pre.targets[rp], val_targets[rv]], 0)
+                cl = critic_loss(targets - values(tn, self.phi, obs, self.theta))
+            return pl, cl
+
+        return loss
 
     def _step(self, losses: dict[str, float]) -> dict[str, float]:
         pol = list(self.theta.values()) + list(self.lrs.values())
         val = list(self.phi.values()) + list(self.value_lrs.values())
         gn, cgn = global_norm([p.grad for p in pol]), global_norm([p.grad for p in val])
         out = {"meta/loss": losses["loss"], "critic/loss": losses["critic_loss"], "meta/grad_norm": gn,
-               "critic/grad_norm": cgn}
+               "critic/grad_norm": cgn, "critic/adapted_loss": losses.get("adapted_critic_loss", losses["critic_loss"])}
+        if "extra_policy_loss" in losses:
+            out["meta/pre_update_loss"] = losses["extra_policy_loss"]
         # a NaN or inf entry of any gradient makes its global norm NaN or inf
         finite = (np.isfinite(losses["loss"]) and np.isfinite(losses["critic_loss"]) and np.isfinite(gn)
                   and np.isfinite(cgn))
         if not finite:
             return self._reject(out)
-        self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta, self.meta.critic_lr)
+        scale = lr_scale(self.meta.lr_schedule, self.progress)
+        self._apply_step(pol, val, self.meta.max_grad_norm, self.meta.beta * scale, self.meta.critic_lr * scale)
         out["meta/rejected"] = 0.0
         out["meta/lr_backoff"] = self.outer.backoff
+        out["meta/lr_scale"] = scale
         return out
 
     def _reject(self, out: dict[str, float]) -> dict[str, float]:
@@ -470,7 +712,7 @@ class MetaLearner(LearnerState):
     @staticmethod
     def _record(stats: MetaStats, segs: Sequence[Segment], phase: str, step: int) -> None:
         for s in segs:
-            stats.env_steps += s.steps
+            stats.add_segment(s)
             for e in s.episodes:
                 rec = dict(e)
                 rec.setdefault("task", s.task.name)
