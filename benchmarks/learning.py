@@ -22,6 +22,8 @@ in ``--root`` and is resumed where it stopped (kill it, start the same command a
     python benchmarks/learning.py                        # the four methods, the default budget
     python benchmarks/learning.py --methods pre sb3      # some of them
     python benchmarks/learning.py --report-only          # rebuild JSON + figure from the runs so far
+    python benchmarks/learning.py --methods pre meta-parity --budget 307200 --root runs/learning-parity \
+        --out learning_parity                            # the base-skill parity check, its own JSON
     python benchmarks/learning.py --quick                # every part at toy scale (~3 min)
 
 Writes ``benchmarks/results/learning.json`` and ``learning.png`` (``learning_quick.*``).
@@ -98,6 +100,8 @@ def main() -> int:
     ap.add_argument("--budget", type=int, default=1_000_000, help="env steps per method")
     ap.add_argument("--eval-every", type=int, default=25_600, help="env steps between evaluations")
     ap.add_argument("--root", default=str(ROOT / "runs" / "learning"))
+    ap.add_argument("--out", default=None, help="results name under benchmarks/results (default learning, "
+                                                "learning_quick); another name keeps learning.json as it is")
     ap.add_argument("--quick", action="store_true", help="toy budget (4,096 steps), 2 tasks evaluated")
     ap.add_argument("--report-only", action="store_true", help="no training: collect the runs' evaluations")
     args = ap.parse_args()
@@ -353,7 +357,7 @@ def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> in
             c["final_env_steps"] = c["curve"]["env_steps"][-1]
             c["mean_success_last_4_evals"] = sum(s[-4:]) / len(s[-4:])  # one episode per task: evals flicker
             c["success_at"] = success_at(c["curve"])
-    name = "learning_quick" if args.quick else "learning"
+    name = getattr(args, "out", None) or ("learning_quick" if args.quick else "learning")
     path = write_result(name, data)
     plot(data, RESULTS / f"{name}.png")
     print(f"wrote {path}")
