@@ -8,8 +8,9 @@ What it does (settings in ``adaptdrive/configs/demo.yaml``, each a config key, e
 2. records one mean-action episode of the shown agent (the first of ``demo.show`` that has one)
    on ``demo.task``: ``before.gif``;
 3. adapts every agent, and a random initialisation (Rand-RL), on ``demo.task`` with the config's
-   test-time rule (``adapt.*``, ``inner.*``), one stream per method and seed, with mean-action
-   evaluations after ``adapt.eval_at`` updates in separate envs;
+   test-time rule (``adapt.*``, ``inner.*``; as shipped, the rule the selection on the validation
+   tasks chose, :data:`SELECTION`), one stream per method and seed, with mean-action evaluations at
+   ``adapt.eval_steps`` env steps (or after ``adapt.eval_at`` updates) in separate envs;
 4. records the shown agent's adapted policy (the first seed's stream) on the same episode seed:
    ``after.gif``, and both side by side: ``before_after.gif``;
 5. writes the run's report (``report.md``, figures) and ``demo.md``: the GIFs, zero-shot against
@@ -36,6 +37,11 @@ from adaptdrive.report.load import label
 from adaptdrive.tasks import DrivingTask
 
 METHOD_ORDER = ("meta", "pre", "rand")
+#: Where the shipped demo.yaml's test-time rule comes from (its comment says the same): the selection run on
+#: the urban suite's validation tasks only, its record in the repository and the command that made it.
+SELECTION = {"label": "ppo2k-1e-4", "record": "benchmarks/results/adaptation_selection.json",
+             "command": "python benchmarks/adaptation.py --pre zoo:pre-urban --steps 10000 --episodes 4 "
+                        "--root runs/adaptation", "date": "2026-12-20"}
 #: How each agent config key names its method.
 AGENT_KEYS = (("meta", "demo.meta_agent"), ("pre", "demo.pre_agent"))
 
@@ -128,17 +134,18 @@ def run_demo(cfg: ExperimentConfig, *, quiet: bool = False) -> Path:
             exp.say(line)
         out = exp.run.path / "report"
         before, after, results = _adapt_and_record(exp, agents, group, task, shown, out, timings)
+        rules = {m: exp.adapt_rule(m) for m in METHOD_ORDER if m in agents or m == "rand"}
         t = time.perf_counter()
         exp.finish()
         timings["report"] = time.perf_counter() - t
         gif = side_by_side(out / "before.gif", out / "after.gif", out / "before_after.gif",
-                           ("before adaptation", f"after {results.updates} updates"))
+                           ("before adaptation", f"after {_after(cfg, results.env_steps, results.updates)}"))
     finally:
         exp.close()
     timings["total"] = time.perf_counter() - t0
     results_json = json.loads((out / "results.json").read_text())
     text = demo_markdown(cfg, task, group, agents, missing, shown, before, after, results_json, timings,
-                         gif_name=gif.name, updates=results.updates)
+                         gif_name=gif.name, updates=results.updates, rules=rules)
     path = out / "demo.md"
     path.write_text(text)
     exp.run.update_info(demo={"task": task.name, "group": group, "shown": shown, "before": before, "after": after,
@@ -175,7 +182,7 @@ def _adapt_and_record(exp: Any, agents: Mapping[str, Agent], group: str, task: D
         first = first or res[(shown, group, task.name)]
     timings["adapt"] = time.perf_counter() - t
     t = time.perf_counter()
-    exp.say(f"demo: recording {label(shown)} on {task.name} after {first.updates} updates")
+    exp.say(f"demo: recording {label(shown)} on {task.name} after {_after(cfg, first.env_steps, first.updates)}")
     _, after = record_with_outcome(cfg, cfg.model, first.theta, task, out / "after.gif", max_steps=task.horizon,
                                    seed=cfg.seed)
     timings["record_after"] = time.perf_counter() - t
@@ -205,6 +212,51 @@ def side_by_side(left: Path, right: Path, out: Path, titles: Sequence[str], ever
 
 
 # ---------------------------------------------------------------------------- demo.md
+def _by_steps(cfg: ExperimentConfig) -> bool:
+    """True when the evaluation points are adaptation env steps (``adapt.eval_steps``), not updates."""
+    return bool(cfg.adapt.eval_steps)
+
+
+def _after(cfg: ExperimentConfig, env_steps: int, updates: int) -> str:
+    """'6,000 env steps' or '300 updates', in the unit of the config's evaluation points."""
+    return f"{env_steps:,} env steps" if _by_steps(cfg) else f"{updates} updates"
+
+
+def shipped_rule() -> dict[str, Any]:
+    """The rule keys of the package's demo.yaml (:data:`SELECTION`'s rule), as ``AdaptConfig.rule_dict``."""
+    import yaml
+
+    from adaptdrive.config import AdaptConfig
+    from adaptdrive.schema import from_dict
+
+    shipped = yaml.safe_load((Path(__file__).parent / "configs" / "demo.yaml").read_text())
+    return from_dict(AdaptConfig, shipped.get("adapt") or {}).rule_dict()
+
+
+def _rule_lines(cfg: ExperimentConfig, rules: Mapping[str, Any] | None) -> list[str]:
+    """What the rule is (each setting, :func:`~adaptdrive.learn.rules.describe_rule`) and where it comes from."""
+    from adaptdrive.learn.rules import describe_rule
+
+    rules = dict(rules or {"rand": cfg.adapt})
+    inner = json.dumps({k: getattr(cfg.inner, k) for k in ("advantage", "gamma", "gae_lambda")})
+    shipped = shipped_rule()
+    by_text: dict[str, list[str]] = {}
+    for m, r in rules.items():
+        by_text.setdefault(json.dumps(describe_rule(r, cfg.inner)), []).append(m)
+    lines = []
+    for text, methods in by_text.items():
+        who = "every method" if len(by_text) == 1 else ", ".join(label(m) for m in methods)
+        selected = all(rules[m].rule_dict() == shipped for m in methods)
+        where = (f"the rule the selection on the urban suite's validation tasks only chose for Pre-RL and Rand-RL "
+                 f"(`{SELECTION['label']}`, {SELECTION['date']}; record: `{SELECTION['record']}`, from "
+                 f"`{SELECTION['command']}`), as adaptdrive/configs/demo.yaml ships it" if selected else
+                 "not the validation-selected rule the demo ships (changed by --set or --config; the shipped one: "
+                 f"`{SELECTION['label']}`, `{SELECTION['record']}`)")
+        lines += [f"The rule ({who}): {text} with `inner` = {inner}: {where}. `--set adapt.KEY=VALUE` changes it.",
+                  ""]
+    return lines
+
+
 def _set_fields(d: Any) -> Any:
     """A task's dict without its unset (None) fields, for a one-line description."""
     if isinstance(d, dict):
@@ -228,12 +280,19 @@ def _outcome_text(o: Mapping[str, Any], horizon: int) -> str:
 
 
 def _success_table(results: Mapping[str, Any], group: str) -> list[str]:
+    """Zero-shot against adapted mean-action success per method, at the last evaluation point.
+
+    ``results["evaluations"]`` is keyed by the point as a string: env steps when the run's
+    ``evaluation_unit`` is ``env_steps`` (``adapt.eval_steps``), else accepted updates (``adapt.eval_at``).
+    """
     evals = results.get("evaluations") or {}
     adaptation = results.get("adaptation") or {}
+    unit = "env steps" if results.get("evaluation_unit") == "env_steps" else "updates"
     ks = sorted({int(k) for gs in evals.values() for k in (gs.get(group) or {}) if k != "final"})
     last = str(ks[-1]) if ks else None
-    rows = ["| method | mean-action success, 0 updates (zero-shot) | after " + (last or "?") + " updates | "
-            "route completion, 0 → " + (last or "?") + " | success over the run (sampled actions) | "
+    shown = f"{int(last):,}" if last else "?"
+    rows = [f"| method | mean-action success, 0 {unit} (zero-shot) | after {shown} {unit} | "
+            f"route completion, 0 → {shown} {unit} | success over the run (sampled actions) | "
             "reward over the run |", "| --- | --- | --- | --- | --- | --- |"]
     for m in [m for m in METHOD_ORDER if m in adaptation]:
         cells = (evals.get(m) or {}).get(group) or {}
@@ -272,9 +331,17 @@ def _agents_md(agents: Mapping[str, Agent], missing: Sequence[str]) -> list[str]
 
 def demo_markdown(cfg: ExperimentConfig, task: DrivingTask, group: str, agents: Mapping[str, Agent],
                   missing: Sequence[str], shown: str, before: Mapping[str, Any], after: Mapping[str, Any],
-                  results: Mapping[str, Any], timings: Mapping[str, float], gif_name: str, updates: int) -> str:
-    """demo.md: the condition, the GIFs, zero-shot vs adapted success, the curves, the agents, the wall time."""
+                  results: Mapping[str, Any], timings: Mapping[str, float], gif_name: str, updates: int,
+                  rules: Mapping[str, Any] | None = None) -> str:
+    """demo.md: the condition, the GIFs, zero-shot vs adapted success, the curves, the agents, the wall time.
+
+    ``rules``: each method's test-time rule (an ``AdaptConfig``; default ``cfg.adapt`` for all).
+    """
     a = cfg.adapt
+    per_update = sorted({r.steps_per_update for r in (rules or {"rand": a}).values()})
+    batches = " / ".join(f"{p:,} per update ({a.steps // p} updates)" for p in per_update)
+    points = (f"at {', '.join(f'{p:,}' for p in a.eval_steps)} env steps" if _by_steps(cfg) else
+              f"after {a.eval_at} updates")
     cond = json.dumps(_set_fields({k: v for k, v in task.to_dict().items() if k != "name"}))
     seeds = len(cfg.seeds)
     lines = [f"# adaptdrive demo: {label(shown)} on `{task.name}`, a condition it never trained on", "",
@@ -288,14 +355,11 @@ def demo_markdown(cfg: ExperimentConfig, task: DrivingTask, group: str, agents: 
              "The two episodes alone: `before.gif` and `after.gif` beside this file.", "",
              "## Zero-shot against adapted success", "",
              f"Each method adapts on this one task in {seeds} stream(s) (one per seed: the agents are the same "
-             f"checkpoint in each, Rand-RL a new random init), {a.steps:,} env steps each at {a.steps_per_update} "
-             f"per update ({a.steps // a.steps_per_update} updates); mean-action evaluation episodes "
-             f"({a.eval_episodes} per stream and point, separate envs) after {a.eval_at} updates. Mean over streams "
-             "with 95 % intervals (n = streams).", "",
+             f"checkpoint in each, Rand-RL a new random init), {a.steps:,} env steps each at {batches}; "
+             f"mean-action evaluation episodes ({a.eval_episodes} per stream and point, separate envs) {points}. "
+             "Mean over streams with 95 % intervals (n = streams).", "",
              *_success_table(results, group), "",
-             f"The rule: `adapt` = {json.dumps({k: getattr(a, k) for k in ('lr', 'critic_lr', 'max_kl', 'optimizer')})}"
-             f" with `inner` = {json.dumps({k: getattr(cfg.inner, k) for k in ('advantage', 'gamma', 'gae_lambda')})}"
-             " (today's test-time rule, the paper run's; `--set adapt.KEY=VALUE` to change it).", "",
+             *_rule_lines(cfg, rules),
              "**What these numbers mean at this scale.** One task, a few streams: on the urban suite a task is "
              "one fixed scenario (its map and traffic follow from the task), so a policy's mean-action episodes on "
              "it repeat one drive, and the streams differ only by their action noise and Rand-RL's init: the "

@@ -184,7 +184,7 @@ def test_unknown_zoo_name_is_a_config_error(tiny_zoo: Path) -> None:
 def test_demo_shows_before_and_after_and_says_what_is_missing(tiny_zoo: Path, capsys) -> None:
     runs = tiny_zoo / "runs"
     argv = tiny(runs, "run.name=demo", "demo.task=p-left-u", "demo.meta_agent=zoo:no-meta", "demo.pre_agent=zoo:tiny",
-                "seeds=[0,1]", "adapt.eval_at=[0,2]")
+                "seeds=[0,1]", "adapt.eval_steps=[]", "adapt.eval_at=[0,2]")
     assert main(["demo", *argv]) == 0
     rep = runs / "demo" / "report"
     for name in ("before.gif", "after.gif", "before_after.gif", "demo.md", "report.md", "fig1_success.png"):
