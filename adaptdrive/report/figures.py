@@ -116,7 +116,9 @@ def _bar_panels(summary: Mapping[str, Any]) -> list[tuple[str, str, float, dict[
     if ks:
         k = str(ks[-1])
         cells = {(m, g): c[k]["success"] for m, gs in evals.items() for g, c in gs.items() if k in c}
-        out.append((f"mean-action success after {k} updates\n(separate evaluation envs)", "success (%)", 100.0, cells))
+        unit = "env steps" if summary.get("evaluation_unit") == "env_steps" else "updates"
+        out.append((f"mean-action success after {int(k):,} {unit}\n(separate evaluation envs)", "success (%)", 100.0,
+                    cells))
     return out
 
 
@@ -179,16 +181,18 @@ def _fig_few_shot(summary: Mapping[str, Any], path: Path) -> bool:
         s = (c or {}).get("success") or {}
         return _num(s.get("mean")) * 100, int(s.get("n") or 0)
 
+    unit = "adaptation env steps" if summary.get("evaluation_unit") == "env_steps" else "updates"
     maps = [("first episode starting at or after k updates\n(sampled actions)", summary.get("few_shot") or {},
-             first_episode),
-            ("mean-action evaluation after k updates\n(separate envs)", summary.get("evaluations") or {}, mean_action)]
-    maps = [(t, tab, f) for t, tab, f in maps if any(tab.get(m) for m in tab)]
+             first_episode, "test-time updates k"),
+            (f"mean-action evaluation after k {unit}\n(separate envs)", summary.get("evaluations") or {}, mean_action,
+             "test-time updates k" if unit == "updates" else "adaptation env steps k")]
+    maps = [(t, tab, f, x) for t, tab, f, x in maps if any(tab.get(m) for m in tab)]
     if not maps:
         return False
     rows0 = len(_heat_rows(maps[0][1], maps[0][2])[0])
     fig, axes = new_figure(len(maps), width=5.2, height=0.45 * rows0 + 1.6)
     image = None
-    for ax, (title, table, value) in zip(axes[0], maps, strict=True):
+    for ax, (title, table, value, xlabel) in zip(axes[0], maps, strict=True):
         rows, ks, vals, ns = _heat_rows(table, value)
         image = ax.imshow(np.ma.masked_invalid(vals), cmap="viridis", vmin=0, vmax=100, aspect="auto")
         for i in range(vals.shape[0]):
@@ -198,11 +202,11 @@ def _fig_few_shot(summary: Mapping[str, Any], path: Path) -> bool:
                         color="white" if np.isfinite(vals[i, j]) and vals[i, j] < 60 else "black")
         ax.set_xticks(range(len(ks)), [str(k) for k in ks], fontsize=8)
         ax.set_yticks(range(len(rows)), rows, fontsize=7)
-        ax.set_xlabel("test-time updates k")
+        ax.set_xlabel(xlabel)
         ax.set_title(title, fontsize=9)
     fig.colorbar(image, ax=axes[0].tolist(), label="success (%)", shrink=0.9)
-    _suptitle(fig, "Success after k test-time updates, mean over (task, seed) pairs (n per cell; – : no pair got "
-                   "there)")
+    k_is = "test-time updates" if unit == "updates" else "(updates or env steps, as each panel says)"
+    _suptitle(fig, f"Success after k {k_is}, mean over (task, seed) pairs (n per cell; – : no pair got there)")
     fig.savefig(path, dpi=110)
     return True
 
