@@ -24,7 +24,10 @@ env:
     success: 10.0
     collision: 5.0
     off_road: 5.0
+    opposite_step: 0.0
+    sidewalk_step: 0.0
   perception_effects: true
+  map_cache: 16
   success_on_route_completion: 0.95
   carla_servers:
   - host: 127.0.0.1
@@ -80,6 +83,13 @@ meta:
   outer_steps: 1
   outer_clip: 0.2
   outer_minibatches: 1
+  outer_minibatch_by: tasks
+  inner_procedure: maml
+  testtime_updates: 10
+  outer_readapt: step
+  lr_schedule: constant
+  pre_update_weight: 0.0
+  critic: meta
 pretrain:
   lr: 0.0003
   critic_lr: 0.001
@@ -92,11 +102,18 @@ pretrain:
   lr_schedule: constant
 adapt:
   steps: 6000
-  steps_per_update: 20
-  lr: 0.0078
-  critic_lr: 0.0039
-  max_kl: 0.01
+  rule: ppo
+  steps_per_update: 2000
+  lr: 0.0001
+  critic_lr: 0.0003
+  max_kl: 0.0
   optimizer: sgd
+  epochs: 10
+  minibatches: 16
+  clip_ratio: 0.2
+  target_kl: 0.02
+  critic_warmup_steps: 0
+  optimizer_state: fresh
   groups:
   - unseen
   - seen
@@ -110,10 +127,12 @@ adapt:
   - 10
   - 50
   - 500
-  eval_at:
+  eval_at: []
+  eval_steps:
   - 0
-  - 100
-  - 300
+  - 2000
+  - 4000
+  - 6000
   eval_episodes: 1
   methods:
   - meta
@@ -121,14 +140,21 @@ adapt:
   - rand
   finetune_lr: 0.0
   finetune_critic_lr: 0.0
+  method_rules: {}
+  selection: null
 run:
-  root: /tmp/door/runs
+  root: runs
   name: demo-final
   checkpoint_every: 1
   eval_every: 0
   eval_episodes: 1
   eval_tasks: 0
+  eval_groups: []
+  eval_group_episodes: 100
   tensorboard: true
+  collapse_window: 5
+  collapse_episodes: 2
+  collapse_reward_range: 0.02
 demo:
   task: unseen-heavy-night
   meta_agent: zoo:meta-urban
