@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, write_result  # noqa: E402
 
 METHODS = ("pre", "meta", "sb3", "pre-cnn", "pre-v1", "meta-v1", "pre-std061", "pre-std037", "pre-std037-g995",
-           "meta-outer10", "sb3-paper-reward", "meta-parity")
+           "meta-outer10", "sb3-paper-reward", "meta-parity", "meta-parity-a001")
 #: The methods compared; the others are the measured steps that led to the regime (trained on request).
 MAIN = ("pre", "meta", "sb3", "pre-cnn")
 CONFIG = ROOT / "configs" / "learning.yaml"
@@ -91,6 +91,12 @@ OVERRIDES: dict[str, list[str]] = {
     "pre-cnn": ["env.observation=topdown", "env.raster=adaptdrive", "pretrain.tasks_per_iteration=2",
                 "pretrain.lr_schedule=constant", "model.init_log_std=-0.5", "inner.gamma=0.99"],
 }
+# meta-parity with a 10x smaller inner step (alpha 0.01, omega 0.005): at alpha 0.1 the inner step
+# threw the policy off the road on every task (after it: route 0.02, segment return -51 against +188
+# before, at 307k env steps; benchmarks/results/learning_parity.json); the initial noise here is
+# sigma 0.22, not the 0.37 that alpha 0.1 was set for, and a log-prob gradient scales with 1/sigma^2
+OVERRIDES["meta-parity-a001"] = [*(o for o in OVERRIDES["meta-parity"] if not o.startswith(("inner.alpha=", "inner.omega="))),
+                                 "inner.alpha=0.01", "inner.omega=0.005"]
 
 
 def main() -> int:
@@ -380,10 +386,11 @@ LABELS = {"pre": "Pre-RL (state, MLP)", "sb3": "SB3 PPO (state, MLP)", "meta": "
           "pre-std061": "sigma 0.61, gamma 0.99", "pre-std037": "sigma 0.37, gamma 0.99",
           "pre-std037-g995": "sigma 0.37, gamma 0.995",
           "meta-outer10": "10 full-batch outer steps", "sb3-paper-reward": "SB3 PPO, the paper's reward alone", "meta-v1": "v1: 2 tasks, 1 outer step",
-          "meta-parity": "at parity with Pre-RL (160 outer steps, linear decay)"}
+          "meta-parity": "at parity with Pre-RL (160 outer steps, linear decay)",
+          "meta-parity-a001": "at parity, inner step alpha 0.01"}
 PANELS = (("the methods", ("pre", "sb3", "meta", "pre-cnn", "sb3-paper-reward")),
           ("Pre-RL variants", ("pre", "pre-v1", "pre-std061", "pre-std037", "pre-std037-g995")),
-          ("Meta-RL variants (after 1 inner step)", ("meta", "meta-outer10", "meta-v1", "meta-parity")))
+          ("Meta-RL variants (after 1 inner step)", ("meta", "meta-outer10", "meta-v1", "meta-parity", "meta-parity-a001")))
 
 
 def plot(data: dict[str, Any], out: Path) -> None:
