@@ -11,7 +11,9 @@ demo:
   task: unseen-heavy-night
   meta_agent: zoo:meta-urban
   pre_agent: zoo:pre-urban
-  show: [meta, pre]
+  # whose episodes the GIF shows: Pre-RL, the agent the shipped rule was selected for (Meta-RL was not
+  # scored by that selection); --set demo.show=[meta] shows Meta-RL
+  show: [pre, meta]
 sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 1}
 # The test-time rule: the one the rule selection chose, on the urban suite's validation tasks only (never the
 # unseen task below), for both Pre-RL and Rand-RL: `ppo2k-1e-4`, PPO on 2,000-step batches, lr 1e-4,

@@ -160,5 +160,5 @@ demo:
   meta_agent: zoo:meta-urban
   pre_agent: zoo:pre-urban
   show:
-  - meta
   - pre
+  - meta
