@@ -165,9 +165,8 @@ class Experiment:
                 dt = time.perf_counter() - t0
                 env_steps += stats.env_steps
                 wall += dt
-                values = stats.as_dict()
-                check = collapse_check([*history, values], rule)
-                history.append(values)
+                history.append(stats.as_dict())
+                check = collapse_check(history, rule)
                 self._log_iteration(phase, seed, it, env_steps, wall, stats,
                                     {"health/collapsed": float(check["collapsed"])})
                 if check["collapsed"] != collapsed:
