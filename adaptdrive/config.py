@@ -156,8 +156,9 @@ class PretrainConfig:
 
 
 #: The AdaptConfig keys that make up a test-time update rule (``adapt.method_rules`` and selections set only these).
-RULE_KEYS: tuple[str, ...] = ("rule", "steps_per_update", "optimizer", "lr", "critic_lr", "max_kl", "epochs",
-                              "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps", "optimizer_state")
+RULE_KEYS: tuple[str, ...] = ("rule", "steps_per_update", "optimizer", "lr", "critic_lr", "max_kl", "anchor_kl",
+                              "epochs", "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps",
+                              "optimizer_state")
 AdaptMethod = Literal["meta", "pre", "pre-ft", "pre-adam", "rand"]
 
 
@@ -177,6 +178,10 @@ class AdaptConfig:
                                       "one > 0)", ge=0)
     max_kl: float = field(0.0, doc="trust region of any rule: largest mean KL(pi_old || pi_new) on the batch per "
                                    "update, the policy step is shrunk to meet it (0: off; no default bound)", ge=0)
+    anchor_kl: float = field(0.0, doc="any rule: largest mean KL(pi_init || pi) on each batch between the "
+                                      "initialisation and the adapted policy; after every update the whole "
+                                      "displacement from the initialisation is shrunk to meet it, so adaptation "
+                                      "cannot drift far from what drove before (0: off)", ge=0)
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="nn-controller's optimizer (sgd: the inner-loop rule "
                                                          "itself); ppo always runs Adam")
     epochs: int = field(10, doc="ppo: passes over each batch", ge=1, le=100)

@@ -91,6 +91,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--steps", type=int, default=50000, help="adaptation env steps per unseen stream")
     ap.add_argument("--seen-steps", type=int, default=10000, help="adaptation env steps per seen stream")
     ap.add_argument("--episodes", type=int, default=20, help="mean-action episodes per evaluation point (>= 20)")
+    ap.add_argument("--select-episodes", type=int, default=0,
+                    help="mean-action episodes per selection point (default: --episodes)")
     ap.add_argument("--root", default=str(ROOT / "runs" / "adaptation"), help="run directories (default runs/adaptation)")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/adaptation[_quick].json)")
     ap.add_argument("--quick", action="store_true", help="every part at toy scale (a few minutes)")
@@ -103,6 +105,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.val_tasks = args.unseen_tasks = args.seen_tasks = 1
         args.select_steps = args.steps = args.seen_steps = 1000
         args.episodes = min(args.episodes, 2)
+        args.select_episodes = min(args.select_episodes, 2)
         if args.root == str(ROOT / "runs" / "adaptation"):
             args.root = str(ROOT / "runs" / "adaptation-quick")
     return args
@@ -252,7 +255,7 @@ def run_selection(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, g
     if finished(root, "select") and path.exists():
         return json.loads(path.read_text())
     pcfg = phase_config(cfg, "validation", args.val_tasks, args.select_steps,
-                        points(args.select_steps, args.quick, select=True), args.episodes)
+                        points(args.select_steps, args.quick, select=True), args.select_episodes or args.episodes)
     exp = pool.open(root, "select", pcfg)
     try:
         t0 = time.perf_counter()
@@ -454,7 +457,7 @@ def summarise(args: argparse.Namespace, grid: dict, wall: dict[str, float]) -> d
             "targets": targets(stats), "phases": phases,
             "wall_s": wall, "settings": {k: getattr(args, k) for k in (
                 "seeds", "select_seeds", "val_tasks", "unseen_tasks", "seen_tasks", "select_steps", "steps",
-                "seen_steps", "episodes", "pre", "meta", "rand_seed", "config", "tasks")}}
+                "seen_steps", "episodes", "select_episodes", "pre", "meta", "rand_seed", "config", "tasks")}}
 
 
 def run_phases(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, grid: dict, pool: Pool,

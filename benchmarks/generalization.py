@@ -281,15 +281,33 @@ def sweep(data: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def carry_previous(data: dict[str, Any], previous: Path) -> None:
+    """Keep the earlier results of methods that have no run under this root (run directories do not travel).
+
+    A method measured by an earlier invocation whose run directory is gone (another machine, another
+    root) keeps its curves from the JSON it wrote, marked ``"from_previous": {"date", "command"}``,
+    so one result file can hold seeds run in different sessions; a method with a run here is
+    always re-collected from it.
+    """
+    if not previous.exists():
+        return
+    old = json.loads(previous.read_text())
+    for m, c in old.get("methods", {}).items():
+        if m in data["methods"] and not data["methods"][m].get("curves") and c.get("curves"):
+            origin = c.get("from_previous") or {"date": old.get("date"), "command": old.get("command")}
+            data["methods"][m] = {**c, "from_previous": origin}
+
+
 def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> int:
     """Collect every method's evaluations into the JSON, the table and the figure."""
     data: dict[str, Any] = {"suite": args.tasks, "episodes_per_group": args.episodes, "groups": list(GROUPS),
                             "root": str(root), "this_invocation_wall_s": walls,
                             "methods": {m: {"budget": budget_of(m, args), "eval_every": eval_every(m, args),
                                             **group_curves(root, m)} for m in METHODS}}
+    name = "generalization_quick" if args.quick else "generalization"
+    carry_previous(data, RESULTS / f"{name}.json")
     data["sweep"] = sweep(data)
     data["table"] = table(data)
-    name = "generalization_quick" if args.quick else "generalization"
     path = write_result(name, data)
     plot(data, RESULTS / f"{name}.png")
     print(data["table"])

@@ -132,7 +132,8 @@ def test_adam_rules_first_step_by_hand(rule_name: str) -> None:
     AdaptConfig(optimizer="adam"),
     AdaptConfig(max_kl=0.01),
     AdaptConfig(rule="ppo", lr=1.0, critic_lr=1.0, epochs=3, minibatches=2, max_kl=0.01),
-], ids=["sgd", "adam", "sgd-kl", "ppo-kl"])
+    AdaptConfig(rule="ppo", lr=1.0, critic_lr=1.0, epochs=3, minibatches=2, anchor_kl=0.01),
+], ids=["sgd", "adam", "sgd-kl", "ppo-kl", "ppo-anchor"])
 def test_a_zero_step_size_leaves_the_parameters_bit_identical(cfg: AdaptConfig) -> None:
     nets, theta, phi, seg = tiny()
     cls = PPORule if cfg.rule == "ppo" else NNControllerRule
@@ -451,3 +452,29 @@ def test_cli_adapt_starts_from_the_checkpoints_adam_state(tmp_path: Path) -> Non
     assert main(argv) == 0
     stream = [r for r in load_rows(tmp_path / "ft") if r.get("kind") == "adapt-stream"][0]
     assert stream["method"] == "pre" and stream["rule"]["optimizer_state"] == "checkpoint" and stream["updates"] == 2
+
+
+@pytest.mark.parametrize("extra", [{"rule": "ppo", "epochs": 2, "minibatches": 2}, {}, {"optimizer": "adam"}],
+                         ids=["ppo", "sgd", "adam"])
+def test_the_anchor_bounds_the_drift_from_the_initialisation_over_all_updates(extra: dict) -> None:
+    from adaptdrive.learn.policy import gaussian_kl_of, policy_mean_log_std
+
+    nets, theta, phi, seg = tiny()
+    b = segment_tensors(seg, nets)
+    free = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05))
+    bound = 1e-4
+    anchored = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, anchor_kl=bound))
+
+    def drift(params: dict) -> float:
+        with torch.no_grad():
+            x = nets.to_input(b.obs)
+            return float(gaussian_kl_of(*policy_mean_log_std(nets, theta, x), *policy_mean_log_std(nets, params, x)))
+
+    for _ in range(4):
+        free.update(b)
+        info = anchored.update(b)
+        assert info is not None and info["anchor_kl"] <= bound + 1e-12
+        assert drift({k: v.detach() for k, v in anchored.theta.items()}) <= bound * (1 + 1e-6)
+    assert drift({k: v.detach() for k, v in free.theta.items()}) > 10 * bound  # without it the policy goes further
+    assert info["anchor_scale"] < 1.0
+    assert any(not torch.equal(anchored.theta[k].detach(), theta[k]) for k in theta)  # it still moves

@@ -230,7 +230,7 @@ def describe_rule(adapt: AdaptConfig, inner: InnerConfig) -> dict[str, Any]:
     """The rule as it runs: its name and every setting that matters to it, step sizes resolved (for run records)."""
     lr, critic_lr = step_sizes(adapt, inner)
     out: dict[str, Any] = {"rule": adapt.rule, "steps_per_update": adapt.steps_per_update, "lr": lr,
-                           "critic_lr": critic_lr, "max_kl": adapt.max_kl,
+                           "critic_lr": critic_lr, "max_kl": adapt.max_kl, "anchor_kl": adapt.anchor_kl,
                            "critic_warmup_steps": adapt.critic_warmup_steps}
     if adapt.rule == "ppo":
         out.update(optimizer="adam", epochs=adapt.epochs, minibatches=adapt.minibatches, clip_ratio=adapt.clip_ratio,
@@ -255,6 +255,8 @@ class UpdateRule:
         self.theta, self.phi = leaf_copies(theta), leaf_copies(phi)
         self.lr, self.critic_lr = float(lr), float(critic_lr)
         self.env_steps = 0
+        #: the initialisation, the centre of ``adapt.anchor_kl``
+        self.theta0 = {k: v.detach().clone() for k, v in theta.items()} if adapt.anchor_kl > 0 else None
 
     def update(self, batch: SegmentTensors, scale: float = 1.0) -> dict[str, float] | None:
         """Learn from one batch; None when it was not finite (parameters untouched).
@@ -278,6 +280,24 @@ class UpdateRule:
         with torch.no_grad():
             for k, v in self.theta.items():
                 v.copy_(new_t[k])
+
+
+    def _anchor(self, batch: SegmentTensors, info: dict[str, float] | None) -> dict[str, float] | None:
+        """Apply ``adapt.anchor_kl``: shrink theta - theta0 until mean KL(pi_theta0 || pi_theta) on the batch meets it.
+
+        The same shrink as the per-update trust region (:func:`trust_region_step`) with the
+        initialisation as the old policy: a bound on how far adaptation has taken the policy in
+        all, not on one step. Adds ``anchor_kl`` (the KL after the shrink) and ``anchor_scale`` to
+        ``info``; a None info (a rejected update) passes through.
+        """
+        if info is None or self.theta0 is None:
+            return info
+        new_t, info["anchor_kl"], info["anchor_scale"] = trust_region_step(
+            self.nets, self.theta0, {k: v.detach() for k, v in self.theta.items()}, batch.obs, self.adapt.anchor_kl)
+        with torch.no_grad():
+            for k, v in self.theta.items():
+                v.copy_(new_t[k])
+        return info
 
 
 def _adam_pair(theta: Params, phi: Params, lr: float, critic_lr: float,
@@ -318,8 +338,8 @@ class NNControllerRule(UpdateRule):
         """One step of eq. 5-8 on the batch (see :meth:`UpdateRule.update`)."""
         policy = self._policy_on(batch)
         if self.opts is None:
-            return self._sgd(batch, scale, policy)
-        return self._adam(self.opts, batch, scale, policy)
+            return self._anchor(batch, self._sgd(batch, scale, policy))
+        return self._anchor(batch, self._adam(self.opts, batch, scale, policy))
 
     def _sgd(self, batch: SegmentTensors, scale: float, policy: bool) -> dict[str, float] | None:
         """The functional step (:func:`~adaptdrive.learn.inner.inner_step`, the inner loop's own)."""
@@ -421,7 +441,7 @@ class PPORule(UpdateRule):
         info["grad_norm"] = float(np.mean(norms)) if norms else 0.0
         info["policy_step"] = float(policy)
         self._bound(before, batch, info)
-        return info
+        return self._anchor(batch, info)
 
     def _snapshot(self) -> tuple[Params, Params, dict, dict]:
         return ({k: v.detach().clone() for k, v in self.theta.items()},
@@ -450,7 +470,7 @@ def make_rule(nets: Networks, theta: Params, phi: Params, inner: InnerConfig, ad
         inner: the TD settings (gamma, n or GAE, normalisation, entropy, gradient clip) and, for
             the NN controller, the default step sizes alpha and omega.
         adapt: the rule's settings (``rule``, ``steps_per_update``, ``lr``, ``critic_lr``,
-            ``optimizer``, ``max_kl``, ``critic_warmup_steps``; for ``ppo`` also ``epochs``,
+            ``optimizer``, ``max_kl``, ``anchor_kl``, ``critic_warmup_steps``; for ``ppo`` also ``epochs``,
             ``minibatches``, ``clip_ratio``, ``target_kl``, ``optimizer_state``).
         seed: seeds the PPO rule's minibatch splits.
         opt_state: the checkpoint's (theta, phi) Adam states, used when ``adapt.optimizer_state``
