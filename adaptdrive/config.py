@@ -20,7 +20,7 @@ from adaptdrive.envs.base import EnvConfig
 from adaptdrive.errors import ConfigError
 from adaptdrive.schema import convert, field, from_dict, set_path, to_dict
 
-MetaVariant = Literal["second_order", "first_order", "head_only", "meta_sgd"]
+MetaVariant = Literal["second_order", "first_order", "head_only", "meta_sgd", "reptile"]
 
 
 @dataclass
@@ -81,7 +81,10 @@ class MetaConfig:
     beta: float = field(3e-4, doc="outer (meta) step size beta, Adam", gt=0, le=1)
     critic_lr: float = field(1e-3, doc="outer step size of the critic initialisation phi, Adam", gt=0, le=1)
     meta_batch: int = field(4, doc="tasks per meta-iteration", ge=1, le=1024)
-    variant: MetaVariant = field("second_order", doc="meta-gradient: second_order, first_order, head_only (ANIL), meta_sgd")
+    variant: MetaVariant = field("second_order", doc="meta-gradient: second_order, first_order, head_only (ANIL), "
+                                                     "meta_sgd, or reptile (Nichol et al. 2018: Adam steps along "
+                                                     "mean_i (theta - theta'_i) from the inner loop alone, no "
+                                                     "validation rollout, no outer loss; docs/meta.md)")
     dice: bool = field(False, doc="add the DiCE term for the pre-update sampling distribution")
     iterations: int = field(20, doc="meta-iterations (stops earlier at env_step_budget)", ge=0, le=10**7)
     env_step_budget: int = field(0, doc="stop after this many env steps (0: no budget, iterations only)", ge=0)
@@ -120,15 +123,27 @@ class MetaConfig:
     critic: Literal["meta", "regress"] = field(
         "meta", doc="outer update of phi: meta (the adapted critic's validation TD error through the inner step) "
                     "or regress (like Pre-RL's critic: regression of V_phi to value targets of phi computed once per "
-                    "iteration on all its data, pre-update and validation; docs/meta.md)")
+                    "iteration on all its data, pre-update and validation, or with variant reptile every inner batch; "
+                    "docs/meta.md)")
 
     def validate(self, path: str = "meta") -> None:
-        """Cross-field checks: a linear schedule needs a budget to decay over; outer_readapt: pass is first-order.
+        """Cross-field checks: a linear schedule needs a budget; outer_readapt: pass is first-order; reptile has no outer loss.
 
         Raises:
             ConfigError: naming the offending key.
         """
         path = path or "meta"
+        if self.variant == "reptile":
+            for key, bad, allowed in (("outer_steps", self.outer_steps != 1, "1"),
+                                      ("outer_minibatches", self.outer_minibatches != 1, "1"),
+                                      ("outer_readapt", self.outer_readapt != "step", "step"),
+                                      ("dice", self.dice, "false"),
+                                      ("pre_update_weight", self.pre_update_weight != 0, "0")):
+                if bad:
+                    raise ConfigError(f"{path}.{key}", getattr(self, key),
+                                      f"meta.variant: reptile takes one step per iteration along mean_i (theta - "
+                                      f"theta'_i), with no outer loss to re-adapt, correct or add to; allowed: "
+                                      f"{allowed} (or another meta.variant)")
         if self.outer_readapt == "pass" and (self.variant != "first_order" or self.dice):
             raise ConfigError(f"{path}.outer_readapt", self.outer_readapt,
                               "pass holds each inner update fixed, a constant only for meta.variant: first_order "

@@ -1,4 +1,4 @@
-"""Outer loop (eq. 9): MAML over a meta-batch of tasks, with four meta-gradient variants.
+"""Outer loop (eq. 9): MAML over a meta-batch of tasks, with four meta-gradient variants and Reptile.
 
 One meta-iteration on tasks T_1..T_M (:meth:`MetaLearner.iteration`):
 
@@ -25,6 +25,14 @@ Variants (``MetaConfig.variant``):
   value head; second-order through those, far cheaper than full second order.
 * ``meta_sgd``: Meta-SGD; a learned step size per parameter entry (initialised at alpha / omega)
   replaces alpha and omega, meta-trained by the same outer losses (second-order).
+* ``reptile``: Reptile (Nichol, Achiam & Schulman 2018), not a gradient of eq. 9: steps 2-3 are
+  skipped (no validation segment, no outer loss) and the outer step treats
+  g = mean_i (theta - theta'_i) (and mean_i (phi - phi'_i), or with ``meta.critic: regress`` the
+  regression on the inner rows) as the gradient for the same Adam steps, clipping and schedule
+  (:meth:`MetaLearner._reptile_step`). To first order it follows the inner losses' gradients
+  summed over the k steps plus a term that aligns the gradients of successive inner batches
+  (their sec. 5); it is not the gradient of R(theta'). With k = 1 it is joint training on the
+  pre-update segments.
 
 DiCE (``MetaConfig.dice``): the surrogate above ignores that theta also chose the pre-update
 segment. The DiCE-corrected objective adds, per task, (MB(S_i) - 1) * (R_i - b) with the magic
@@ -92,7 +100,7 @@ from adaptdrive.tasks import DrivingTask
 #: Stats of one meta-iteration (same fields as Pre-RL's).
 MetaStats = IterationStats
 
-VARIANTS = ("second_order", "first_order", "head_only", "meta_sgd")
+VARIANTS = ("second_order", "first_order", "head_only", "meta_sgd", "reptile")
 
 
 @dataclass
@@ -113,7 +121,7 @@ def variant_spec(nets: Networks, variant: str) -> VariantSpec:
     """
     if variant == "second_order":
         return VariantSpec(True, None, None, False)
-    if variant == "first_order":
+    if variant in ("first_order", "reptile"):  # reptile: first-order inner steps on every parameter
         return VariantSpec(False, None, None, False)
     if variant == "head_only":
         return VariantSpec(True, tuple(nets.head_keys), tuple(nets.value_head_keys), False)
@@ -211,12 +219,34 @@ def meta_gradient(nets: Networks, theta: Params, phi: Params, pre_batches: Seque
 
     Returns:
         ``{'loss': policy outer loss, 'critic_loss': ...}`` averaged over tasks.
+
+    Raises:
+        ConfigError: ``meta.variant: reptile``, which has no outer loss (:func:`reptile_direction`).
     """
+    if meta.variant == "reptile":
+        raise ConfigError("meta.variant", meta.variant, "has no meta-gradient of an outer loss; its direction is "
+                                                        "reptile_direction's; allowed: " + ", ".join(VARIANTS[:-1]))
     spec = variant_spec(nets, meta.variant)
     jobs = [(lambda tn, b=b: adapt_task(tn, theta, phi, [b] * inner.steps, inner, spec, lrs, value_lrs, meta.dice))
             for b in pre_batches]
     leaves = [*theta.values(), *(lrs or {}).values(), *phi.values(), *(value_lrs or {}).values()]
     return outer_backward(nets, leaves, jobs, val_batches, inner, meta.dice, threads=threads)
+
+
+def reptile_direction(theta: Params, phi: Params, adapted: Sequence[InnerResult]) -> tuple[Params, Params]:
+    """Reptile's outer direction (the "Reptile gradient"): mean_i (theta - theta'_i), mean_i (phi - phi'_i).
+
+    ``adapted`` holds each task's inner-loop result (theta'_i, phi'_i after its k inner steps from
+    theta, phi). Detached; handed to the outer optimizer as the gradient, so a plain SGD step at
+    beta would be theta + beta * mean_i (theta'_i - theta), the batched Reptile of Nichol et al.
+    (2018, Alg. 2); the learner steps Adam on it instead (:meth:`MetaLearner._reptile_step`).
+    """
+    m = len(adapted)
+    if not m:
+        raise ConfigError("tasks", [], "a Reptile step needs at least one adapted task")
+    d_theta = {k: sum(v.detach() - r.theta[k].detach() for r in adapted) / m for k, v in theta.items()}
+    d_phi = {k: sum(v.detach() - r.phi[k].detach() for r in adapted) / m for k, v in phi.items()}
+    return d_theta, d_phi
 
 
 def adapt_task(nets: Networks, theta: Params, phi: Params, batches: Sequence[SegmentTensors], inner: InnerConfig,
@@ -405,6 +435,7 @@ class MetaLearner(LearnerState):
             inner = testtime_inner(inner, meta, adapt)
         self.nets, self.inner, self.meta = nets, inner, meta
         self.spec = variant_spec(nets, meta.variant)
+        self.reptile = meta.variant == "reptile"
         self.envs_per_task = int(envs_per_task)
         self.theta, self.phi = nets.init_params(seed)
         self.lrs: Params = {}
@@ -466,7 +497,7 @@ class MetaLearner(LearnerState):
         results: list[InnerResult] = []
         batches: list[SegmentTensors] = []
         inner_info: dict[str, list[float]] = {"critic": [], "obj": [], "norm": []}
-        pre_summary = (0.0, None)
+        pre_summary = last_summary = (0.0, None)
         step_batches: list[list[SegmentTensors]] = []
         for step in range(k):
             if step == 0 or self.inner.fresh_data:
@@ -478,6 +509,7 @@ class MetaLearner(LearnerState):
                 self._record(stats, segs, "pre", step)
                 if step == 0:
                     pre_summary = segment_summary(segs)
+                last_summary = segment_summary(segs)
                 batches = [segment_tensors(s, self.nets) for s in segs]
             step_batches.append(batches)
             t0 = time.perf_counter()
@@ -497,25 +529,35 @@ class MetaLearner(LearnerState):
             stats.values = self._reject({"meta/loss": float("nan"), "critic/loss": float("nan")})
             self.iterations += 1
             return stats
-        t0 = time.perf_counter()
-        val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k], self.val_steps,
-                                 reset=not self.testtime)
-        stats.time_sample += time.perf_counter() - t0
-        self._record(stats, val_segs, "post", k)
-        post_summary = segment_summary(val_segs)
-        t0 = time.perf_counter()
-        val_batches = [segment_tensors(s, self.nets) for s in val_segs]
-        v = self._outer_steps(results, s_pre, step_batches, val_batches)
-        stats.time_outer += time.perf_counter() - t0
-        v.update({"meta/pre_adapt_return": pre_summary[0], "meta/post_adapt_return": post_summary[0],
+        post_summary: tuple[float, float | None] | None = None
+        if self.reptile:  # no validation segment: the outer step uses only the inner loop's result
+            t0 = time.perf_counter()
+            v = self._reptile_step(results, step_batches, inner_info)
+            stats.time_outer += time.perf_counter() - t0
+        else:
+            t0 = time.perf_counter()
+            val_segs = self._collect(sampler, [c[0] for c in current], tasks, seeds[k], self.val_steps,
+                                     reset=not self.testtime)
+            stats.time_sample += time.perf_counter() - t0
+            self._record(stats, val_segs, "post", k)
+            post_summary = segment_summary(val_segs)
+            t0 = time.perf_counter()
+            val_batches = [segment_tensors(s, self.nets) for s in val_segs]
+            v = self._outer_steps(results, s_pre, step_batches, val_batches)
+            stats.time_outer += time.perf_counter() - t0
+        v.update({"meta/pre_adapt_return": pre_summary[0],
                   "meta/inner_objective": float(np.mean(inner_info["obj"])),
                   "meta/inner_grad_norm": float(np.mean(inner_info["norm"])),
                   "critic/inner_loss": float(np.mean(inner_info["critic"])),
                   "meta/tasks": float(m)})
         if pre_summary[1] is not None:
             v["meta/pre_adapt_success"] = pre_summary[1]
-        if post_summary[1] is not None:
-            v["meta/post_adapt_success"] = post_summary[1]
+        if post_summary is not None:
+            v["meta/post_adapt_return"] = post_summary[0]
+            if post_summary[1] is not None:
+                v["meta/post_adapt_success"] = post_summary[1]
+        if k > 1 and self.inner.fresh_data:  # the last inner batch, collected by theta'_{k-1}
+            v["meta/last_inner_return"] = last_summary[0]
         if self.lrs:
             v["meta/inner_lr_mean"] = float(torch.cat([x.detach().reshape(-1) for x in self.lrs.values()]).mean())
         stats.values = v
@@ -613,6 +655,64 @@ class MetaLearner(LearnerState):
                 if v["meta/rejected"]:
                     return v
         v["meta/outer_updates"] = float(step)
+        return v
+
+    def _reptile_step(self, results: Sequence[InnerResult], step_batches: Sequence[Sequence[SegmentTensors]],
+                      inner_info: dict[str, list[float]]) -> dict[str, float]:
+        """``meta.variant: reptile``: one Adam step of theta along mean_i (theta - theta'_i) (:func:`reptile_direction`).
+
+        The direction goes into ``.grad`` and through :meth:`_step`: the same non-finite check,
+        clipping to ``meta.max_grad_norm``, schedule, backoff and Adam (beta; ``meta.critic_lr``)
+        as the gradient variants' outer steps. phi: ``meta.critic: meta`` steps along
+        mean_i (phi - phi'_i); ``regress`` along the gradient of the regression of V_phi to value
+        targets of phi (fixed, computed here) on every inner batch of every task (all the
+        iteration's rows: there is no validation segment), averaged over tasks; with a shared
+        encoder that regression does not reach theta's (Reptile's direction is theta's whole step).
+
+        There is no outer loss: ``meta/loss`` is minus the mean inner objective and
+        ``critic/loss`` the mean inner critic loss (``critic: meta``; the loss the direction
+        descends to first order, Nichol et al. 2018 sec. 5) or the regression loss;
+        ``critic/adapted_loss`` is the last inner step's critic loss (of phi'_{k-1} on its batch).
+        Logged besides: ``meta/reptile_step_norm`` (the norm of the step theta moved),
+        ``meta/reptile_task_step_norm`` (mean_i |theta'_i - theta|: ``meta/grad_norm``, the
+        direction's norm, is at most this, equal when the tasks agree) and, with ``critic: meta``,
+        ``critic/reptile_step_norm`` (|mean_i (phi - phi'_i)|).
+        """
+        m = len(results)
+        d_theta, d_phi = reptile_direction(self.theta, self.phi, results)
+        losses = {"loss": -float(np.mean(inner_info["obj"])), "critic_loss": float(np.mean(inner_info["critic"])),
+                  "adapted_critic_loss": float(np.mean([r.critic_loss for r in results]))}
+        self.opt_theta.zero_grad(set_to_none=True)
+        self.opt_phi.zero_grad(set_to_none=True)
+        for key, p in self.theta.items():
+            p.grad = d_theta[key].clone()
+        if self.meta.critic == "regress":
+            theta = {key: v.detach() for key, v in self.theta.items()}
+            batches = step_batches if self.inner.fresh_data else step_batches[:1]
+            total = None
+            for i in range(m):
+                with torch.no_grad():
+                    targets = torch.cat([td_errors(self.nets, self.phi, b[i], self.inner, theta)[0].reshape(-1)
+                                         for b in batches])
+                obs = torch.cat([b[i].obs for b in batches])
+                loss = critic_loss(targets - values(self.nets, self.phi, obs, theta)) / m
+                total = loss if total is None else total + loss
+            grads = torch.autograd.grad(total, list(self.phi.values()), allow_unused=True)
+            for p, g in zip(self.phi.values(), grads, strict=True):
+                p.grad = torch.zeros_like(p) if g is None else g
+            losses["critic_loss"] = float(total.detach())
+        else:
+            for key, p in self.phi.items():
+                p.grad = d_phi[key].clone()
+        before = {key: v.detach().clone() for key, v in self.theta.items()}
+        v = self._step(losses)
+        v["meta/reptile_task_step_norm"] = float(np.mean(
+            [global_norm([r.theta[key].detach() - before[key] for key in before]) for r in results]))
+        if self.meta.critic == "meta":
+            v["critic/reptile_step_norm"] = global_norm(list(d_phi.values()))
+        if not v["meta/rejected"]:
+            v["meta/reptile_step_norm"] = global_norm([self.theta[key].detach() - before[key] for key in before])
+            v["meta/outer_updates"] = 1.0
         return v
 
     def _held_updates(self, results: Sequence[InnerResult], step_batches: Sequence[Sequence[SegmentTensors]],

@@ -213,7 +213,8 @@ def _fig_few_shot(summary: Mapping[str, Any], path: Path) -> bool:
 
 # ---------------------------------------------------------------------------- training curves
 #: Return statistics of the training figure, in order of preference (the first tier a phase logs is drawn).
-_TRAIN_KEYS = ((("meta/post_adapt_return", "-"), ("meta/pre_adapt_return", "--")), (("train/return", "-"),),
+_TRAIN_KEYS = ((("meta/post_adapt_return", "-"), ("meta/last_inner_return", ":"), ("meta/pre_adapt_return", "--")),
+               (("train/return", "-"),),
                (("rollout/episode_reward", "-"),))
 
 
