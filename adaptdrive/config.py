@@ -121,7 +121,8 @@ class MetaConfig:
                  "theta, phi added to the outer loss (0: MAML's objective, which scores only the adapted policy on "
                  "the validation data; the pre-update data enter through the inner step; docs/meta.md)", ge=0, le=100)
     critic: Literal["meta", "regress"] = field(
-        "meta", doc="outer update of phi: meta (the adapted critic's validation TD error through the inner step) "
+        "meta", doc="outer update of phi: meta (the adapted critic's validation TD error through the inner step; "
+                    "with variant reptile the step along mean_i (phi - phi'_i)) "
                     "or regress (like Pre-RL's critic: regression of V_phi to value targets of phi computed once per "
                     "iteration on all its data, pre-update and validation, or with variant reptile every inner batch; "
                     "docs/meta.md)")
