@@ -9,7 +9,7 @@ from pathlib import Path
 import yaml
 
 from adaptdrive import demo
-from adaptdrive.config import load_config
+from adaptdrive.config import AdaptConfig, load_config
 from adaptdrive.tasks import DrivingTask
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +38,12 @@ def _render(overrides: list[str], results: dict) -> str:
 def test_shipped_rule_is_the_one_the_validation_selection_chose() -> None:
     chosen = json.loads((ROOT / demo.SELECTION["record"]).read_text())["chosen"]
     assert chosen["pre"]["label"] == chosen["rand"]["label"] == demo.SELECTION["label"]
-    assert demo.shipped_rule() == chosen["pre"]["rule"] == chosen["rand"]["rule"]
+    assert chosen["pre"]["rule"] == chosen["rand"]["rule"]
+    recorded, shipped = chosen["pre"]["rule"], demo.shipped_rule()
+    assert {k: shipped[k] for k in recorded} == recorded
+    # a rule key added after the selection ran (anchor_kl) is at its default, off, as the selection ran it
+    defaults = AdaptConfig().rule_dict()
+    assert all(shipped[k] == defaults[k] for k in shipped if k not in recorded)
     assert SHIPPED["adapt"]["eval_steps"] and not SHIPPED["adapt"].get("eval_at")
 
 
