@@ -364,8 +364,8 @@ def test_bad_family_file_exits_2_at_the_cli(tmp_path, capsys):
 def test_the_drawn_suite_has_its_groups_on_disjoint_pools():
     ts = load_taskset("drawn")
     assert (len(ts.seen), len(ts.heldout), len(ts.validation)) == (200, 100, 50) and len(ts.unseen) >= 8
-    assert set(ts.families) == {"seen", "heldout", "validation"}
-    pools = {g: {t.map.seed_range() for t in ts.group(g)} for g in ("seen", "heldout", "validation", "unseen")}
+    assert set(ts.families) == {"seen", "heldout", "validation", "sampled"} and len(ts.sampled) >= 8
+    pools = {g: {t.map.seed_range() for t in ts.group(g)} for g in ("seen", "heldout", "validation", "unseen", "sampled")}
     assert pools["seen"] == {(0, 999)} and all(len(p) == 1 for p in pools.values())
     assert all(t.map.pool.num_blocks == [1, 3] for _, t in ts.all_tasks())
     # unseen conditions lie outside the seen ranges

@@ -7,6 +7,8 @@
 #               generalisation alone
 #   unseen      11 conditions outside the seen ranges, on held-out maps (20000-20999)
 #   validation  50 conditions from the seen ranges, on maps of their own (30000-30999), for tuning
+#   sampled     12 conditions drawn from ranges outside the seen ones, on maps of their own
+#               (40000-40999): a second unseen distribution (issue 24)
 # Horizon: 2 steps per metre of the drawn route, at least 200, at most 1,600 (docs/tasks.md, "The
 # horizon rule"): 1.4x the IDM driver's 95th-percentile 1.32 steps per metre is 1.85.
 #
@@ -76,3 +78,25 @@ unseen:
   - {name: unseen-twitchy,     vehicle: {max_steering: 60, brake_force: 200}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
   - {name: unseen-light-fast,  vehicle: {mass: 750, engine_force: 1300}, traffic: {vehicle_density: 0.05}, map: *unseen_maps}
   - {name: unseen-night-rain-slippery, weather: {preset: night_rain}, vehicle: {tyre_friction: 0.6}, traffic: {vehicle_density: 0.1}, map: *unseen_maps}
+sampled:
+  # A second unseen distribution, drawn rather than listed (the paper run v4 adapts on it beside the
+  # listed unseen conditions). Every condition is outside the seen ranges in five ways at once -- denser
+  # traffic, lower tyre friction, a heavier car with more engine force and more steering -- under rain,
+  # fog, dusk or night, where each listed unseen condition changes one or two things; on held-out maps
+  # of its own (40000-40999, disjoint from every other pool). 2.5 steps per metre: the denser traffic
+  # slows the route (the listed dense condition needed 3 at density 0.2). Feasibility (`adaptdrive tasks
+  # check drawn --tasks sampled-000,... --observation state --retry-speed 20`) has NOT been measured yet.
+  # seed 15: the first seed in 1-40 whose first 8 draws (the 8 the paper run adapts on) have each of
+  # the four weathers twice (chosen on the drawn conditions only, nothing was driven).
+  family:
+    count: 12
+    seed: 15
+    base: {horizon_per_m: 2.5}
+    ranges:
+      traffic.vehicle_density: [0.13, 0.18]   # seen 0-0.12; unseen-dense 0.2
+      weather.preset: {choice: [rain, fog, dusk, night]}
+      vehicle.tyre_friction: [0.6, 0.72]      # seen 0.75-1.0; unseen-ice 0.4
+      vehicle.mass: [1500, 1800]              # seen 1000-1400; unseen-heavy 2200
+      vehicle.engine_force: [1000, 1200]      # seen 700-950; unseen-light-fast 1300 (with 750 kg)
+      vehicle.max_steering: [47, 55]          # seen 35-45; unseen-twitchy 60
+    pool: {seeds: [40000, 40999], num_blocks: [1, 3]}
