@@ -155,11 +155,67 @@ class PretrainConfig:
         "constant", doc="step sizes over the env-step budget: constant, or linear (decayed to 0 at the budget)")
 
 
+def _default_grid() -> dict[str, dict[str, Any]]:
+    import copy
+
+    from adaptdrive.selection import DEFAULT_GRID
+
+    return copy.deepcopy(DEFAULT_GRID)
+
+
+@dataclass
+class SelectConfig:
+    """compare: each method's test-time rule chosen on the validation tasks after the first seed's training, then frozen.
+
+    The selection (:meth:`adaptdrive.experiment.Experiment.select_rules`) runs every (method, grid
+    rule) on the first ``tasks`` validation conditions from the first seed's checkpoints, in the
+    child run directory ``<run>/select/``; its ``selection.json`` then gives every seed's
+    adaptation its rules, unchanged (as ``adapt.selection`` would).
+    """
+
+    grid: dict[str, dict[str, Any]] = field(
+        doc="the rules to choose from, {label: {rule keys}} (default: adaptdrive.selection.DEFAULT_GRID, 6 rules: "
+            "the NN controller and PPO fine-tuning)", factory=_default_grid)
+    tasks: int = field(4, doc="validation conditions the selection adapts on (the first N of the validation group)",
+                       ge=1, le=10000)
+    seeds: list[int] = field(doc="adaptation seeds of the selection's streams", factory=lambda: [0])
+    steps: int = field(10000, doc="adaptation env steps per selection stream", ge=1)
+    eval_steps: list[int] = field(doc="env-step points of the selection's mean-action evaluations (the success AUC "
+                                      "is over these points)", factory=lambda: [1000, 2000, 5000, 10000])
+    eval_episodes: int = field(2, doc="mean-action episodes per selection stream and point", ge=1, le=100)
+
+    def validate(self, path: str = "adapt.select") -> None:
+        """A non-empty grid of labelled rules, seeds, and evaluation points inside the streams.
+
+        Raises:
+            ConfigError: naming the offending key (the rule keys themselves are checked by
+                :meth:`AdaptConfig.validate`).
+        """
+        path = path or "adapt.select"
+        if not self.grid:
+            raise ConfigError(f"{path}.grid", self.grid, "must list at least one rule, {label: {rule keys}}")
+        for label in self.grid:
+            if not label or "@" in label:
+                raise ConfigError(f"{path}.grid.{label}", label, "a label is a non-empty name without '@' "
+                                                                "(streams are labelled method@rule)")
+        if not self.seeds or any(s < 0 for s in self.seeds) or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"{path}.seeds", self.seeds, "must be a non-empty list of distinct integers >= 0")
+        if not self.eval_steps:
+            raise ConfigError(f"{path}.eval_steps", self.eval_steps, "must list at least one point (the selection "
+                                                                    "scores mean-action evaluations)")
+        bad = [p for p in self.eval_steps if not 0 <= p <= self.steps]
+        if bad or len(set(self.eval_steps)) != len(self.eval_steps):
+            raise ConfigError(f"{path}.eval_steps", self.eval_steps,
+                              f"must be distinct points in [0, adapt.select.steps = {self.steps}]")
+
+
 #: The AdaptConfig keys that make up a test-time update rule (``adapt.method_rules`` and selections set only these).
 RULE_KEYS: tuple[str, ...] = ("rule", "steps_per_update", "optimizer", "lr", "critic_lr", "max_kl", "anchor_kl",
                               "epochs", "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps",
                               "optimizer_state")
 AdaptMethod = Literal["meta", "pre", "pre-ft", "pre-adam", "rand"]
+#: The methods ``adapt.select`` chooses rules for (the fixed-rule baselines pre-ft and pre-adam are not).
+SELECT_METHODS: tuple[str, ...] = ("meta", "pre", "rand")
 
 
 @dataclass
@@ -211,6 +267,12 @@ class AdaptConfig:
                                       "comparable across rules of different batch sizes; empty: none)", factory=list)
     eval_episodes: int = field(1, doc="mean-action evaluation episodes per stream at each evaluation point (each "
                                       "its own env and reset seed; >= 20 for the adaptation benchmark)", ge=1, le=100)
+    eval_stop: Literal["horizon", "episode"] = field(
+        "horizon", doc="how long an evaluation env runs: horizon (the longest horizon of the tasks evaluated "
+                       "together, resetting a car that ended early; its first episode counts) or episode (each "
+                       "round of envs stops when all its episodes have ended, learn/evaluate.py: "
+                       "evaluate_episodes; the same kind of episodes at a fraction of the cost where episodes "
+                       "end well before the horizon, e.g. the drawn suite's 1,600-step cap)")
     methods: list[AdaptMethod] = field(
         doc="initialisations compare adapts: meta, pre, rand; pre-ft (the Pre-RL policy with a fine-tuning rule: "
             "ppo unless adapt.method_rules['pre-ft'] says otherwise); pre-adam (the paper run's v3 baseline: "
@@ -224,6 +286,10 @@ class AdaptConfig:
         factory=dict)
     selection: str | None = field(None, doc="selection.json of a selection run on the validation tasks: its "
                                             "per-method rules replace the ones above, unchanged (None: none)")
+    select: SelectConfig | None = field(
+        None, doc="compare: choose each method's rule on the validation tasks after the first seed's training "
+                  "(in <run>/select/) and adapt every seed with it, frozen (None: off; {} : on with the defaults "
+                  "below)")
 
     def validate(self, path: str = "adapt") -> None:
         """Cross-field checks: one kind of evaluation point, per-method rules that name methods and rule keys.
@@ -240,6 +306,38 @@ class AdaptConfig:
                 raise ConfigError(f"{path}.method_rules.{method}", overrides,
                                   "unknown method; allowed: " + ", ".join(get_args(AdaptMethod)))
             self.with_rule(overrides, f"{path}.method_rules.{method}")
+        if self.select is not None:
+            self._validate_select(path)
+
+    def _validate_select(self, path: str) -> None:
+        """``adapt.select``: every grid rule a runnable rule, and nothing that the selection would silently override."""
+        where = f"{path}.select"
+        if self.selection:
+            raise ConfigError(f"{path}.selection", self.selection, "cannot be combined with adapt.select (which "
+                                                                   "writes its own selection.json); set one of them")
+        if self.method_rules:
+            raise ConfigError(f"{path}.method_rules", self.method_rules, "with adapt.select the selection sets every "
+                                                                         "rule key of every method; leave it empty")
+        fixed = [m for m in self.methods if m not in SELECT_METHODS]
+        if fixed:
+            raise ConfigError(f"{path}.methods", self.methods,
+                              f"with adapt.select every method takes its rule from the grid, so {', '.join(fixed)} "
+                              "(a fixed-rule baseline) has no place: Pre-RL with its selected PPO rule is the tuned "
+                              "fine-tuning baseline; allowed: " + ", ".join(SELECT_METHODS))
+        if "validation" in self.groups:
+            raise ConfigError(f"{path}.groups", self.groups, "with adapt.select the validation tasks choose the rules "
+                                                             "and are not evaluated; allowed: unseen, sampled, "
+                                                             "heldout, seen")
+        for label, keys in self.select.grid.items():
+            rule = self.with_rule(keys, f"{where}.grid.{label}")
+            if rule.rule == "ppo":
+                for key in ("lr", "critic_lr"):
+                    if getattr(rule, key) <= 0:
+                        raise ConfigError(f"{where}.grid.{label}.{key}", getattr(rule, key),
+                                          "a ppo rule needs a chosen step size > 0 (e.g. 1.0e-4 and 3.0e-4)")
+            if rule.optimizer_state == "checkpoint" and "rand" in self.methods:
+                raise ConfigError(f"{where}.grid.{label}.optimizer_state", "checkpoint",
+                                  "Rand-RL has no checkpoint optimiser state; allowed with rand: fresh")
 
     def with_rule(self, overrides: dict[str, Any], path: str = "adapt") -> "AdaptConfig":
         """This config with some rule keys (:data:`RULE_KEYS`) replaced, each type- and range-checked.

@@ -223,6 +223,9 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, str, Any]]:
             f.default_factory() if f.default_factory is not _MISSING else None  # type: ignore[misc]
         )
         rows.append((key, f.metadata.get("doc", ""), to_dict(default)))
+        optional = [a for a in get_args(tp) if a is not type(None)] if get_origin(tp) in (Union, types.UnionType) else []
+        if len(optional) == 1 and dataclasses.is_dataclass(optional[0]):  # an optional block: its keys when set
+            rows.extend(describe(optional[0], key + "."))
     return rows
 
 

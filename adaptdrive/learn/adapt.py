@@ -20,6 +20,9 @@ sizes), or with ``AdaptConfig.eval_at`` (e.g. ``[0, 1, 10, 50, 100, 500]``) when
 accepted updates does. Each point runs ``AdaptConfig.eval_episodes`` episodes, each in its own env
 with its own reset seed (a task that draws its scenario per episode gives distinct scenarios). A
 stream that ends below the last point is evaluated once more at the end (rows marked ``final``).
+With ``AdaptConfig.eval_stop: episode`` the evaluation envs run in rounds that stop when their
+episodes have ended (:func:`~adaptdrive.learn.evaluate.evaluate_episodes`) instead of for the
+tasks' whole horizon.
 
 :func:`few_shot_returns` is the MAML test protocol (return after 0, 1, ..., k inner steps).
 """
@@ -218,6 +221,7 @@ class _Evaluator:
         self.by_steps = bool(adapt.eval_steps)
         self.points = sorted(set(int(k) for k in (adapt.eval_steps or adapt.eval_at)))
         self.episodes = adapt.eval_episodes
+        self.until_episode_end = adapt.eval_stop == "episode"
         # one evaluation call per (point, stream) at most, plus the final ones
         self.seeds = derive_seeds(seed, (len(self.points) + 1) * max(1, len(self.tasks)))
         self.evaluated: list[set[int]] = [set() for _ in tasks]  # counts (updates or env steps) evaluated
@@ -247,11 +251,20 @@ class _Evaluator:
         labels = {i: lab for i, c in enumerate(counts) if (lab := self._due(i, c, final)) is not None}
         if not labels:
             return
-        from adaptdrive.learn.evaluate import evaluate_policy
+        from adaptdrive.learn.evaluate import evaluate_episodes, evaluate_policy
 
         due = list(labels)
-        rows = evaluate_policy(self.nets, [upds[i].theta for i in due], self.sampler, [self.tasks[i] for i in due],
-                               seed=self.seeds[self.calls], episodes=self.episodes)
+        if self.until_episode_end:  # adapt.eval_stop: episode -- each round of envs stops when its episodes end
+            runs = [i for i in due for _ in range(self.episodes)]
+            rows = evaluate_episodes(
+                lambda ix: make_act_fn(self.nets, [upds[runs[j]].theta for j in ix], deterministic=True),
+                self.sampler, [self.tasks[i] for i in runs], seed=self.seeds[self.calls])
+            for n, row in enumerate(rows):
+                row["repeat"] = n % self.episodes
+                del row["episode"]
+        else:
+            rows = evaluate_policy(self.nets, [upds[i].theta for i in due], self.sampler,
+                                   [self.tasks[i] for i in due], seed=self.seeds[self.calls], episodes=self.episodes)
         self.calls += 1
         # rows come task-major, ``episodes`` per due stream, in the order of ``due``
         for n, row in enumerate(rows):
