@@ -247,7 +247,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
 
             opt = {method: checkpoint_opt_state(load_checkpoint_file(args.checkpoint))}
         exp.adapt({method: (theta, phi)}, exp.cfg.seed, opt_states=opt)
-        report = exp.finish()
+        report = exp.finish([method])
     finally:
         exp.close()
     print(f"run directory: {exp.run.path}\nreport:        {report}")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import random
 import sys
 import time
@@ -27,7 +28,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config
-from adaptdrive.errors import UserError, WorkerError
+from adaptdrive.errors import ConfigError, UserError, WorkerError
 from adaptdrive.health import CollapseRule, collapse_check
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
 from adaptdrive.tasks import GROUPS, DrivingTask, TaskSet, distinct_draws, load_taskset
@@ -64,6 +65,8 @@ class Experiment:
     _sampler: Any = field(default=None, init=False)
     _eval_sampler: Any = field(default=None, init=False)
     _selection: dict[str, dict[str, Any]] | None = field(default=None, init=False)
+    #: selection.json of this run's own selection stage (``adapt.select``), once it exists.
+    selection_path: str | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         self.taskset = load_taskset(self.cfg.tasks)
@@ -425,11 +428,12 @@ class Experiment:
         return rule if chosen is None else rule.with_rule(chosen, f"adapt.selection[{method}]")
 
     def selection(self) -> dict[str, dict[str, Any]]:
-        """The rules ``adapt.selection`` chose per method ({} without one); read once."""
+        """The rules ``adapt.selection`` (or this run's own selection stage) chose per method ({} without one); read once."""
         if self._selection is None:
             from adaptdrive.selection import read_selection
 
-            self._selection = read_selection(self.cfg.adapt.selection) if self.cfg.adapt.selection else {}
+            path = self.cfg.adapt.selection or self.selection_path
+            self._selection = read_selection(path) if path else {}
         return self._selection
 
     def select_rules(self, inits: dict[str, tuple[dict, dict]], grid: dict[str, dict[str, Any]],
@@ -485,14 +489,109 @@ class Experiment:
         self.run.update_info(selection=str(path))
         return json.loads(path.read_text())
 
+    # ------------------------------------------------------------------ the selection stage of compare
+    def check_select(self) -> None:
+        """``adapt.select`` against the task set, before any simulator starts.
+
+        Raises:
+            UserError: the task set has fewer validation tasks than ``adapt.select.tasks``.
+        """
+        sel = self.cfg.adapt.select
+        if sel is None:
+            return
+        have = len(self.taskset.validation)
+        if have < sel.tasks:
+            raise UserError(f"adapt.select.tasks = {sel.tasks}: task set {self.taskset.name!r} has {have} validation "
+                            f"task(s); the selection runs on validation tasks only (set adapt.select.tasks <= {have} "
+                            "or add a 'validation:' group)")
+
+    def selection_config(self) -> ExperimentConfig:
+        """The config of the selection stage: validation tasks only, the ``adapt.select`` budget, no rule fixed."""
+        sel = self.cfg.adapt.select
+        assert sel is not None
+        a = dataclasses.replace(self.cfg.adapt, groups=["validation"], tasks_per_group=sel.tasks, seen_tasks=0,
+                                steps=sel.steps, eval_steps=list(sel.eval_steps), eval_at=[],
+                                eval_episodes=sel.eval_episodes, selection=None, select=None, method_rules={})
+        run = dataclasses.replace(self.cfg.run, root=str(self.run.path), name="select", tensorboard=False)
+        return dataclasses.replace(self.cfg, adapt=a, seeds=list(sel.seeds), run=run)
+
+    def run_selection(self, inits: dict[str, tuple[dict, dict]], seed: int) -> Path:
+        """Choose each method's rule on the validation tasks (``adapt.select``), in the child run ``<run>/select/``.
+
+        Runs :meth:`select_rules` from ``inits`` (the first seed's trained checkpoints: one
+        selection for every seed, cheaper than one per seed) with this run's samplers, in a run
+        directory of its own, so its rows never mix with the evaluation rows the report reads.
+        Resumable: a finished selection is read back, not rerun; a killed one continues its
+        streams (:meth:`adapt`'s stages, in the child's progress.json). Records the path of
+        ``selection.json`` in this run's run.json (``selection``); every later :meth:`adapt_rule`
+        reads it unchanged.
+
+        Returns:
+            The path of ``selection.json``.
+        """
+        path = self.run.path / "select" / "selection.json"
+        if "select" not in self.run.done_stages() or not path.is_file():
+            sel = self.cfg.adapt.select
+            assert sel is not None
+            cfg = self.selection_config()
+            folder = self.run.path / "select"
+            if (folder / "run.json").is_file():
+                run = RunDir.open(folder, tensorboard=False)
+            else:
+                if folder.exists():  # killed between creating it and writing its run.json: nothing to keep
+                    import shutil
+
+                    shutil.rmtree(folder)
+                run = RunDir.create(folder, config_yaml=dump_config(cfg), command=f"select (child of {self.run.path})",
+                                    seeds=list(sel.seeds), tensorboard=False)
+            child = Experiment(cfg, run, quiet=self.quiet)
+            child._sampler, child._eval_sampler = self.sampler, self.eval_sampler
+            self.say(f"selection on {sel.tasks} validation task(s) x {len(sel.seeds)} seed(s), {len(sel.grid)} rules, "
+                     f"from seed {seed}'s checkpoints: {run.path}")
+            try:
+                out = child.select_rules(inits, sel.grid, sel.seeds, opt_states=self._checkpoint_states(inits, seed))
+                child.run.update_info(finished=True, trained_seed=seed)
+                comp = (child.run.info().get("compute") or {}).get("adapt") or {}
+            finally:
+                child._sampler = child._eval_sampler = None
+                child.close()
+            info = self.run.info()
+            info.setdefault("compute", {})["select"] = {"wall_s": comp.get("wall_s", 0.0),
+                                                        "env_steps": comp.get("env_steps", 0)}
+            self.run.update_info(compute=info["compute"])
+            self.say("selection: " + ", ".join(f"{m} -> {c['label']}" for m, c in out["chosen"].items()))
+            self.run.mark_done("select")
+        self.run.update_info(selection=str(path), selection_trained_seed=seed)
+        self.selection_path, self._selection = str(path), None
+        return path
+
+    def _checkpoint_states(self, inits: dict[str, tuple[dict, dict]], seed: int) -> dict[str, tuple[dict, dict]]:
+        """The trained checkpoints' Adam states of ``inits``' methods, where a grid rule asks for them."""
+        sel = self.cfg.adapt.select
+        if sel is None or not any(r.get("optimizer_state") == "checkpoint" for r in sel.grid.values()):
+            return {}
+        out = {}
+        for m in inits:
+            if m in ("meta", "pre"):
+                state = checkpoint_opt_state(self.run.load_checkpoint("meta-train" if m == "meta" else "pretrain", seed))
+                if state is not None:
+                    out[m] = state
+        return out
+
     # ------------------------------------------------------------------ commands
     def compare(self) -> Path:
-        """Meta-train, pretrain on the same env-step budget, random init; adapt each of ``adapt.methods``; report."""
+        """Meta-train, pretrain on the same env-step budget, random init; adapt each of ``adapt.methods``; report.
+
+        With ``adapt.select``, the first seed's trained initialisations choose each method's rule on
+        the validation tasks (:meth:`run_selection`) before any adaptation, and every seed adapts
+        with those rules, frozen.
+        """
         from adaptdrive.learn.baselines import random_init
 
         methods = self.cfg.adapt.methods
         pre_methods = ("pre", "pre-adam", "pre-ft")
-        for seed in self.cfg.seeds:
+        self.check_select()
+        for i, seed in enumerate(self.cfg.seeds):
             inits: dict[str, tuple[dict, dict]] = {}
             if "meta" in methods:
                 theta_m, phi_m, steps = self.train("meta-train", seed)
@@ -507,6 +606,8 @@ class Experiment:
                 inits.update({m: (theta_p, phi_p) for m in pre_methods if m in methods})
             if "rand" in methods:
                 inits["rand"] = random_init(self.networks(seed), seed)
+            if self.cfg.adapt.select is not None and i == 0:
+                self.run_selection({m: inits[m] for m in methods}, seed)
             self.adapt({m: inits[m] for m in methods}, seed, opt_states=self._opt_states(methods, seed))
         return self.finish()
 
@@ -520,13 +621,20 @@ class Experiment:
                     out[m] = state
         return out
 
-    def finish(self) -> Path:
-        """Write the report and mark the run finished."""
+    def finish(self, methods: Sequence[str] | None = None) -> Path:
+        """Write the report and mark the run finished; run.json records the rule of each adapted method (``methods``, default ``adapt.methods``)."""
+        from adaptdrive.learn.rules import describe_rule
         from adaptdrive.report import build_report
 
-        self.run.update_info(finished=True, adapt_steps=self.cfg.adapt.steps,
-                             steps_per_update=self.cfg.adapt.steps_per_update,
-                             few_shot_updates=self.cfg.adapt.few_shot_updates)
+        rules = {m: self.adapt_rule(m) for m in (self.cfg.adapt.methods if methods is None else methods)}
+        try:
+            described = {m: describe_rule(r, self.cfg.inner) for m, r in rules.items()}
+        except ConfigError:  # a method this command did not adapt, whose rule is incomplete (a ppo rule's step sizes)
+            described = {}
+        # the finest batch of the methods' rules: the resolution of the report's curves
+        sps = math.gcd(*[r.steps_per_update for r in rules.values()]) if rules else self.cfg.adapt.steps_per_update
+        self.run.update_info(finished=True, adapt_steps=self.cfg.adapt.steps, steps_per_update=sps,
+                             few_shot_updates=self.cfg.adapt.few_shot_updates, rules=described)
         return build_report(self.run.path)
 
 
