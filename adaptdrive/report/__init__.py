@@ -48,6 +48,7 @@ from adaptdrive.report.load import (
     label,
     load_rows,
     load_run_info,
+    load_selection,
     ordered,
     read_run,
 )
@@ -101,6 +102,7 @@ def build_report(run_dir: str | Path, out_dir: str | Path | None = None) -> Path
     run_info, info_notes = load_run_info(run_dir)
     notes = [*notes, *info_notes]
     summary = summarize(rows, run_info)
+    summary["selection"] = load_selection(run_dir, run_info)
     summary["notes"] = notes
     out = Path(out_dir) if out_dir is not None else run_dir / "report"
     try:

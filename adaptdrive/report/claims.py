@@ -12,12 +12,15 @@ report says where the interval lies). Point estimates never decide.
   paired by seed; shown when its interval lies above 0.
 
 Both claims are decided on each unseen group a run adapted on: ``unseen`` (the task file's list)
-and ``sampled`` (a second unseen distribution drawn by ``adaptdrive tasks sample``).
+and ``sampled`` (a second unseen distribution, drawn); ``heldout`` (seen-range conditions on
+held-out maps) is reported beside them by the same rule, as map generalisation alone.
 
 Each claim is decided on the AUC of reward and reported, by the same rule, on the AUC of success
-(the success rate over the same window). ``holds`` is True (shown), False (not shown: the interval
-reaches 0) or None (not shown: no interval, fewer than two units to pair); ``verdict`` is "shown"
-or "not shown".
+(the success rate over the same window) and, where the run evaluated the streams' mean action
+(``adapt-eval`` rows), on the **success after k adaptation env steps** (or updates), one decision
+per point k (``success_at``). ``holds`` is True (shown), False (not shown: the interval reaches 0)
+or None (not shown: no interval, fewer than two units to pair); ``verdict`` is "shown" or "not
+shown".
 """
 
 from __future__ import annotations
@@ -33,6 +36,25 @@ RULE = ("shown only when the 95% t interval of the paired difference excludes 0 
 CLAIM_METRICS: tuple[tuple[str, str], ...] = (("reward", "auc"), ("success", "success_auc"))
 #: The baselines claim 1 compares Meta-RL with, in report order.
 BASELINES: tuple[str, ...] = ("pre", "rand", "pre-ft", "pre-adam")
+#: The groups both claims are decided on (the unseen ones), then the one reported beside them.
+UNSEEN_GROUPS: tuple[str, ...] = ("unseen", "sampled")
+CLAIM_GROUPS: tuple[str, ...] = (*UNSEEN_GROUPS, "heldout")
+#: {method: {group: {k: {(task, seed): value}}}}: each pair's mean-action success at point k.
+PairValues = Mapping[str, Mapping[str, Mapping[str, Mapping[tuple[str, int], float]]]]
+
+
+def point_key(k: str) -> int:
+    """Sort key of an evaluation point written as a string."""
+    return int(k)
+
+
+def seed_means(values: Mapping[tuple[str, int], float]) -> dict[int, float]:
+    """Per seed, the mean over its tasks of (task, seed) values."""
+    by: dict[int, list[float]] = {}
+    for (_, seed), v in values.items():
+        if v is not None and math.isfinite(v):
+            by.setdefault(int(seed), []).append(float(v))
+    return {s: sum(v) / len(v) for s, v in by.items()}
 
 
 def decide(diff: Mapping[str, Any]) -> bool | None:
@@ -73,12 +95,16 @@ def _band(stats: Mapping[str, Any]) -> list[float]:
     return [stats["lo"], stats["mean"], stats["hi"]]
 
 
-def claim1(table: Mapping[str, Mapping[str, Any]], group: str = "unseen") -> dict[str, Any] | None:
+def claim1(table: Mapping[str, Mapping[str, Any]], group: str = "unseen",
+           evals: PairValues | None = None) -> dict[str, Any] | None:
     """Meta-RL adapts faster on unseen tasks: Meta-RL - baseline AUC, paired by (task, seed), above 0.
 
     Args:
         table: ``{method: {group: {"pooled": stats, ...}}}`` as built by :func:`summarize`.
-        group: the unseen group it is decided on (``unseen`` or ``sampled``).
+        group: the unseen group it is decided on (``unseen`` or ``sampled``; ``heldout`` beside them).
+        evals: each pair's mean-action success per point k (:func:`~adaptdrive.report.summary.eval_pair_values`):
+            adds ``"success_at": {k: {"vs": {baseline: difference + "holds"}, "holds"}}``, one decision
+            per point that Meta-RL and a baseline share.
 
     Returns:
         None without Meta-RL or any baseline on unseen tasks; else ``{"rule", "unit", "decided_on",
@@ -103,11 +129,30 @@ def claim1(table: Mapping[str, Mapping[str, Any]], group: str = "unseen") -> dic
             diff = paired_difference(per["meta"], per[m])
             vs[m] = {**diff, "holds": decide(diff)}
         out[name] = {"vs": vs, "holds": combine([v["holds"] for v in vs.values()])}
+    at = _success_at_vs(evals or {}, group, others)
+    if at:
+        out["success_at"] = at
     out["holds"] = out["reward"]["holds"]
     out["verdict"] = verdict(out["holds"])
     if out["holds"] is None:
         out["reason"] = ("no confidence interval of the difference (fewer than 2 task-seed pairs that Meta-RL "
                          "shares with a baseline)")
+    return out
+
+
+def _success_at_vs(evals: PairValues, group: str, others: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Per point k: Meta-RL's mean-action success minus each baseline's, paired by (task, seed), and the rule on it."""
+    meta = (evals.get("meta") or {}).get(group) or {}
+    out: dict[str, dict[str, Any]] = {}
+    for k in sorted(meta, key=point_key):
+        vs = {}
+        for m in others:
+            base = ((evals.get(m) or {}).get(group) or {}).get(k)
+            if base is not None:
+                diff = paired_difference(meta[k], base)
+                vs[m] = {**diff, "holds": decide(diff)}
+        if vs:
+            out[k] = {"vs": vs, "holds": combine([v["holds"] for v in vs.values()])}
     return out
 
 
@@ -138,6 +183,13 @@ def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any], grou
         diff = paired_difference(pre.get(f"{key}_by_seed", {}), meta.get(f"{key}_by_seed", {}))
         out[name] = {"difference": diff, "meta_gap": meta.get(f"{key}_per_seed"),
                      "pre_gap": pre.get(f"{key}_per_seed"), "holds": decide(diff)}
+    at = {}
+    for k in sorted(set(meta.get("success_at") or {}) & set(pre.get("success_at") or {}), key=point_key):
+        m_at, p_at = meta["success_at"][k], pre["success_at"][k]
+        diff = paired_difference(p_at["by_seed"], m_at["by_seed"])
+        at[k] = {"difference": diff, "meta_gap": m_at["per_seed"], "pre_gap": p_at["per_seed"], "holds": decide(diff)}
+    if at:
+        out["success_at"] = at
     out["holds"] = out["reward"]["holds"]
     out["verdict"] = verdict(out["holds"])
     if out["holds"] is None:
@@ -145,13 +197,18 @@ def claim2(table: Mapping[str, Mapping[str, Any]], gaps: Mapping[str, Any], grou
     return out
 
 
-def generalization_gaps(table: Mapping[str, Mapping[str, Any]], group: str = "unseen") -> dict[str, Any]:
+def generalization_gaps(table: Mapping[str, Mapping[str, Any]], group: str = "unseen",
+                        evals: PairValues | None = None) -> dict[str, Any]:
     """Seen - ``group`` differences of reward AUC, success AUC and final success, pooled and per seed.
+
+    With ``evals`` (each pair's mean-action success per point k) also the drop of mean-action
+    success at every point both groups were evaluated at: per seed, the mean over the seed's seen
+    tasks minus the mean over its ``group`` tasks.
 
     Returns:
         ``{method: {"auc", "auc_by_seed": {seed: gap}, "auc_per_seed": mean and CI over seeds,
-        "success_auc", "success_auc_by_seed", "success_auc_per_seed", "final_success"}}`` for every
-        method run on both groups.
+        "success_auc", "success_auc_by_seed", "success_auc_per_seed", "final_success",
+        "success_at": {k: {"by_seed", "per_seed"}}}}`` for every method run on both groups.
     """
     out = {}
     for method, groups in table.items():
@@ -167,5 +224,13 @@ def generalization_gaps(table: Mapping[str, Mapping[str, Any]], group: str = "un
             gap.update({key: s["pooled"][key]["mean"] - u["pooled"][key]["mean"], f"{key}_by_seed": by_seed,
                         f"{key}_per_seed": mean_ci(by_seed.values())})
         gap["final_success"] = s["pooled"]["final_success"]["mean"] - u["pooled"]["final_success"]["mean"]
+        ev = (evals or {}).get(method) or {}
+        at = {}
+        for k in sorted(set(ev.get("seen") or {}) & set(ev.get(group) or {}), key=point_key):
+            s_seed, u_seed = seed_means(ev["seen"][k]), seed_means(ev[group][k])
+            by_seed = {sd: s_seed[sd] - u_seed[sd] for sd in sorted(set(s_seed) & set(u_seed))}
+            at[k] = {"by_seed": by_seed, "per_seed": mean_ci(by_seed.values())}
+        if at:
+            gap["success_at"] = at
         out[method] = gap
     return out

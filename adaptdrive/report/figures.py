@@ -2,6 +2,11 @@
 
 Every figure is titled with what it shows and the n behind it:
 
+* ``claim1_success.png`` (claim 1, the report's first figure): mean-action success against
+  adaptation env steps (or updates) per method, the mean over (task, seed) pairs with its 95 %
+  band, one panel per unseen group (and heldout beside them);
+* ``claim2_drop.png`` (claim 2): the seen - unseen drop per method, each unseen group a bar, with
+  95 % intervals over seeds: of the reward AUC and of mean-action success at the last point;
 * ``fig1_success.png``, ``fig1_reward.png``: adaptation curves, success rate and episode reward
   against adaptation env steps, each stream's rolling mean over its last W episodes
   (:func:`~adaptdrive.report.stats.rolling_curves`), the mean over (task, seed) pairs with a light
@@ -96,6 +101,103 @@ def _fig_adaptation(curves: Mapping[Key, Mapping[str, Any]], ylabel: str, scale:
         axes[0, 0].set_ylim(-2, 102)
     _suptitle(fig, title)
     fig.savefig(path, dpi=110)
+
+
+# ---------------------------------------------------------------------------- the two claims' figures
+#: The groups of the claims' figures: the unseen ones, then heldout beside them.
+CLAIM_GROUPS = ("unseen", "sampled", "heldout")
+
+
+def _points(cells: Mapping[str, Any]) -> list[str]:
+    return sorted((k for k in cells if k != "final"), key=int)
+
+
+def fig_claim1(summary: Mapping[str, Any], path: Path) -> bool:
+    """Claim 1: mean-action success vs adaptation env steps per method, one panel per unseen group; False without evaluations."""
+    evals = summary.get("evaluations") or {}
+    groups = [g for g in CLAIM_GROUPS if any(g in gs for gs in evals.values())]
+    if not groups:
+        return False
+    unit = "adaptation env steps" if summary.get("evaluation_unit") == "env_steps" else "test-time updates"
+    fig, axes = new_figure(len(groups), sharey=True)
+    for ax, group in zip(axes[0], groups, strict=True):
+        ns = set()
+        xs_all: list[float] = []
+        for method in ordered({m for m, gs in evals.items() if group in gs}, METHODS):
+            cells = evals[method][group]
+            ks = _points(cells)
+            xs = np.array([float(k) for k in ks])
+            mean = np.array([_num(cells[k]["success"].get("mean")) for k in ks]) * 100
+            lo = np.array([_num(cells[k]["success"].get("lo")) for k in ks]) * 100
+            hi = np.array([_num(cells[k]["success"].get("hi")) for k in ks]) * 100
+            n = max((int(cells[k]["success"].get("n") or 0) for k in ks), default=0)
+            ns.add(n)
+            xs_all += list(xs)
+            ax.plot(xs, mean, "o-", color=color(method), linewidth=1.8, markersize=4, label=f"{label(method)} (n={n})")
+            ok = np.isfinite(lo) & np.isfinite(hi)
+            if ok.any():
+                ax.fill_between(xs[ok], lo[ok], hi[ok], color=color(method), alpha=0.15, linewidth=0)
+        positive = [x for x in xs_all if x > 0]
+        if positive:
+            ax.set_xscale("symlog", linthresh=min(positive))
+        where = " (beside: held-out maps, seen-range conditions)" if group == "heldout" else ""
+        ax.set_title(f"{group} tasks{where}", fontsize=9)
+        ax.set_xlabel(unit)
+        ax.set_ylim(-2, 102)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, title="method (n = task-seed pairs)", title_fontsize=7)
+    axes[0, 0].set_ylabel("mean-action success (%)")
+    _suptitle(fig, f"Claim 1 (Meta-RL adapts faster): mean-action success after k {unit}, mean over (task, seed) "
+                   "pairs with 95 % intervals, per unseen group")
+    fig.savefig(path, dpi=110)
+    return True
+
+
+def fig_claim2(summary: Mapping[str, Any], path: Path) -> bool:
+    """Claim 2: the seen - unseen drop per method (bars per unseen group, 95 % intervals over seeds); False without it."""
+    gaps = summary.get("gaps_by_group") or {}
+    groups = [g for g in CLAIM_GROUPS if gaps.get(g)]
+    if not groups:
+        return False
+    methods = ordered({m for g in groups for m in gaps[g]}, METHODS)
+    common = None
+    for g in groups:
+        for m in gaps[g]:
+            ks = set(gaps[g][m].get("success_at") or {})
+            common = ks if common is None else common & ks
+    k_last = max(common, key=int) if common else None
+    unit = "env steps" if summary.get("evaluation_unit") == "env_steps" else "updates"
+    panels = [("reward AUC: seen − group", lambda gap: gap.get("auc_per_seed"), 1.0, "drop (reward)")]
+    if k_last is not None:
+        panels.append((f"mean-action success after {int(k_last):,} {unit}: seen − group",
+                       lambda gap: (gap.get("success_at") or {}).get(k_last, {}).get("per_seed"), 100.0,
+                       "drop (success, pts)"))
+    fig, axes = new_figure(len(panels), width=max(4.2, 1.3 * len(methods) + 1.5))
+    width = 0.8 / len(groups)
+    for ax, (title, get, scale, ylabel) in zip(axes[0], panels, strict=True):
+        for j, group in enumerate(groups):
+            x = np.arange(len(methods)) + (j - (len(groups) - 1) / 2) * width
+            vals = [get(gaps[group][m]) or {} if m in gaps[group] else {} for m in methods]
+            mean = np.array([_num(v.get("mean")) for v in vals]) * scale
+            lo = np.array([_num(v.get("lo")) for v in vals]) * scale
+            hi = np.array([_num(v.get("hi")) for v in vals]) * scale
+            err = np.nan_to_num(np.abs(np.vstack([mean - lo, hi - mean])), nan=0.0)
+            ax.bar(x, np.nan_to_num(mean), width * 0.95, color=GROUP_COLORS.get(group, "#999999"),
+                   label=f"seen − {group}", yerr=err, capsize=3, error_kw={"linewidth": 1, "ecolor": "#333333"})
+            for xi, v, top in zip(x, vals, np.nan_to_num(np.fmax(hi, mean)), strict=True):
+                if v.get("n"):
+                    ax.annotate(f"n={v['n']}", (xi, top), ha="center", va="bottom", fontsize=6,
+                                xytext=(0, 2), textcoords="offset points")
+        ax.axhline(0, color="#333333", linewidth=0.8)
+        ax.set_xticks(np.arange(len(methods)), [label(m) for m in methods], fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.set_title(title, fontsize=9)
+        ax.grid(alpha=0.3, axis="y")
+        ax.legend(fontsize=7)
+    _suptitle(fig, "Claim 2 (Meta-RL loses less from seen to unseen): the seen − unseen drop per method, mean over "
+                   "seeds of each seed's drop, 95 % intervals over seeds (n = seeds)")
+    fig.savefig(path, dpi=110)
+    return True
 
 
 # ---------------------------------------------------------------------------- seen vs unseen bars
@@ -350,6 +452,13 @@ def make_figures(rows: Sequence[Mapping[str, Any]], summary: Mapping[str, Any], 
     kw = {"grid_step": cfg["plot_grid_step"], "max_steps": cfg["adapt_steps"]}
     made = {}
     n_pairs = _pairs_text(summary)
+    unit = "adaptation env steps" if summary.get("evaluation_unit") == "env_steps" else "test-time updates"
+    if fig_claim1(summary, out / "claim1_success.png"):
+        made["claim1_success.png"] = (f"Claim 1: mean-action success after k {unit} per method and unseen group, "
+                                      "mean over (task, seed) pairs with 95 % intervals")
+    if fig_claim2(summary, out / "claim2_drop.png"):
+        made["claim2_drop.png"] = ("Claim 2: seen − unseen drop per method (reward AUC; mean-action success at the "
+                                   "last point), 95 % intervals over seeds")
     for name, metric, ylabel, scale, what in (("fig1_success.png", "success", "success rate (%)", 100.0, "Success rate"),
                                               ("fig1_reward.png", "reward", "episode reward", 1.0, "Episode reward")):
         curves = rolling_curves(rows, metric=metric, **kw)
@@ -388,6 +497,10 @@ def figures_from_results(summary: Mapping[str, Any], out: Path) -> dict[str, str
     """
     made = {}
     n_pairs = _pairs_text(summary)
+    if fig_claim1(summary, out / "claim1_success.png"):
+        made["claim1_success.png"] = "Claim 1: mean-action success after k adaptation steps per method and unseen group"
+    if fig_claim2(summary, out / "claim2_drop.png"):
+        made["claim2_drop.png"] = "Claim 2: seen − unseen drop per method, 95 % intervals over seeds"
     for name, key, ylabel, scale, what in (("fig1_success.png", "success_curve", "success rate (%)", 100.0,
                                             "Success rate"),
                                            ("fig1_reward.png", "curve", "episode reward", 1.0, "Episode reward")):

@@ -157,3 +157,26 @@ def ordered(items: Iterable[str], canonical: Sequence[str]) -> list[str]:
 def label(method: str) -> str:
     """Display label of a method ("Meta-RL", ...; unknown methods keep their name)."""
     return LABELS.get(method, method)
+
+
+def load_selection(run_dir: str | Path, run_info: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The selection a compare run chose its rules by (``<run>/select/selection.json``, else run.json's ``selection``).
+
+    Returns:
+        ``{"path", "chosen", "scores", "grid", "tasks", "seeds", "budget", "trained_seed"}``, or
+        None when the run has no selection (or its file is gone or unreadable).
+    """
+    candidates = [Path(run_dir) / "select" / "selection.json"]
+    if run_info.get("selection"):
+        candidates.append(Path(str(run_info["selection"])))
+    for path in candidates:
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+            continue
+        if isinstance(data, dict) and isinstance(data.get("chosen"), dict):
+            rel = path.relative_to(run_dir) if path.is_relative_to(run_dir) else path
+            return {"path": str(rel), **{k: data.get(k) for k in ("chosen", "scores", "grid", "tasks", "seeds",
+                                                                   "budget")},
+                    "trained_seed": run_info.get("selection_trained_seed")}
+    return None

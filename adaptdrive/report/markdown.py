@@ -58,15 +58,39 @@ def _md_header(summary: Mapping[str, Any], run_dir: Path, notes: Sequence[str]) 
         lines.append("- Machine: " + (", ".join(f"{k}={v}" for k, v in m.items()) if isinstance(m, Mapping) else str(m)))
     if run.get("git_commit"):
         lines.append(f"- Git commit: `{run['git_commit']}`")
-    lines.append(f"- Adaptation: {cfg['adapt_steps']:,} env steps per task, {cfg['steps_per_update']} env steps "
-                 f"per update ({cfg['adapt_steps'] // cfg['steps_per_update']:,} updates); largest env_steps logged "
-                 f"{cfg['max_env_steps_seen']:,}")
+    rules = summary.get("rules") or {}
+    batches = {int(r.get("steps_per_update") or 0) for r in rules.values()}
+    if len(batches) > 1:  # the methods' rules differ: an update is not one amount of experience
+        lines.append(f"- Adaptation: {cfg['adapt_steps']:,} env steps per task, each method with its own rule "
+                     "(below); largest env_steps logged " f"{cfg['max_env_steps_seen']:,}")
+    else:
+        lines.append(f"- Adaptation: {cfg['adapt_steps']:,} env steps per task, {cfg['steps_per_update']} env steps "
+                     f"per update ({cfg['adapt_steps'] // cfg['steps_per_update']:,} updates); largest env_steps "
+                     f"logged {cfg['max_env_steps_seen']:,}")
+    if rules:
+        lines.append("- Rules: " + "; ".join(f"{label(m)} {_rule_text(r)}" for m, r in rules.items()
+                                             if m in summary["methods"]))
+    bad = summary.get("collapsed") or []
+    lines.append("- Collapsed training seeds (adaptdrive/health.py; run.json `collapsed` and the iteration rows): "
+                 + ("; ".join(f"**{c['phase']} seed {c['seed']}** ({c['reason']}; {c['source']})" for c in bad)
+                    if bad else "none"))
     lines.append(f"- Methods: {', '.join(label(m) for m in summary['methods'])}; groups: "
                  f"{', '.join(summary['groups'])}")
     lines += [f"- Note: {n}" for n in notes]
     lines.append("- Statistics are per (task, seed) pair, then mean over pairs; ± is the 95% Student-t "
                  "confidence half-width over pairs (none with a single pair).")
     return lines + [""]
+
+
+def _rule_text(r: Mapping[str, Any]) -> str:
+    """'ppo, 2,000 steps per update, lr 0.0001 / 0.0003' of a run.json rule record."""
+    text = f"{r.get('rule')}, {int(r.get('steps_per_update') or 0):,} steps per update"
+    if r.get("lr") is not None and r.get("critic_lr") is not None:
+        text += f", lr {float(r['lr']):g} / {float(r['critic_lr']):g}"
+    extra = [f"{k} {r[k]:g}" for k in ("max_kl", "anchor_kl") if isinstance(r.get(k), (int, float)) and r[k]]
+    if r.get("critic_warmup_steps"):
+        extra.append(f"critic warm-up {int(r['critic_warmup_steps']):,}")
+    return text + (f" ({', '.join(extra)})" if extra else "")
 
 
 def _fmt_diff(diff: Mapping[str, Any], unit_name: str, scale: float = 1.0, unit: str = "") -> str:
@@ -125,6 +149,7 @@ def _claim1_md(summary: Mapping[str, Any], c1: Mapping[str, Any] | None, group: 
                      f"no {group}-task adaptation of {' / '.join(lacking)} in this run (needs Meta-RL and at least "
                      "one baseline).", per_metric)
     if c1 is not None:
+        text += _success_at_sentence(c1.get("success_at") or {}, _unit_word(summary))
         bands = [f"{label(m)} {_fmt_band(c1['meta_auc_unseen' if m == 'meta' else m])}"
                  for m in ["meta", *c1["compared_with"]]]
         text += f" {group.capitalize()} reward AUC per method, mean [95% CI]: " + "; ".join(bands) + "."
@@ -133,9 +158,37 @@ def _claim1_md(summary: Mapping[str, Any], c1: Mapping[str, Any] | None, group: 
     return text
 
 
+def _unit_word(summary: Mapping[str, Any]) -> str:
+    return "env steps" if summary.get("evaluation_unit") == "env_steps" else "updates"
+
+
 def _on(group: str) -> str:
-    """The title suffix of a claim decided on the second unseen distribution."""
+    """The title suffix of a claim decided on the second unseen distribution, or reported beside the unseen groups."""
+    if group == "heldout":
+        return " — beside them, on held-out maps with seen-range conditions (map generalisation, not an unseen group)"
     return " — on the sampled unseen tasks" if group == "sampled" else ""
+
+
+def _ks(ks: Sequence[str], unit: str) -> str:
+    return ", ".join(f"{int(k):,}" for k in ks) + f" {unit}"
+
+
+def _success_at_sentence(at: Mapping[str, Mapping[str, Any]], unit: str, what: str = "mean-action success") -> str:
+    """The claim's decisions on mean-action success after k env steps (or updates), one per k, in words."""
+    if not at:
+        return ""
+    shown = [k for k, c in at.items() if c["holds"] is True]
+    reach = [k for k, c in at.items() if c["holds"] is False]
+    none = [k for k, c in at.items() if c["holds"] is None]
+    parts = []
+    if shown:
+        parts.append(f"**shown** after {_ks(shown, unit)}")
+    if reach:
+        parts.append(f"not shown after {_ks(reach, unit)} (the interval reaches 0)")
+    if none:
+        parts.append(f"not shown after {_ks(none, unit)} (no interval: fewer than 2 units to pair)")
+    return (f" On {what} after k adaptation {unit} (same rule, one decision per k; 0 is before "
+            "adaptation; each difference in the table *Claims by metric*): " + "; ".join(parts) + ".")
 
 
 def _claim2_md(summary: Mapping[str, Any], c2: Mapping[str, Any] | None, group: str = "unseen") -> str:
@@ -153,22 +206,109 @@ def _claim2_md(summary: Mapping[str, Any], c2: Mapping[str, Any] | None, group: 
                      f"it needs Meta-RL and Pre-RL on both seen and {group} tasks (this run has "
                      f"{'; '.join(have) or 'neither'}).", per_metric)
     if c2 is not None:
+        text += _success_at_sentence(c2.get("success_at") or {}, _unit_word(summary),
+                                     f"Pre-RL's seen − {group} drop of mean-action success minus Meta-RL's")
         text += (f" Final success-rate gap Meta-RL {_fmt(c2['meta_final_success_gap'] * 100, 1)} pts vs Pre-RL "
                  f"{_fmt(c2['pre_final_success_gap'] * 100, 1)} pts.")
     return text
 
 
+#: The claims of each group, in report order: (results key suffix, group).
+_CLAIM_GROUPS = (("", "unseen"), ("_sampled", "sampled"), ("_heldout", "heldout"))
+
+
 def _claims_md(summary: Mapping[str, Any]) -> list[str]:
     claims = summary["claims"]
-    return ["## Claims", "",
-            "One rule for both claims: a claim is **shown** only when the 95% Student-t interval of the paired "
-            "difference it rests on excludes 0 in the claimed direction (above 0), otherwise it is **not shown**; "
-            "a point estimate never decides. Each claim is decided on the reward AUC and reported on the "
-            "success AUC by the same rule.", "",
-            _claim1_md(summary, claims.get("claim1")), _claim2_md(summary, claims.get("claim2")),
-            *([_claim1_md(summary, claims.get("claim1_sampled"), "sampled"),
-               _claim2_md(summary, claims.get("claim2_sampled"), "sampled")]
-              if "sampled" in summary["groups"] else []), ""]
+    lines = ["## Claims", "",
+             "One rule for both claims: a claim is **shown** only when the 95% Student-t interval of the paired "
+             "difference it rests on excludes 0 in the claimed direction (above 0), otherwise it is **not shown**; "
+             "a point estimate never decides. Each claim is decided on the reward AUC and reported, by the same "
+             "rule, on the success AUC and on the mean-action success after k adaptation "
+             f"{_unit_word(summary)}. It is decided on every unseen group the run adapted on (unseen, sampled); "
+             "held-out maps with seen-range conditions are reported beside them.", ""]
+    for suffix, group in _CLAIM_GROUPS:
+        if group == "unseen" or group in summary["groups"]:
+            lines += [_claim1_md(summary, claims.get(f"claim1{suffix}"), group),
+                      _claim2_md(summary, claims.get(f"claim2{suffix}"), group)]
+    return lines + [""] + _claims_table_md(summary)
+
+
+def _verdict_cell(holds: bool | None) -> str:
+    if holds is True:
+        return "**shown**"
+    return "not shown: no interval" if holds is None else "not shown: the interval reaches 0"
+
+
+def _claims_table_md(summary: Mapping[str, Any]) -> list[str]:
+    """Every decision of both claims: one row per (claim, group, metric), each difference with its n."""
+    claims = summary["claims"]
+    unit = _unit_word(summary)
+    body = []
+    for suffix, group in _CLAIM_GROUPS:
+        c1, c2 = claims.get(f"claim1{suffix}"), claims.get(f"claim2{suffix}")
+        metrics: list[tuple[str, str, float, str]] = [("reward", "reward AUC", 1.0, ""),
+                                                      ("success", "success AUC", 100.0, " pts")]
+        if c1 is not None:
+            rows = [(what, c1[name], scale, u) for name, what, scale, u in metrics if name in c1]
+            rows += [(f"success after {int(k):,} {unit}", c, 100.0, " pts")
+                     for k, c in (c1.get("success_at") or {}).items()]
+            for what, c, scale, u in rows:
+                cell = "; ".join(f"vs {label(m)} {_fmt_diff(d, 'pairs', scale, u)}" for m, d in c["vs"].items())
+                body.append(["1 (Meta-RL − baseline)", group, what, cell, _verdict_cell(c["holds"])])
+        if c2 is not None:
+            rows = [(what, c2[name], scale, u) for name, what, scale, u in metrics if name in c2]
+            rows += [(f"success after {int(k):,} {unit}", c, 100.0, " pts")
+                     for k, c in (c2.get("success_at") or {}).items()]
+            for what, c, scale, u in rows:
+                body.append(["2 (Pre-RL's drop − Meta-RL's)", group, f"seen − {group} {what}",
+                             _fmt_diff(c["difference"], "seeds", scale, u), _verdict_cell(c["holds"])])
+    if not body:
+        return []
+    return (["### Claims by metric", "",
+             "Claim 1: Meta-RL minus each baseline, paired by (task, seed); claim 2: Pre-RL's seen − group drop "
+             "minus Meta-RL's, paired by seed; mean [95% interval], n units. Success differences in percentage "
+             "points.", ""]
+            + _table(["Claim", "Group", "Metric", "Difference", "Verdict"], body) + [""])
+
+
+def _selection_md(summary: Mapping[str, Any]) -> list[str]:
+    """The rules each method adapted with, as the validation selection chose them, and the grid's scores."""
+    sel = summary.get("selection")
+    if not sel:
+        return []
+    budget = sel.get("budget") or {}
+    chosen = sel.get("chosen") or {}
+    scores = sel.get("scores") or {}
+    pts = ", ".join(f"{int(p):,}" for p in budget.get("eval_steps") or [])
+    trained = sel.get("trained_seed")
+    lines = ["## Test-time rules, chosen on the validation tasks", "",
+             f"Each method adapts with the rule the selection chose for it on the validation tasks only "
+             f"({len(sel.get('tasks') or [])}: {', '.join(sel.get('tasks') or [])}; seeds "
+             f"{', '.join(str(x) for x in sel.get('seeds') or [])}; {int(budget.get('steps') or 0):,} env steps per "
+             f"stream, mean-action success at {pts} env steps, {budget.get('eval_episodes', '?')} episode(s) per "
+             "point)" + (f", from seed {trained}'s trained checkpoints (one selection for every seed)"
+                         if trained is not None else "")
+             + ", then frozen for every seed and group; the choice is the highest success AUC, ties broken by the "
+             f"route-completion AUC, then grid order (`{sel.get('path', 'selection.json')}`). Pre-RL with its "
+             "selected rule is the tuned fine-tuning baseline: the grid's PPO rules fine-tune the Pre-RL policy "
+             "with its own update at several step sizes and batch sizes.", ""]
+    body = []
+    for m in ordered(chosen, METHODS):
+        c = chosen[m]
+        r = c.get("rule") or {}
+        sc = (scores.get(m) or {}).get(c.get("label")) or {}
+        keys = (f"{r.get('rule')}, {int(r.get('steps_per_update') or 0):,} steps per update, lr {r.get('lr'):g} / "
+                f"{r.get('critic_lr'):g}" if r.get("lr") is not None and r.get("critic_lr") is not None else str(r))
+        body.append([label(m), f"`{c.get('label')}`", keys, _fmt(sc.get("auc"), 3), _fmt(sc.get("route_auc"), 3)])
+    lines += _table(["Method", "Chosen rule", "Rule", "Success AUC (validation)", "Route AUC (validation)"], body) + [""]
+    rules = list(sel.get("grid") or {})
+    if rules and scores:
+        lines += ["Every grid rule's validation success AUC / route-completion AUC:", ""]
+        lines += _table(["Method", *[f"`{r}`" for r in rules]],
+                        [[label(m), *[f"{_fmt((scores[m].get(r) or {}).get('auc'), 3)} / "
+                                      f"{_fmt((scores[m].get(r) or {}).get('route_auc'), 3)}" for r in rules]]
+                         for m in ordered(scores, METHODS)]) + [""]
+    return lines
 
 
 def _results_md(summary: Mapping[str, Any]) -> list[str]:
@@ -190,11 +330,16 @@ def _results_md(summary: Mapping[str, Any]) -> list[str]:
     partial = sum(st["pooled"]["auc"]["partial_pairs"] for gs in summary["adaptation"].values() for st in gs.values())
     if partial:
         lines += [f"Note: {partial} pair(s) stopped before the AUC window ended; their AUC covers what they ran.", ""]
-    lines += ["Success rate after k updates (first episode starting at or after k updates):", ""]
-    lines += _table(["Method", "Group", *[f"k={k}" for k in SUCCESS_AFTER]],
-                    [[label(m), g, *[_fmt_ci(st["pooled"]["success_after_updates"][k], 100, 0, "%")
-                                     for k in SUCCESS_AFTER]]
-                     for m, gs in summary["adaptation"].items() for g, st in gs.items()]) + [""]
+    if _by_steps(summary):
+        lines += ["(No table of success after k updates: the run evaluated in env steps, and the methods' rules "
+                  "may update on batches of different sizes, so k updates is not one amount of experience; the "
+                  "few-shot table below is in env steps.)", ""]
+    else:
+        lines += ["Success rate after k updates (first episode starting at or after k updates):", ""]
+        lines += _table(["Method", "Group", *[f"k={k}" for k in SUCCESS_AFTER]],
+                        [[label(m), g, *[_fmt_ci(st["pooled"]["success_after_updates"][k], 100, 0, "%")
+                                         for k in SUCCESS_AFTER]]
+                         for m, gs in summary["adaptation"].items() for g, st in gs.items()]) + [""]
     lines += ["Per seed:", ""]
     lines += _table(["Method", "Group", "Seed", "Tasks", "Reward AUC", "Success AUC", "Success rate",
                      "Final success"],
@@ -225,7 +370,43 @@ def _gap_md(summary: Mapping[str, Any]) -> list[str]:
          "Final success seen", "Final success unseen", "Final success gap"], body) + [""]
 
 
+def _by_steps(summary: Mapping[str, Any]) -> bool:
+    """Whether the run evaluated the streams' mean action at env-step points (``adapt.eval_steps``)."""
+    return summary.get("evaluation_unit") == "env_steps" and bool(summary.get("evaluations"))
+
+
+def _few_shot_steps_md(summary: Mapping[str, Any]) -> list[str]:
+    """The few-shot table in adaptation env steps (mean-action evaluations), pooled and per seed."""
+    evals = summary["evaluations"]
+    ks = sorted({k for gs in evals.values() for cells in gs.values() for k in cells}, key=eval_point_key)
+    body = []
+    for m, groups in evals.items():
+        for g, cells in groups.items():
+            body.append([label(m), g, *[(f"{_fmt_ci(cells[k]['success'], 100, 0, '%')} / "
+                                         f"{_fmt((cells[k].get('reward') or {}).get('mean'), 1)} "
+                                         f"(n={(cells[k]['success'] or {}).get('n', 0)})") if k in cells else "–"
+                                        for k in ks]])
+    head = [f"{int(k):,}" if k != "final" else "final" for k in ks]
+    lines = ["## Few-shot adaptation in env steps", "",
+             "Mean-action success [95% interval] / mean episode reward of the evaluation episodes (separate envs; "
+             "the stream goes on undisturbed) after k env steps of adaptation, over (task, seed) pairs (n = pairs; "
+             "each pair's value is the mean of its episodes at that point); 0 is before adaptation; 'final' is a "
+             "stream's last policy when it ended short of the largest k.", ""]
+    lines += _table(["Method", "Group", *head], body) + [""]
+    per_seed = summary.get("evaluations_per_seed") or {}
+    if per_seed:
+        pks = sorted({k for gs in per_seed.values() for ss in gs.values() for cells in ss.values() for k in cells},
+                     key=eval_point_key)
+        rows = [[label(m), g, seed, *[_fmt_ci(cells.get(k), 100, 0, "%") if k in cells else "–" for k in pks]]
+                for m, gs in per_seed.items() for g, ss in gs.items() for seed, cells in ss.items()]
+        lines += ["Per seed (mean over the seed's tasks, 95% interval over them):", ""]
+        lines += _table(["Method", "Group", "Seed", *[f"{int(k):,}" for k in pks]], rows) + [""]
+    return lines
+
+
 def _few_shot_md(summary: Mapping[str, Any]) -> list[str]:
+    if _by_steps(summary):
+        return _few_shot_steps_md(summary)
     ks = summary["settings"]["few_shot_updates"]
     body = []
     for m in ordered(summary["few_shot"], METHODS):
@@ -243,8 +424,8 @@ def _few_shot_md(summary: Mapping[str, Any]) -> list[str]:
 
 def _evaluations_md(summary: Mapping[str, Any]) -> list[str]:
     evals = summary.get("evaluations") or {}
-    if summary.get("evaluation_unit") == "env_steps":
-        return _evaluations_steps_md(evals)
+    if _by_steps(summary):
+        return []  # the few-shot table in env steps is this table
     lines = ["## Mean-action success after k updates", ""]
     if not evals:
         return lines + ["No `adapt-eval` rows (set `adapt.eval_at`, e.g. [0, 1, 10, 50, 100, 500], to evaluate "
@@ -261,18 +442,6 @@ def _evaluations_md(summary: Mapping[str, Any]) -> list[str]:
             + _table(["Method", "Group", *[f"k={k}" for k in ks]], body) + [""])
 
 
-def _evaluations_steps_md(evals: Mapping[str, Any]) -> list[str]:
-    """The table of :func:`_evaluations_md` for points in adaptation env steps (``adapt.eval_steps``)."""
-    ks = sorted({k for groups in evals.values() for cells in groups.values() for k in cells}, key=eval_point_key)
-    body = [[label(m), g, *[_fmt_ci(cells[k]["success"], 100, 0, "%") if k in cells else "–" for k in ks]]
-            for m, groups in evals.items() for g, cells in groups.items()]
-    return (["## Mean-action success after k adaptation env steps", "",
-             "Success rate of mean-action evaluation episodes (separate envs; the stream goes on undisturbed) "
-             "after k env steps of adaptation, mean over (task, seed) pairs with its 95% interval; 'final' is a "
-             "stream's last policy when it ended short of the largest k.", ""]
-            + _table(["Method", "Group", *[f"{k} steps" if k != "final" else k for k in ks]], body) + [""])
-
-
 def _fmt_duration(seconds: float | None) -> str:
     if seconds is None:
         return "–"
@@ -284,7 +453,9 @@ def _fmt_duration(seconds: float | None) -> str:
 
 
 def collapsed_seeds(summary: Mapping[str, Any]) -> list[tuple[str, str]]:
-    """(phase, seed) of every training run the collapse check flagged (:mod:`adaptdrive.health`)."""
+    """(phase, seed) of every training run the collapse check flagged (:mod:`adaptdrive.health`; run.json's record too)."""
+    if "collapsed" in summary:
+        return [(c["phase"], str(c["seed"])) for c in summary["collapsed"]]
     return [(phase, seed) for phase, seeds in (summary.get("training") or {}).items()
             for seed, t in seeds.items() if (t.get("health") or {}).get("collapsed")]
 
@@ -350,10 +521,25 @@ def _updates_md(summary: Mapping[str, Any]) -> list[str]:
     return lines + _table(["Method", "Group", "Streams", "Updates", "Rejected", "No step", "Shrunk"], body) + [""]
 
 
+#: The figures the report leads with, one per claim.
+CLAIM_FIGURES = ("claim1_success.png", "claim2_drop.png")
+
+
+def _claim_figures_md(figures: Mapping[str, str]) -> list[str]:
+    shown = [n for n in CLAIM_FIGURES if n in figures]
+    if not shown:
+        return []
+    lines = ["## The two claims in two figures", ""]
+    for name in shown:
+        lines += [f"![{figures[name]}]({name})", "", f"*{figures[name]}.*", ""]
+    return lines
+
+
 def _figures_md(figures: Mapping[str, str], summary: Mapping[str, Any]) -> list[str]:
     lines = ["## Figures", ""]
     for name, caption in figures.items():
-        lines += [f"![{caption}]({name})", "", f"*{caption}.*", ""]
+        if name not in CLAIM_FIGURES:
+            lines += [f"![{caption}]({name})", "", f"*{caption}.*", ""]
     if "fig2_seen_unseen.png" not in figures:
         lines += ["Figure 2 (seen vs unseen) not drawn: the run adapted on one group only.", ""]
     if "training.png" not in figures:
@@ -364,7 +550,8 @@ def _figures_md(figures: Mapping[str, str], summary: Mapping[str, Any]) -> list[
 def render_markdown(summary: Mapping[str, Any], figures: Mapping[str, str], run_dir: Path,
                     notes: Sequence[str] = ()) -> str:
     """report.md text from a :func:`summarize` result and the figures written."""
-    parts = [_md_header(summary, run_dir, notes), _collapse_warning(summary), _claims_md(summary),
-             _results_md(summary), _gap_md(summary), _few_shot_md(summary), _evaluations_md(summary),
-             _updates_md(summary), _training_md(summary), _compute_md(summary), _figures_md(figures, summary)]
+    parts = [_md_header(summary, run_dir, notes), _collapse_warning(summary), _claim_figures_md(figures),
+             _claims_md(summary), _selection_md(summary), _results_md(summary), _gap_md(summary),
+             _few_shot_md(summary), _evaluations_md(summary), _updates_md(summary), _training_md(summary),
+             _compute_md(summary), _figures_md(figures, summary)]
     return "\n".join(line for part in parts for line in part)

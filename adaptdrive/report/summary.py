@@ -12,7 +12,7 @@ import numpy as np
 
 from adaptdrive.errors import UserError
 from adaptdrive.health import EPISODES_KEY, REWARD_KEY, CollapseRule, collapse_check
-from adaptdrive.report.claims import claim1, claim2, generalization_gaps
+from adaptdrive.report.claims import CLAIM_GROUPS, claim1, claim2, generalization_gaps
 from adaptdrive.report.load import GROUPS, METHODS, Pair, adapt_episodes, group_pairs, ordered
 from adaptdrive.report.stats import (
     AUC_STEPS,
@@ -216,6 +216,27 @@ def eval_point_key(k: str) -> tuple[bool, int]:
     return (k == "final", int(k) if k != "final" else 0)
 
 
+#: Metrics of the mean-action evaluations (``adapt-eval`` rows) and the bounds of their intervals.
+EVAL_METRICS: tuple[tuple[str, tuple[float, float] | None], ...] = (
+    ("success", (0.0, 1.0)), ("route_completion", (0.0, 1.0)), ("reward", None))
+
+
+def _eval_rows(rows: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str, str], dict[tuple[str, int], list[Mapping[str, Any]]]]:
+    """``adapt-eval`` rows by (method, group, k) then (task, seed); k the point as a string, ``final`` kept apart."""
+    by: dict[tuple[str, str, str], dict[tuple[str, int], list[Mapping[str, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for row in rows:
+        if row.get("kind") != "adapt-eval" or row.get("method") is None or row.get("group") is None:
+            continue
+        at = row.get("at_steps")  # adapt.eval_steps: the point in env steps (comparable across batch sizes)
+        k = "final" if row.get("final") else str(int(row.get("updates", 0) if at is None else at))
+        by[(str(row["method"]), str(row["group"]), k)][(str(row.get("task")), int(row.get("seed") or 0))].append(row)
+    return by
+
+
+def _pair_value(rs: Sequence[Mapping[str, Any]], metric: str) -> float:
+    return float(np.mean([float(r.get(metric) or 0.0) for r in rs]))
+
+
 def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
     """Mean-action success after k test-time updates (``adapt.eval_at``) or env steps (``adapt.eval_steps``), per method, group and k.
 
@@ -226,26 +247,72 @@ def evaluations_after_updates(rows: Sequence[Mapping[str, Any]]) -> dict[str, di
 
     Returns:
         ``{method: {group: {k: {"success": mean_ci over (task, seed) pairs of each pair's mean
-        success, "route_completion": likewise}}}}`` (k as a string for JSON).
+        success, "route_completion", "reward": likewise, "episodes": evaluation episodes}}}}``
+        (k as a string for JSON).
     """
-    by: dict[tuple[str, str, str], dict[tuple[Any, Any], list[Mapping[str, Any]]]] = defaultdict(lambda: defaultdict(list))
-    for row in rows:
-        if row.get("kind") != "adapt-eval" or row.get("method") is None or row.get("group") is None:
-            continue
-        at = row.get("at_steps")  # adapt.eval_steps: the point in env steps (comparable across batch sizes)
-        k = "final" if row.get("final") else str(int(row.get("updates", 0) if at is None else at))
-        by[(str(row["method"]), str(row["group"]), k)][(row.get("task"), row.get("seed"))].append(row)
+    by = _eval_rows(rows)
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for m in ordered({m for m, _, _ in by}, METHODS):
         for g in ordered({g for mm, g, _ in by if mm == m}, GROUPS):
             ks = sorted({k for mm, gg, k in by if mm == m and gg == g}, key=eval_point_key)
             for k in ks:
                 pairs = by[(m, g, k)]
-                out.setdefault(m, {}).setdefault(g, {})[k] = {
-                    metric: mean_ci([float(np.mean([float(r.get(metric) or 0.0) for r in rs])) for rs in pairs.values()],
-                                    (0.0, 1.0))
-                    for metric in ("success", "route_completion")}
+                cell: dict[str, Any] = {metric: mean_ci([_pair_value(rs, metric) for rs in pairs.values()], bounds)
+                                        for metric, bounds in EVAL_METRICS}
+                cell["episodes"] = sum(len(rs) for rs in pairs.values())
+                out.setdefault(m, {}).setdefault(g, {})[k] = cell
     return out
+
+
+def eval_pair_values(rows: Sequence[Mapping[str, Any]], metric: str = "success"
+                     ) -> dict[str, dict[str, dict[str, dict[tuple[str, int], float]]]]:
+    """Each (task, seed) pair's mean ``metric`` over its mean-action episodes at each point k (not ``final``).
+
+    Returns:
+        ``{method: {group: {k: {(task, seed): value}}}}``: the units the claims on success after
+        k env steps pair (:func:`adaptdrive.report.claims.claim1`).
+    """
+    out: dict[str, dict[str, dict[str, dict[tuple[str, int], float]]]] = {}
+    for (m, g, k), pairs in _eval_rows(rows).items():
+        if k != "final":
+            out.setdefault(m, {}).setdefault(g, {})[k] = {p: _pair_value(rs, metric) for p, rs in pairs.items()}
+    return out
+
+
+def evaluations_per_seed(values: Mapping[str, Mapping[str, Mapping[str, Mapping[tuple[str, int], float]]]]
+                         ) -> dict[str, dict[str, dict[str, dict[str, Any]]]]:
+    """Per method, group, seed and k: mean and 95 % interval over the seed's tasks of :func:`eval_pair_values`."""
+    out: dict[str, dict[str, dict[str, dict[str, Any]]]] = {}
+    for m in ordered(values, METHODS):
+        for g in ordered(values[m], GROUPS):
+            for k in sorted(values[m][g], key=eval_point_key):
+                for seed in sorted({s for _, s in values[m][g][k]}):
+                    vals = [v for (_, s), v in values[m][g][k].items() if s == seed]
+                    out.setdefault(m, {}).setdefault(g, {}).setdefault(str(seed), {})[k] = mean_ci(vals, (0.0, 1.0))
+    return out
+
+
+def collapsed_runs(training: Mapping[str, Any], run_info: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Every training run (phase, seed) a collapse check flagged: run.json's record (the trainer's) or the rows'.
+
+    Returns:
+        ``[{"phase", "seed", "reason", "source"}]`` sorted by phase and seed; ``source`` is
+        ``run.json``, ``metrics`` or both.
+    """
+    found: dict[tuple[str, str], dict[str, Any]] = {}
+    for key, rec in (run_info.get("collapsed") or {}).items():
+        if isinstance(rec, Mapping) and rec.get("collapsed") and "/seed" in str(key):
+            phase, seed = str(key).rsplit("/seed", 1)
+            found[(phase, seed)] = {"phase": phase, "seed": seed, "reason": rec.get("reason", ""), "source": "run.json"}
+    for phase, seeds in training.items():
+        for seed, t in seeds.items():
+            h = t.get("health") or {}
+            if h.get("collapsed"):
+                cur = found.get((phase, str(seed)))
+                found[(phase, str(seed))] = ({**cur, "source": "run.json, metrics"} if cur else
+                                             {"phase": phase, "seed": str(seed), "reason": h.get("reason", ""),
+                                              "source": "metrics"})
+    return [found[k] for k in sorted(found)]
 
 
 def _sum_or_none(values: Iterable[Any]) -> float | None:
@@ -283,12 +350,16 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
             "pooled": _group_stats(pairs, cfg),
             "per_seed": {s: _group_stats({p: e for p, e in pairs.items() if p[1] == s}, cfg, ("grid", "mean"))
                          for s in seeds}}
-    gaps = generalization_gaps(table)
+    values = eval_pair_values(rows)
+    gaps_by = {g: generalization_gaps(table, g, values) for g in CLAIM_GROUPS if g in groups}
+    gaps = gaps_by.get("unseen") or generalization_gaps(table)
     training = _training(rows, run_info.get("collapsed") or {})
-    decided = [("claim1", claim1(table)), ("claim2", claim2(table, gaps))]
-    if "sampled" in groups:  # the second unseen distribution: both claims again, by the same rule
-        decided += [("claim1_sampled", claim1(table, "sampled")),
-                    ("claim2_sampled", claim2(table, generalization_gaps(table, "sampled"), "sampled"))]
+    decided = []
+    for g in CLAIM_GROUPS:  # unseen, the second unseen distribution (sampled), and heldout beside them
+        if g in groups:
+            suffix = "" if g == "unseen" else f"_{g}"
+            decided += [(f"claim1{suffix}", claim1(table, g, values)),
+                        (f"claim2{suffix}", claim2(table, gaps_by[g], g))]
     claims = {k: v for k, v in decided if v is not None}
     return {"run": {k: run_info.get(k) for k in ("command", "date", "machine", "git_commit", "seeds", "config")},
             "settings": cfg, "methods": methods, "groups": groups,
@@ -297,9 +368,11 @@ def summarize(rows: Sequence[Mapping[str, Any]], run_info: Mapping[str, Any] | N
             "few_shot": few_shot(rows, cfg["few_shot_updates"]),
             "training": training, "compute": _compute(run_info, training, episodes),
             "updates": update_counts(rows), "evaluations": evaluations_after_updates(rows),
+            "evaluations_per_seed": evaluations_per_seed(values),
             "evaluation_unit": "env_steps" if any(r.get("at_steps") is not None for r in rows
                                                   if r.get("kind") == "adapt-eval") else "updates",
-            "claims": claims}
+            "gaps_by_group": gaps_by, "collapsed": collapsed_runs(training, run_info),
+            "rules": run_info.get("rules") or {}, "claims": claims}
 
 
 def json_safe(obj: Any) -> Any:
