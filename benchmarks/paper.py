@@ -1,15 +1,21 @@
-"""Evidence for the paper's two claims on the embedded default (MetaDrive, urban suite).
+"""Evidence for the paper's two claims: v4 on drawn scenarios (default), v3 on the urban suite (``--v3``).
 
-Runs ``adaptdrive compare --config configs/paper-embedded.yaml`` (meta-train, Pre-RL on the same
-env-step budget, Rand-RL; test-time adaptation of those and of Pre-RL fine-tuned with Adam on unseen,
-sampled-unseen and seen tasks, 3 seeds, 10,000 adaptation steps per task) and copies the report,
-figures and results.json to
-``benchmarks/results/paper-embedded/`` (``paper-embedded-quick/`` with ``--quick``), stamped with
-the command, machine and date.
+v4 runs ``adaptdrive compare --config configs/paper-embedded.yaml`` on the ``drawn`` suite: per seed
+Meta-RL (the parity regime), Pre-RL on the same env-step budget and Rand-RL; after the first seed's
+training the validation selection chooses each method's test-time rule (``adapt.select``, in
+``<run>/select/``); every seed then adapts each method with its rule, frozen, on unseen, sampled,
+heldout and seen conditions, with mean-action evaluations in env steps. It copies the report,
+figures, results.json and the selection to ``benchmarks/results/paper-embedded-v4/``
+(``paper-embedded-v4-quick/`` with ``--quick``), stamped with the command, machine and date. The
+config's header has the budget arithmetic (<= 8 h on the 2-core machine).
 
-    python benchmarks/paper.py            # the full run (hours on 2 cores; resumable)
-    python benchmarks/paper.py --quick    # every part of the pipeline at toy scale (minutes)
-    python benchmarks/paper.py --resume runs/paper-embedded   # continue an interrupted run
+v3 (``--v3``: ``configs/paper-embedded-v3.yaml``, the urban suite, the paper's 20-step rule, Pre-RL
+fine-tuned with Adam) writes ``benchmarks/results/paper-embedded/`` (``paper-embedded-quick/``).
+
+    python benchmarks/paper.py            # v4, the full run (6-7 h on 2 cores; resumable)
+    python benchmarks/paper.py --quick    # v4, every part of the pipeline at toy scale (minutes)
+    python benchmarks/paper.py --resume runs/paper-embedded-v4   # continue an interrupted run
+    python benchmarks/paper.py --v3       # v3 (urban)
 """
 
 from __future__ import annotations
@@ -28,9 +34,43 @@ from _common import machine_info  # noqa: E402
 
 from adaptdrive.report.load import LABELS, METHODS  # noqa: E402
 
+#: v3's toy scale (configs/paper-embedded-v3.yaml).
 QUICK = ["seeds=[0]", "meta.iterations=2", "meta.env_step_budget=0", "meta.meta_batch=2", "inner.segment_steps=64",
          "pretrain.tasks_per_iteration=2", "pretrain.segment_steps=64", "pretrain.minibatches=2", "adapt.steps=700",
          "adapt.tasks_per_group=1", "adapt.eval_at=[0,1,5]", "run.eval_every=1"]
+#: The selection grid of v4's --quick: 2 rules on 500-step batches (the NN controller, PPO).
+QUICK_GRID = {"nn-sgd250": {"rule": "nn-controller", "steps_per_update": 250, "optimizer": "sgd", "lr": 0.1,
+                            "critic_lr": 0.05},
+              "ppo500": {"rule": "ppo", "steps_per_update": 500, "lr": 1.0e-4, "critic_lr": 3.0e-4, "epochs": 10,
+                         "minibatches": 8, "target_kl": 0.02}}
+#: v4's toy scale: every part (training of 2 seeds so claim 2 has an interval-capable path, the selection
+#: with 2 rules on 1 validation task, 1 task per group, evaluations at 0, 500, 1,000 env steps).
+QUICK_V4 = ["seeds=[0,1]", "meta.env_step_budget=1024", "meta.meta_batch=2", "inner.segment_steps=64",
+            "meta.outer_minibatches=2", "pretrain.tasks_per_iteration=2", "pretrain.segment_steps=64",
+            "pretrain.minibatches=2", "run.eval_every=100", "run.eval_tasks=1", "env.map_cache=16",
+            "adapt.steps=1000", "adapt.tasks_per_group=1", "adapt.eval_steps=[0,500,1000]", "adapt.eval_episodes=1",
+            "adapt.select.tasks=1", "adapt.select.steps=1000", "adapt.select.eval_steps=[500,1000]",
+            "adapt.select.eval_episodes=1", "adapt.select.grid=" + json.dumps(QUICK_GRID)]
+#: (config, results name, quick overrides) per version.
+VERSIONS = {"v4": ("paper-embedded.yaml", "paper-embedded-v4", QUICK_V4),
+            "v3": ("paper-embedded-v3.yaml", "paper-embedded", QUICK)}
+
+DESIGN_V4 = """
+## Task distribution design (v4)
+
+The `drawn` suite (adaptdrive/suites/drawn.yaml, docs/tasks.md): a task is a driving condition
+(weather and light, vehicle dynamics, traffic) and every episode draws its map from the condition's
+pool, so an adaptation stream meets a new map at each reset and adapts to the condition, not to one
+road. Seen: 200 conditions on 1,000 maps; heldout: seen-range conditions on 1,000 other maps (map
+generalisation alone); unseen: 11 listed conditions outside the seen ranges (ice, heavy or weak
+cars, dense or aggressive traffic, night, fog, heavy rain, twitchy steering, a light fast car, night
+rain on a slippery road) on held-out maps, each changing one or two things; sampled: 12 conditions
+drawn from ranges outside the seen ones, five changes at once (denser traffic, lower friction, a
+heavier car with more engine force and steering) under rain, fog, dusk or night, on maps of their
+own; validation: 50 seen-range conditions on their own maps, used only by the selection. What a
+fixed policy cannot read from its lidar/state input -- friction, mass, engine and brake force, how
+traffic behaves -- it has to learn from the reward stream.
+"""
 
 DESIGN = """
 ## Task distribution design
@@ -51,31 +91,38 @@ were feasible).
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="toy scale: 1 seed, 2 meta-iterations, 700 adaptation steps")
+    ap.add_argument("--quick", action="store_true", help="toy scale: every part of the pipeline in minutes")
+    ap.add_argument("--v3", action="store_true", help="run v3 (configs/paper-embedded-v3.yaml, urban suite) instead "
+                                                      "of v4")
     ap.add_argument("--resume", default=None, help="continue this run directory")
     ap.add_argument("--root", default=str(ROOT / "runs"), help="where the run directory goes (default: runs/)")
     ap.add_argument("--report-only", default=None, metavar="RUN_DIR",
                     help="no running: rebuild the report of RUN_DIR (e.g. an interrupted run) and copy it")
     args = ap.parse_args()
+    version = "v3" if args.v3 else "v4"
+    config, name, quick = VERSIONS[version]
+    if args.quick:
+        name += "-quick"
     if args.report_only:
         from adaptdrive.report import build_report
 
         run_dir = Path(args.report_only)
         build_report(run_dir)
         return publish(run_dir, run_dir.name, "python benchmarks/paper.py --report-only " + args.report_only,
-                       ["adaptdrive", "report", str(run_dir)], 0.0)
+                       ["adaptdrive", "report", str(run_dir)], 0.0, _version_of(run_dir))
 
     from adaptdrive.cli import main as cli
 
-    name = "paper-embedded-quick" if args.quick else "paper-embedded"
     argv = ["compare"]
     if args.resume:
         argv += ["--resume", args.resume]
         run_dir = Path(args.resume)
+        name = run_dir.name
+        version = _version_of(run_dir)
     else:
-        argv += ["--config", str(ROOT / "configs" / "paper-embedded.yaml"), "--set", f"run.root={args.root}",
+        argv += ["--config", str(ROOT / "configs" / config), "--set", f"run.root={args.root}",
                  "--set", f"run.name={name}"]
-        for s in QUICK if args.quick else []:
+        for s in quick if args.quick else []:
             argv += ["--set", s]
         run_dir = Path(args.root) / name
     t0 = time.time()
@@ -83,17 +130,30 @@ def main() -> int:
     if rc != 0:
         return rc
     wall = time.time() - t0
-    command = "python benchmarks/paper.py" + (" --quick" if args.quick else "")
-    return publish(run_dir, name, command, ["adaptdrive", *argv], wall)
+    command = "python benchmarks/paper.py" + (" --v3" if args.v3 else "") + (" --quick" if args.quick else "")
+    return publish(run_dir, name, command, ["adaptdrive", *argv], wall, version)
 
 
-def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: float) -> int:
-    """Copy the report of ``run_dir`` to benchmarks/results/<name>/ with its provenance."""
+def _version_of(run_dir: Path) -> str:
+    """v3 for a run on the urban suite, else v4 (what the run's saved config says)."""
+    import yaml
+
+    try:
+        tasks = (yaml.safe_load((run_dir / "config.yaml").read_text()) or {}).get("tasks")
+    except (OSError, yaml.YAMLError):
+        tasks = None
+    return "v3" if tasks == "urban" else "v4"
+
+
+def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: float, version: str = "v4") -> int:
+    """Copy the report of ``run_dir`` (and its selection.json) to benchmarks/results/<name>/ with its provenance."""
     out = ROOT / "benchmarks" / "results" / name
     out.mkdir(parents=True, exist_ok=True)
     for f in (run_dir / "report").iterdir():
         shutil.copy2(f, out / f.name)
     shutil.copy2(run_dir / "config.yaml", out / "config.yaml")
+    if (run_dir / "select" / "selection.json").is_file():
+        shutil.copy2(run_dir / "select" / "selection.json", out / "selection.json")
     info = json.loads((run_dir / "run.json").read_text())
     now = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
     stamp = {"command": command, "cli": " ".join(cli_argv), "machine": machine_info(), "finished": info.get("finished"),
@@ -110,8 +170,9 @@ def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: f
     early = early_windows(run_dir)
     (out / "early_auc.json").write_text(json.dumps(early, indent=2))
     rebuilt = f" (report rebuilt by `{command}` on {now})" if "report_rebuilt" in stamp else ""
+    tail = early_md(early) + (diagnosis_md() + DESIGN if version == "v3" else DESIGN_V4)
     report.write_text(f"Produced by `{stamp['command']}` on {stamp['date']} ({stamp['machine']}){rebuilt}.\n\n"
-                      + report.read_text() + early_md(early) + diagnosis_md() + DESIGN)
+                      + report.read_text() + tail)
     print(f"results: {out}")
     return 0
 
@@ -125,7 +186,7 @@ def early_windows(run_dir: Path) -> dict[str, dict[str, dict[str, dict[str, floa
 
     rows = load_rows(run_dir)
     out: dict[str, dict[str, dict[str, dict[str, float]]]] = {}
-    for group in ("unseen", "sampled", "seen"):
+    for group in ("unseen", "sampled", "heldout", "seen"):
         for method in METHODS:
             for w in EARLY_WINDOWS:
                 a = area_under_curve(rows, method, group, max_steps=w)
@@ -138,7 +199,7 @@ def early_windows(run_dir: Path) -> dict[str, dict[str, dict[str, dict[str, floa
 def early_md(early: dict) -> str:
     """The early-window table (descriptive: the claims use the 10,000-step AUC)."""
     lines = ["", "## Early adaptation (descriptive)", "",
-             "Mean episodic reward over the first 1,000 and 2,500 adaptation steps (50 and 125 updates), "
+             "Mean episodic reward over the first 1,000 and 2,500 adaptation env steps, "
              "mean [95% CI] over (task, seed) pairs. The claims above use the 10,000-step window, as the "
              "issue defines them; this table only shows where the curves differ.", "",
              "| Group | Method | first 1,000 steps | first 2,500 steps |", "|---|---|---|---|"]

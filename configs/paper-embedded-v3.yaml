@@ -1,6 +1,7 @@
-# v3 of the paper's protocol on the embedded default (MetaDrive, urban suite): benchmarks/paper.py runs
-# it (`adaptdrive compare`) and writes benchmarks/results/paper-embedded/. Resumable:
-# `python benchmarks/paper.py --resume runs/paper-embedded`.
+# v3 of the paper's protocol on the embedded default (MetaDrive, urban suite), kept so that v3 reproduces
+# (v4, on the drawn-scenario suite, is configs/paper-embedded.yaml): `python benchmarks/paper.py --v3`
+# runs it (`adaptdrive compare`) and writes benchmarks/results/paper-embedded/. Resumable:
+# `python benchmarks/paper.py --v3 --resume runs/paper-embedded`.
 #
 # The learning regime is the one the learning benchmark found to drive (configs/learning.yaml:
 # state observation + MLP, MetaDrive's terminal rewards, GAE(0.95); benchmarks/results/learning.json),
