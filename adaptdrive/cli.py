@@ -229,6 +229,11 @@ def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, 
     from adaptdrive.experiment import checkpoint_config, load_init, open_experiment
 
     cfg = _load_cfg(args)
+    if command == "adapt" and cfg.adapt.select is not None:
+        from adaptdrive.errors import ConfigError
+
+        raise ConfigError("adapt.select", "{...}", "the selection stage runs inside compare; adaptdrive adapt reads a "
+                          "finished one with adapt.selection=PATH (set adapt.select=null)")
     state = None
     if args.checkpoint:
         cfg, state = checkpoint_config(args.checkpoint, cfg)
