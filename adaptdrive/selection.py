@@ -27,7 +27,7 @@ FORMAT = "adaptdrive-selection/1"
 
 #: The default grid: rule keys (``adapt.method_rules`` form) per label, the same for every method.
 #: ``nn-sgd250``: the NN controller with the step meta-training's inner loop takes (SGD, alpha 0.1 and
-#: omega 0.05 on ~256 transitions: configs/paper-embedded.yaml), 250 env steps per update; PPO
+#: omega 0.05 on ~256 transitions: configs/paper-embedded-v3.yaml), 250 env steps per update; PPO
 #: fine-tuning (Pre-RL's own update) at 1e-4 on 2,000-step batches and at Pre-RL's peak step size
 #: (3e-4) on 1,000-step batches and on 2,000-step batches after a critic warm-up of one batch. Chosen
 #: by pilots on validation tasks only (docs/adaptation.md, "The default grid"); the batch sizes share

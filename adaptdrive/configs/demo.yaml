@@ -24,7 +24,7 @@ sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 1}
 # pip-installed package. Meta-RL, when the zoo has it, gets the same rule (the selection did not score it).
 # GAE(0.95) with the zoo agents' discount 0.995. 6,000 env steps = 3 updates; mean-action evaluations at
 # env steps 0 (zero-shot), 2,000, 4,000 and 6,000 (adapt.eval_steps). The paper run's rule instead
-# (configs/paper-embedded.yaml; the demo's rule before 2026-12-20): --set adapt.rule=nn-controller
+# (configs/paper-embedded-v3.yaml; the demo's rule before 2026-12-20): --set adapt.rule=nn-controller
 # --set adapt.steps_per_update=20 --set adapt.lr=0.0078 --set adapt.critic_lr=0.0039 --set adapt.max_kl=0.01
 # (and adapt.target_kl=0, adapt.eval_steps=[] with adapt.eval_at=[0,100,300] to evaluate after updates).
 inner: {advantage: gae, gae_lambda: 0.95, gamma: 0.995, segment_steps: 256}

@@ -85,7 +85,8 @@ sampled:
   # fog, dusk or night, where each listed unseen condition changes one or two things; on held-out maps
   # of its own (40000-40999, disjoint from every other pool). 2.5 steps per metre: the denser traffic
   # slows the route (the listed dense condition needed 3 at density 0.2). Feasibility (`adaptdrive tasks
-  # check drawn --tasks sampled-000,... --observation state --retry-speed 20`) has NOT been measured yet.
+  # check drawn --tasks sampled-000 ... sampled-011 --observation state --retry-speed 20`) has NOT
+  # been measured yet.
   # seed 15: the first seed in 1-40 whose first 8 draws (the 8 the paper run adapts on) have each of
   # the four weathers twice (chosen on the drawn conditions only, nothing was driven).
   family:
