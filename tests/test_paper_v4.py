@@ -142,6 +142,41 @@ def test_adapt_refuses_a_select_block_it_would_ignore(tmp_path: Path, capsys: py
     assert not (tmp_path / "ad").exists()
 
 
+def test_eval_stop_episode_ends_each_evaluation_round_with_its_episodes() -> None:
+    from adaptdrive.config import AdaptConfig, InnerConfig, ModelConfig
+    from adaptdrive.envs.base import EnvConfig
+    from adaptdrive.learn.adapt import adapt_streams
+    from adaptdrive.learn.policy import build_networks
+
+    env = EnvConfig(backend="point", observation="state")
+    nets = build_networks(env.obs_shape, ModelConfig(mlp_hidden=[16]), seed=0)
+    theta, phi = nets.init_params(0)
+    tasks = [dataclasses.replace(t, horizon=400) for t in load_taskset("point").unseen[:2]]
+    out = {}
+    for stop in ("horizon", "episode"):
+        ev = Recorder(InlineSampler(env, num_envs=2, seed=9))
+        ev.steps = []
+        inner_collect = ev.collect
+
+        def collect(*a: Any, ev: Any = ev, inner_collect: Any = inner_collect, **k: Any) -> Any:
+            ev.steps.append((a[2], len(a[1])))  # steps of the call, envs it steps
+            return inner_collect(*a, **k)
+
+        ev.collect = collect
+        adapt = AdaptConfig(steps=40, steps_per_update=20, eval_steps=[0, 40], eval_episodes=2, eval_stop=stop)
+        res = adapt_streams(nets, [(theta, phi)] * 2, InlineSampler(env, num_envs=2, seed=0), tasks,
+                            InnerConfig(segment_steps=20, n_step=5), adapt, seed=1, eval_sampler=ev)
+        out[stop] = (ev.steps, res)
+    horizon_steps, res_h = out["horizon"]
+    episode_steps, res_e = out["episode"]
+    assert {n for n, _ in horizon_steps} == {400}  # every evaluation env runs the whole horizon
+    assert max(n for n, _ in episode_steps) <= 64  # in chunks, each round stopping when its episodes have ended
+    assert sum(n * e for n, e in episode_steps) < sum(n * e for n, e in horizon_steps)
+    for r in res_e:
+        assert [e["at_steps"] for e in r.evaluations] == [0, 0, 40, 40] and [e["repeat"] for e in r.evaluations] == [0, 1] * 2
+        assert all(e["length"] for e in r.evaluations)
+
+
 # ------------------------------------------------------------------------------------ the selection stage
 class Recorder:
     """A sampler that records the tasks of every collection."""
