@@ -64,6 +64,7 @@ tasks: drawn
 seeds: [0, 1, 2]
 # 500 generated maps per worker (about 1.5 GB each): half the seen pool, as the generalization benchmark
 # (benchmarks/generalization.py: MAP_CACHE; the default 16 hits 2 % of the resets of a 1,000-map pool).
+# 4 workers in all (2 for the streams, 2 for the evaluation envs): up to ~6 GB of maps besides the engines.
 env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}, map_cache: 500}
 sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 1}
 # configs/learning.yaml's noise and discount (sigma exp(-1.5) = 0.22, gamma 0.995), which the parity
