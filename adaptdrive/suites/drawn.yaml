@@ -84,9 +84,12 @@ sampled:
   # traffic, lower tyre friction, a heavier car with more engine force and more steering -- under rain,
   # fog, dusk or night, where each listed unseen condition changes one or two things; on held-out maps
   # of its own (40000-40999, disjoint from every other pool). 2.5 steps per metre: the denser traffic
-  # slows the route (the listed dense condition needed 3 at density 0.2). Feasibility (`adaptdrive tasks
-  # check drawn --tasks sampled-000 ... sampled-011 --observation state --retry-speed 20`) has NOT
-  # been measured yet.
+  # slows the route (the listed dense condition needed 3 at density 0.2). Feasibility, measured
+  # 2026-12-21 (`adaptdrive tasks check drawn --observation state --retry-speed 20 --groups sampled
+  # --episodes 3`, benchmarks/results/taskcheck_sampled.json): IDM finished 87 of 100 draws (69 at its
+  # first speed; 5 collisions, 8 off road, spread over 10 of the 12 conditions) -- BELOW the 0.9 a shipped
+  # family must reach. Fix before the v4 run uses it (e.g. a denser-traffic range IDM survives); the
+  # listed unseen group is feasible (0.99).
   # seed 15: the first seed in 1-40 whose first 8 draws (the 8 the paper run adapts on) have each of
   # the four weathers twice (chosen on the drawn conditions only, nothing was driven).
   family:
