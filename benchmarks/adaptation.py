@@ -93,6 +93,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--episodes", type=int, default=20, help="mean-action episodes per evaluation point (>= 20)")
     ap.add_argument("--select-episodes", type=int, default=0,
                     help="mean-action episodes per selection point (default: --episodes)")
+    ap.add_argument("--zero-shot-episodes", type=int, default=0,
+                    help="mean-action episodes per task at 0 steps (default: --episodes; measured once per task, so "
+                         "on a drawn suite episodes x seeds keeps point 0 as large as the later points)")
     ap.add_argument("--root", default=str(ROOT / "runs" / "adaptation"), help="run directories (default runs/adaptation)")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/adaptation[_quick].json)")
     ap.add_argument("--quick", action="store_true", help="every part at toy scale (a few minutes)")
@@ -106,6 +109,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         args.select_steps = args.steps = args.seen_steps = 1000
         args.episodes = min(args.episodes, 2)
         args.select_episodes = min(args.select_episodes, 2)
+        args.zero_shot_episodes = min(args.zero_shot_episodes, 2)
         if args.root == str(ROOT / "runs" / "adaptation"):
             args.root = str(ROOT / "runs" / "adaptation-quick")
     return args
@@ -234,7 +238,8 @@ def zero_shot(args: argparse.Namespace, cfg: Any, inits: dict, groups: dict[str,
                     if exp is None:
                         exp = pool.open(root, "zero-shot", cfg)
                     t0 = time.perf_counter()
-                    row = evaluate(exp, theta, phi, [(g, task)], args.episodes, derive_seed(ti, 5, 0))[0]
+                    row = evaluate(exp, theta, phi, [(g, task)], args.zero_shot_episodes or args.episodes,
+                                   derive_seed(ti, 5, 0))[0]
                     row.update(method=m, wall_s=round(time.perf_counter() - t0, 1))
                     with cache.open("a") as f:
                         f.write(json.dumps(row) + "\n")
@@ -457,7 +462,7 @@ def summarise(args: argparse.Namespace, grid: dict, wall: dict[str, float]) -> d
             "targets": targets(stats), "phases": phases,
             "wall_s": wall, "settings": {k: getattr(args, k) for k in (
                 "seeds", "select_seeds", "val_tasks", "unseen_tasks", "seen_tasks", "select_steps", "steps",
-                "seen_steps", "episodes", "select_episodes", "pre", "meta", "rand_seed", "config", "tasks")}}
+                "seen_steps", "episodes", "select_episodes", "zero_shot_episodes", "pre", "meta", "rand_seed", "config", "tasks")}}
 
 
 def run_phases(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, grid: dict, pool: Pool,
