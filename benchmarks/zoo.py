@@ -80,6 +80,7 @@ def measure(name: str, episodes: int, groups: list[str] | None = None) -> dict[s
     exp = open_experiment(cfg, "evaluate", quiet=True)
     try:
         theta, phi, _ = load_init(state, exp.networks(cfg.seed), cfg.seed)
+        picked = f" --groups {' '.join(groups)}" if groups else ""
         groups = groups or [g for g in ("seen", "heldout", "unseen", "validation", "sampled") if exp.taskset.group(g)]
         tasks = [(g, t) for g in groups for t in exp.taskset.group(g)]
         rows = evaluate(exp, theta, phi, tasks, episodes, cfg.seed)
@@ -89,7 +90,7 @@ def measure(name: str, episodes: int, groups: list[str] | None = None) -> dict[s
     wall = time.perf_counter() - t0
     for r in rows:
         r["ended"] = _ended(r)
-    return {"command": f"python benchmarks/zoo.py measure {name} --episodes {episodes}",
+    return {"command": f"python benchmarks/zoo.py measure {name} --episodes {episodes}{picked}",
             "how": (f"{episodes} mean-action episode(s) per task of each group, seed {cfg.seed}, as `adaptdrive "
                     f"evaluate --checkpoint zoo:{name} --episodes {episodes}` runs them, with the agent's own env "
                     "settings (its training reward); interval: 95 % Wilson score interval over the group's episodes"
@@ -143,7 +144,7 @@ def cmd_add(args: argparse.Namespace) -> int:
                                     wall_note=args.wall_note)
     zoo.write_agent(args.name, card, state)
     print(f"{args.name}: checkpoint {card['checkpoint']['bytes'] / 2**20:.2f} MiB; measuring ...", flush=True)
-    card["evaluation"] = measure(args.name, args.episodes)
+    card["evaluation"] = measure(args.name, args.episodes, args.groups)
     zoo.write_card(args.name, card)
     out = write_result(f"zoo_{args.name}", {"agent": args.name, "evaluation": card["evaluation"],
                                             "training": card["training"]})
@@ -159,7 +160,7 @@ def cmd_add(args: argparse.Namespace) -> int:
 
 def cmd_measure(args: argparse.Namespace) -> int:
     card = zoo.load_card(args.name)
-    evaluation = measure(args.name, args.episodes)
+    evaluation = measure(args.name, args.episodes, args.groups)
     out = write_result(f"zoo_{args.name}", {"agent": args.name, "evaluation": evaluation, "card": card.get("evaluation")})
     print(f"{args.name}: measured in {evaluation['wall_s']:.0f} s ({out})")
     _print_groups(evaluation, card.get("evaluation"))
@@ -220,9 +221,12 @@ def main() -> int:
     a.add_argument("--wall-note", default="machine load not recorded",
                    help="what else ran on the machine during training (the card quotes it beside the wall time)")
     a.add_argument("--episodes", type=int, default=1, help="mean-action episodes per task (default: 1)")
+    a.add_argument("--groups", nargs="+", default=None, help="task groups measured (default: every group the task "
+                                                             "set has; a drawn suite's families hold hundreds)")
     m = sub.add_parser("measure", help="re-measure agent NAME's success per group")
     m.add_argument("name")
     m.add_argument("--episodes", type=int, default=1)
+    m.add_argument("--groups", nargs="+", default=None, help="task groups measured (default: every group)")
     m.add_argument("--write", action="store_true", help="replace the card's measurement with this one")
     r = sub.add_parser("reproduce", help="print (or --run) the command that trains agent NAME from scratch")
     r.add_argument("name")
