@@ -23,7 +23,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -568,15 +568,8 @@ class Experiment:
     def _checkpoint_states(self, inits: dict[str, tuple[dict, dict]], seed: int) -> dict[str, tuple[dict, dict]]:
         """The trained checkpoints' Adam states of ``inits``' methods, where a grid rule asks for them."""
         sel = self.cfg.adapt.select
-        if sel is None or not any(r.get("optimizer_state") == "checkpoint" for r in sel.grid.values()):
-            return {}
-        out = {}
-        for m in inits:
-            if m in ("meta", "pre"):
-                state = checkpoint_opt_state(self.run.load_checkpoint("meta-train" if m == "meta" else "pretrain", seed))
-                if state is not None:
-                    out[m] = state
-        return out
+        wanted = sel is not None and any(r.get("optimizer_state") == "checkpoint" for r in sel.grid.values())
+        return self._opt_states(list(inits), seed, asks=lambda m: wanted)
 
     # ------------------------------------------------------------------ commands
     def compare(self) -> Path:
@@ -611,11 +604,14 @@ class Experiment:
             self.adapt({m: inits[m] for m in methods}, seed, opt_states=self._opt_states(methods, seed))
         return self.finish()
 
-    def _opt_states(self, methods: Sequence[str], seed: int) -> dict[str, tuple[dict, dict]]:
-        """The trained checkpoints' Adam states of the methods whose rule asks for them (``optimizer_state``)."""
+    def _opt_states(self, methods: Sequence[str], seed: int,
+                    asks: Callable[[str], bool] | None = None) -> dict[str, tuple[dict, dict]]:
+        """The trained checkpoints' Adam states of the methods that ask for them (default: whose rule's ``optimizer_state`` is ``checkpoint``)."""
+        if asks is None:
+            asks = lambda m: self.adapt_rule(m).optimizer_state == "checkpoint"  # noqa: E731
         out = {}
         for m in methods:
-            if m != "rand" and self.adapt_rule(m).optimizer_state == "checkpoint":
+            if m != "rand" and asks(m):
                 state = checkpoint_opt_state(self.run.load_checkpoint("meta-train" if m == "meta" else "pretrain", seed))
                 if state is not None:
                     out[m] = state
