@@ -17,7 +17,8 @@
 # of draws MetaDrive's IDM driver finishes within the horizon at 30 km/h, or driven again at 20 km/h
 # where it did not (at 30 km/h it grazes the kerb in roundabouts, which counts as off road):
 #   seen 0.97 (0.92 at 30 km/h), heldout 0.95 (0.84), validation 0.91 (0.81), unseen 129 of 130
-#   (every condition >= 0.95; 0.92 at 30 km/h). Infeasible training draws are kept (docs/tasks.md).
+#   (every condition >= 0.95; 0.92 at 30 km/h), sampled 0.90 (0.77; taskcheck_sampled.json). Infeasible
+#   training draws are kept (docs/tasks.md).
 name: drawn
 backend: metadrive
 description: >-
@@ -86,10 +87,12 @@ sampled:
   # of its own (40000-40999, disjoint from every other pool). 2.5 steps per metre: the denser traffic
   # slows the route (the listed dense condition needed 3 at density 0.2). Feasibility, measured
   # 2026-12-21 (`adaptdrive tasks check drawn --observation state --retry-speed 20 --groups sampled
-  # --episodes 3`, benchmarks/results/taskcheck_sampled.json): IDM finished 87 of 100 draws (69 at its
-  # first speed; 5 collisions, 8 off road, spread over 10 of the 12 conditions) -- BELOW the 0.9 a shipped
-  # family must reach. Fix before the v4 run uses it (e.g. a denser-traffic range IDM survives); the
-  # listed unseen group is feasible (0.99).
+  # --episodes 3`, benchmarks/results/taskcheck_sampled.json): at traffic 0.13-0.18 IDM finished 87 of 100
+  # draws (5 collisions, 8 off road), below the 0.9 a shipped family must reach; at 0.125-0.15 (still
+  # beyond the seen 0.12) **90 of 100** (77 at its first speed; 3 collisions, 7 off road). The rest is the
+  # maps: of the draws failed at 0.12-0.15, 5 of 9 (roundabouts, intersections) fail under default
+  # conditions too, and no single shift (steering, mass, engine, friction, weather) rescues them.
+  # The other fields' draws are unchanged by the density range (same seed, same order).
   # seed 15: the first seed in 1-40 whose first 8 draws (the 8 the paper run adapts on) have each of
   # the four weathers twice (chosen on the drawn conditions only, nothing was driven).
   family:
@@ -97,7 +100,7 @@ sampled:
     seed: 15
     base: {horizon_per_m: 2.5}
     ranges:
-      traffic.vehicle_density: [0.13, 0.18]   # seen 0-0.12; unseen-dense 0.2
+      traffic.vehicle_density: [0.125, 0.15]  # seen 0-0.12; unseen-dense 0.2
       weather.preset: {choice: [rain, fog, dusk, night]}
       vehicle.tyre_friction: [0.6, 0.72]      # seen 0.75-1.0; unseen-ice 0.4
       vehicle.mass: [1500, 1800]              # seen 1000-1400; unseen-heavy 2200
