@@ -340,7 +340,17 @@ def curves_of(rows: list[dict], group: str, zero: dict[tuple[str, str], dict[str
                      "route_completion": {str(p): mean_ci(v, (0.0, 1.0)) for p, v in rc.items()},
                      "gain": {str(p): mean_ci([a - b for a, b in zip(v, z0, strict=True)]) for p, v in succ.items()},
                      "success_auc": mean_ci([sel.success_auc({p: succ[p][i] for p in pts}) for i in range(len(keys))]),
-                     "pairs": sorted(f"{k[2]}/{k[3]}" for k in keys)}
+                     "pairs": sorted(f"{k[2]}/{k[3]}" for k in keys),
+                     "per_task": per_task(keys, pts, succ)}
+    return out
+
+
+def per_task(keys: list[tuple], pts: list[int], succ: dict[int, list[float]]) -> dict[str, dict[str, float]]:
+    """Per task (condition): its mean success over seeds at each point, to see which conditions adapt."""
+    out: dict[str, dict[str, float]] = {}
+    for task in sorted({k[2] for k in keys}):
+        idx = [i for i, k in enumerate(keys) if k[2] == task]
+        out[task] = {str(p): round(float(np.nanmean([succ[p][i] for i in idx])), 4) for p in pts}
     return out
 
 
