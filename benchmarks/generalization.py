@@ -20,8 +20,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   replay buffer 200k, batch 256, one gradient step per vector step of 2 envs) on
   :func:`adaptdrive.make_gym_env` (the same env, reward and tasks);
 * ``pre-cnn``: Pre-RL with the CNN on the 64 px top-down view (the learning benchmark's ``pre-cnn``);
-* ``pre-lane``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
-  ``sidewalk_step`` 0.2, envs/reward.py), to see what it does to learning and to lane discipline;
+* ``pre-lane``, ``pre-lane2``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
+  ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline;
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -88,6 +88,10 @@ METHODS: dict[str, dict[str, Any]] = {
     "pre-cnn": {"overrides": OVERRIDES["pre-cnn"], "budget": 300_000},
     "pre-lane": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=0.2", "env.reward.sidewalk_step=0.2"],
                  "budget": 3_000_000},
+    # at 0.2 a step on the centre line (overlap 0.5) cost 0.1 against ~0.8 of progress per step and the
+    # car drove on the line more, not less (docs/results.md); at 2.0 it costs more than the progress it buys
+    "pre-lane2": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"],
+                  "budget": 3_000_000},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
