@@ -21,7 +21,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   :func:`adaptdrive.make_gym_env` (the same env, reward and tasks);
 * ``pre-cnn``: Pre-RL with the CNN on the 64 px top-down view (the learning benchmark's ``pre-cnn``);
 * ``pre-lane``, ``pre-lane2``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
-  ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline;
+  ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline
+  (``pre-lane2-500k``: the same at 500k env steps, a screening run);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -92,6 +93,9 @@ METHODS: dict[str, dict[str, Any]] = {
     # car drove on the line more, not less (docs/results.md); at 2.0 it costs more than the progress it buys
     "pre-lane2": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"],
                   "budget": 3_000_000},
+    # the same for 500k env steps: the screening run that showed the charge at 2.0 worth a long one
+    "pre-lane2-500k": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=2.0",
+                                     "env.reward.sidewalk_step=2.0"], "budget": 500_000},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")

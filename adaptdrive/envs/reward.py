@@ -21,7 +21,10 @@ charges the overlap *itself* at every step, not only its increase::
 With the paper's change-of-overlap terms a car that has moved onto the centre line pays once and
 then nothing more for staying there (the shipped Pre-RL policy drove on the yellow line); the
 per-step charge keeps costing while it stays. ``w_opposite_step = 0.2`` makes a step on the line
-cost about as much as 0.1 m of progress earns. The paper ends episodes only at the
+cost about as much as 0.1 m of progress earns (measured: the car drove on the line more, not less);
+at 2.0 a step there costs more than the ~0.8 m a step at 30 km/h earns, and Pre-RL on the drawn
+suite kept to its lane (0.5 % of steps on the line at 500k env steps; docs/results.md, "The per-step
+lane charge"). The default stays 0, the paper's reward. The paper ends episodes only at the
 target or on a collision; adaptdrive also ends them off road by default
 (``EnvConfig.terminate_off_road``): MetaDrive has no drivable ground beyond the sidewalk, and with
 the paper's *change*-of-overlap terms a car that stays off road pays nothing more after the step it
