@@ -79,6 +79,8 @@ MAX_POINTS = 15
 #: What every adaptdrive method adds to its learning-benchmark overrides (besides the family's suite and evaluation):
 #: the workers act themselves (Pre-RL's loop at 0.92x raw instead of 0.65x, benchmarks/results/iteration_metadrive_state.json).
 FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5", "sampler.inference=worker"]
+#: ``pre`` with the per-step lane charge at 2.0 (``pre-lane2``, ``pre-lane2-500k``).
+LANE2 = [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
 METHODS: dict[str, dict[str, Any]] = {
     "pre": {"overrides": OVERRIDES["pre"], "budget": 3_000_000},
@@ -91,11 +93,9 @@ METHODS: dict[str, dict[str, Any]] = {
                  "budget": 3_000_000},
     # at 0.2 a step on the centre line (overlap 0.5) cost 0.1 against ~0.8 of progress per step and the
     # car drove on the line more, not less (docs/results.md); at 2.0 it costs more than the progress it buys
-    "pre-lane2": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"],
-                  "budget": 3_000_000},
+    "pre-lane2": {"overrides": LANE2, "budget": 3_000_000},
     # the same for 500k env steps: the screening run that showed the charge at 2.0 worth a long one
-    "pre-lane2-500k": {"overrides": [*OVERRIDES["pre"], "env.reward.opposite_step=2.0",
-                                     "env.reward.sidewalk_step=2.0"], "budget": 500_000},
+    "pre-lane2-500k": {"overrides": LANE2, "budget": 500_000},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
