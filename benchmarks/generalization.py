@@ -79,6 +79,9 @@ MAX_POINTS = 15
 #: What every adaptdrive method adds to its learning-benchmark overrides (besides the family's suite and evaluation):
 #: the workers act themselves (Pre-RL's loop at 0.92x raw instead of 0.65x, benchmarks/results/iteration_metadrive_state.json).
 FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5", "sampler.inference=worker"]
+#: In a finished method's run directory: the date and the benchmark command that finished it (the JSON's
+#: ``measured_by``, so a --report-only rebuild keeps saying which command measured each method).
+MEASURED_BY = "measured_by.json"
 #: ``pre`` with the per-step lane charge at 2.0 (``pre-lane2``, ``pre-lane2-500k``).
 LANE2 = [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
@@ -179,6 +182,10 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
                 sets=tuple(sets))
     else:
         run_adaptdrive(method, root, ns, overrides=[*spec["overrides"], *FAMILY, *sets], budget=budget)
+    done = root / method / MEASURED_BY
+    if not done.exists():  # the invocation that finished the run (a resumed one included)
+        done.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                                    "command": " ".join(["python", *sys.argv])}) + "\n")
 
 
 def sac_model(venv: Any, seed: int = 0, quick: bool = False) -> Any:
@@ -244,6 +251,8 @@ def group_curves(root: Path, method: str) -> dict[str, Any]:
         if pts:
             out["curves"][g] = {k: [p.get(k) for p in pts] for k in ("env_steps", *FIELDS)}
             out.setdefault("final", {})[g] = {k: pts[-1].get(k) for k in ("env_steps", *FIELDS)}
+    if not out["curves"]:
+        return {}  # a run before its first evaluation point (e.g. one still training) has nothing to report
     cache = [r for r in rows if r.get("kind") == "env-stats"]
     if cache:
         out["map_cache"] = {k: cache[-1].get(k) for k in ("hit_rate", "reset_s_hit_mean", "reset_s_miss_mean",
@@ -251,6 +260,8 @@ def group_curves(root: Path, method: str) -> dict[str, Any]:
     wall = _sb3_wall(root, method) if sb3 else _wall(root, method)
     if wall is not None:
         out["train_wall_s"] = wall
+    if (root / method / MEASURED_BY).exists():
+        out["measured_by"] = json.loads((root / method / MEASURED_BY).read_text())
     return out
 
 
@@ -302,7 +313,8 @@ def carry_previous(data: dict[str, Any], previous: Path) -> None:
     old = json.loads(previous.read_text())
     for m, c in old.get("methods", {}).items():
         if m in data["methods"] and not data["methods"][m].get("curves") and c.get("curves"):
-            origin = c.get("from_previous") or {"date": old.get("date"), "command": old.get("command")}
+            origin = (c.get("from_previous") or c.get("measured_by")
+                      or {"date": old.get("date"), "command": old.get("command")})
             data["methods"][m] = {**c, "from_previous": origin}
 
 
