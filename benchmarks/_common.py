@@ -50,6 +50,12 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def provenance() -> dict[str, str]:
+    """The command line that runs this benchmark and the UTC date now: what every result records."""
+    return {"command": " ".join([Path(sys.executable).name, *sys.argv]),
+            "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
+
+
 def write_result(name: str, data: dict[str, Any], out: str | None = None) -> Path:
     """Write ``data`` plus command, date and machine as JSON.
 
@@ -63,9 +69,7 @@ def write_result(name: str, data: dict[str, Any], out: str | None = None) -> Pat
     """
     path = Path(out) if out else RESULTS / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    record = {"benchmark": name, "command": " ".join([Path(sys.executable).name, *sys.argv]),
-              "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-              "machine": machine_info(), **data}
+    record = {"benchmark": name, **provenance(), "machine": machine_info(), **data}
     path.write_text(json.dumps(record, indent=2, default=_plain) + "\n")
     return path
 

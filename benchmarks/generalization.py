@@ -60,7 +60,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import RESULTS, write_result  # noqa: E402
+from _common import RESULTS, provenance, write_result  # noqa: E402
 from learning import (  # noqa: E402
     OVERRIDES,
     ROOT,
@@ -184,8 +184,7 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
         run_adaptdrive(method, root, ns, overrides=[*spec["overrides"], *FAMILY, *sets], budget=budget)
     done = root / method / MEASURED_BY
     if not done.exists():  # the invocation that finished the run (a resumed one included)
-        done.write_text(json.dumps({"date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                                    "command": " ".join(["python", *sys.argv])}) + "\n")
+        done.write_text(json.dumps(provenance()) + "\n")
 
 
 def sac_model(venv: Any, seed: int = 0, quick: bool = False) -> Any:
