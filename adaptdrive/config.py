@@ -227,7 +227,7 @@ class SelectConfig:
 
 #: The AdaptConfig keys that make up a test-time update rule (``adapt.method_rules`` and selections set only these).
 RULE_KEYS: tuple[str, ...] = ("rule", "steps_per_update", "optimizer", "lr", "critic_lr", "max_kl", "anchor_kl",
-                              "epochs", "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps",
+                              "lr_schedule", "epochs", "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps",
                               "optimizer_state")
 AdaptMethod = Literal["meta", "pre", "pre-ft", "pre-adam", "rand"]
 #: The methods ``adapt.select`` chooses rules for (the fixed-rule baselines pre-ft and pre-adam are not).
@@ -254,6 +254,10 @@ class AdaptConfig:
                                       "initialisation and the adapted policy; after every update the whole "
                                       "displacement from the initialisation is shrunk to meet it, so adaptation "
                                       "cannot drift far from what drove before (0: off)", ge=0)
+    lr_schedule: Literal["constant", "linear"] = field(
+        "constant", doc="any rule: the step sizes over the adaptation: constant, or linear (x (1 - env steps so far / "
+                        "adapt.steps) at each update, as Pre-RL's own schedule decays, so the first batches move the "
+                        "policy most and the last ones barely)")
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="nn-controller's optimizer (sgd: the inner-loop rule "
                                                          "itself); ppo always runs Adam")
     epochs: int = field(10, doc="ppo: passes over each batch", ge=1, le=100)

@@ -478,3 +478,30 @@ def test_the_anchor_bounds_the_drift_from_the_initialisation_over_all_updates(ex
     assert drift({k: v.detach() for k, v in free.theta.items()}) > 10 * bound  # without it the policy goes further
     assert info["anchor_scale"] < 1.0
     assert any(not torch.equal(anchored.theta[k].detach(), theta[k]) for k in theta)  # it still moves
+
+
+@pytest.mark.parametrize("extra", [{"rule": "ppo", "epochs": 2, "minibatches": 2}, {}, {"optimizer": "adam"}],
+                         ids=["ppo", "sgd", "adam"])
+def test_the_linear_schedule_scales_each_update_by_the_share_of_steps_left(extra: dict) -> None:
+    """adapt.lr_schedule: linear runs update k (after k batches of K env steps) at 1 - kK/steps of the step sizes.
+
+    Checked against the same rule at constant step sizes fed by hand the factor of each update
+    (the backoff ``scale``), and the update after the last share: a zero step, bit-identical parameters.
+    """
+    nets, theta, phi, seg = tiny()
+    b = segment_tensors(seg, nets)
+    steps = 4 * b.steps  # updates at 1, 0.75, 0.5, 0.25, then 0
+    decayed = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, steps=steps,
+                                                             lr_schedule="linear"))
+    by_hand = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, steps=steps))
+    for factor in (1.0, 0.75, 0.5, 0.25):
+        assert decayed.update(b) is not None and by_hand.update(b, scale=factor) is not None
+        for mine, ref in ((decayed.theta, by_hand.theta), (decayed.phi, by_hand.phi)):
+            for k in mine:
+                torch.testing.assert_close(mine[k].detach(), ref[k].detach(), rtol=0, atol=1e-6)
+    assert any(not torch.equal(decayed.theta[k].detach(), theta[k]) for k in theta)
+    before_t = {k: v.detach().clone() for k, v in decayed.theta.items()}
+    before_p = {k: v.detach().clone() for k, v in decayed.phi.items()}
+    assert decayed.update(b) is not None  # the budget is spent: factor 0
+    assert all(torch.equal(decayed.theta[k].detach(), before_t[k]) for k in before_t)
+    assert all(torch.equal(decayed.phi[k].detach(), before_p[k]) for k in before_p)

@@ -24,7 +24,9 @@ The menu, the same for every initialisation (Meta-RL, Pre-RL, Rand-RL; ``adapt.r
   (``adapt.optimizer_state``) at a chosen step size. It is the fine-tuning baseline of Mandi et al.
   (NeurIPS 2022, "On the Effectiveness of Fine-tuning Versus Meta-reinforcement Learning"):
   multi-task pretraining, then the pretraining algorithm itself run on the new task.
-* For every rule: a critic warm-up (``adapt.critic_warmup_steps``: the first N adaptation env
+* For every rule: a step-size schedule (``adapt.lr_schedule``: constant, or linear, each
+  update's step sizes times 1 - (env steps before its batch) / ``adapt.steps``, the linear decay
+  Pre-RL's own pretraining runs), a critic warm-up (``adapt.critic_warmup_steps``: the first N adaptation env
   steps update only the critic, so the first policy step weighs advantages of a critic fitted to
   the new task rather than to the seen ones), and a trust region (``adapt.max_kl``,
   :func:`trust_region_step`: each update's policy step shrunk until the mean KL(pi_old || pi_new)
@@ -230,7 +232,8 @@ def describe_rule(adapt: AdaptConfig, inner: InnerConfig) -> dict[str, Any]:
     """The rule as it runs: its name and every setting that matters to it, step sizes resolved (for run records)."""
     lr, critic_lr = step_sizes(adapt, inner)
     out: dict[str, Any] = {"rule": adapt.rule, "steps_per_update": adapt.steps_per_update, "lr": lr,
-                           "critic_lr": critic_lr, "max_kl": adapt.max_kl, "anchor_kl": adapt.anchor_kl,
+                           "critic_lr": critic_lr, "lr_schedule": adapt.lr_schedule, "max_kl": adapt.max_kl,
+                           "anchor_kl": adapt.anchor_kl,
                            "critic_warmup_steps": adapt.critic_warmup_steps}
     if adapt.rule == "ppo":
         out.update(optimizer="adam", epochs=adapt.epochs, minibatches=adapt.minibatches, clip_ratio=adapt.clip_ratio,
@@ -264,6 +267,16 @@ class UpdateRule:
         ``scale`` multiplies the step sizes: the backoff after rejected (non-finite) updates.
         """
         raise NotImplementedError
+
+    def _decay(self) -> float:
+        """The schedule's factor on the step sizes for the next batch (``adapt.lr_schedule``; call before :meth:`_policy_on`).
+
+        linear: 1 - (env steps already learnt from) / ``adapt.steps``, never below 0, so a stream
+        of ``adapt.steps`` env steps in batches of K runs its updates at 1, 1 - K/steps, ...
+        """
+        if self.adapt.lr_schedule == "linear":
+            return max(0.0, 1.0 - self.env_steps / self.adapt.steps)
+        return 1.0
 
     def _policy_on(self, batch: SegmentTensors) -> bool:
         """Whether this batch may move the policy (the critic warm-up is over); counts its env steps."""
@@ -336,6 +349,7 @@ class NNControllerRule(UpdateRule):
 
     def update(self, batch: SegmentTensors, scale: float = 1.0) -> dict[str, float] | None:
         """One step of eq. 5-8 on the batch (see :meth:`UpdateRule.update`)."""
+        scale *= self._decay()
         policy = self._policy_on(batch)
         if self.opts is None:
             return self._anchor(batch, self._sgd(batch, scale, policy))
@@ -402,6 +416,7 @@ class PPORule(UpdateRule):
 
     def update(self, batch: SegmentTensors, scale: float = 1.0) -> dict[str, float] | None:
         """Epochs x minibatches Adam steps on the batch (see :meth:`UpdateRule.update`); all or nothing."""
+        scale *= self._decay()
         policy = self._policy_on(batch)
         opt_t, opt_p = self.opts
         saved = self._snapshot()
@@ -470,7 +485,7 @@ def make_rule(nets: Networks, theta: Params, phi: Params, inner: InnerConfig, ad
         inner: the TD settings (gamma, n or GAE, normalisation, entropy, gradient clip) and, for
             the NN controller, the default step sizes alpha and omega.
         adapt: the rule's settings (``rule``, ``steps_per_update``, ``lr``, ``critic_lr``,
-            ``optimizer``, ``max_kl``, ``anchor_kl``, ``critic_warmup_steps``; for ``ppo`` also ``epochs``,
+            ``optimizer``, ``lr_schedule``, ``max_kl``, ``anchor_kl``, ``critic_warmup_steps``; for ``ppo`` also ``epochs``,
             ``minibatches``, ``clip_ratio``, ``target_kl``, ``optimizer_state``).
         seed: seeds the PPO rule's minibatch splits.
         opt_state: the checkpoint's (theta, phi) Adam states, used when ``adapt.optimizer_state``

@@ -90,6 +90,8 @@ def _rule_text(r: Mapping[str, Any]) -> str:
     extra = [f"{k} {r[k]:g}" for k in ("max_kl", "anchor_kl") if isinstance(r.get(k), (int, float)) and r[k]]
     if r.get("critic_warmup_steps"):
         extra.append(f"critic warm-up {int(r['critic_warmup_steps']):,}")
+    if r.get("lr_schedule", "constant") != "constant":
+        extra.append(f"{r['lr_schedule']} step-size decay")
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
