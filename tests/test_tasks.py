@@ -363,8 +363,8 @@ def test_bad_family_file_exits_2_at_the_cli(tmp_path, capsys):
 
 def test_the_drawn_suite_has_its_groups_on_disjoint_pools():
     ts = load_taskset("drawn")
-    assert (len(ts.seen), len(ts.heldout), len(ts.validation)) == (200, 100, 50) and len(ts.unseen) >= 8
-    assert set(ts.families) == {"seen", "heldout", "validation", "sampled"} and len(ts.sampled) >= 8
+    assert (len(ts.seen), len(ts.heldout), len(ts.validation)) == (200, 100, 7) and len(ts.unseen) >= 8
+    assert set(ts.families) == {"seen", "heldout", "sampled"} and len(ts.sampled) >= 8
     pools = {g: {t.map.seed_range() for t in ts.group(g)} for g in ("seen", "heldout", "validation", "unseen", "sampled")}
     assert pools["seen"] == {(0, 999)} and all(len(p) == 1 for p in pools.values())
     assert all(t.map.pool.num_blocks == [1, 3] for _, t in ts.all_tasks())
@@ -373,3 +373,28 @@ def test_the_drawn_suite_has_its_groups_on_disjoint_pools():
     assert ts.get("unseen-ice")[0].vehicle.tyre_friction < seen_friction
     assert ts.get("unseen-dense")[0].traffic.vehicle_density > max(t.traffic.vehicle_density for t in ts.seen)
     assert max(t.weather.fog_density for t in ts.seen) < ts.get("unseen-fog")[0].weather.fog_density
+
+
+def test_the_drawn_validation_conditions_are_shifts_beyond_the_seen_ranges_and_none_is_evaluated():
+    """What the test-time rules are chosen on: each condition outside the seen box, none an unseen or sampled one."""
+    ts = load_taskset("drawn")
+
+    def fields(t):
+        w = t.weather.resolved()
+        return {"friction": t.vehicle.tyre_friction, "mass": t.vehicle.mass, "engine": t.vehicle.engine_force,
+                "brake": t.vehicle.brake_force, "steering": t.vehicle.max_steering, "fog": w["fog_density"],
+                "rain": w["precipitation"], "sun": w["sun_altitude"], "traffic": t.traffic.vehicle_density}
+
+    def box(tasks):
+        vals = [fields(t) for t in tasks]
+        return {k: (min(v[k] for v in vals), max(v[k] for v in vals)) for k in vals[0] if
+                all(v[k] is not None for v in vals)}
+
+    seen, sampled = box(ts.seen), box(ts.sampled)
+    evaluated = [fields(t) for t in ts.unseen]  # the maps differ by construction; the conditions must too
+    for t in ts.validation:
+        f = fields(t)
+        outside_seen = [k for k, (lo, hi) in seen.items() if f.get(k) is not None and not lo <= f[k] <= hi]
+        assert outside_seen, t.name
+        assert any(f.get(k) is not None and not lo <= f[k] <= hi for k, (lo, hi) in sampled.items()), t.name
+        assert f not in evaluated, t.name

@@ -6,7 +6,8 @@
 #   heldout     100 conditions from the same ranges, on 1,000 other maps (10000-10999): map
 #               generalisation alone
 #   unseen      11 conditions outside the seen ranges, on held-out maps (20000-20999)
-#   validation  50 conditions from the seen ranges, on maps of their own (30000-30999), for tuning
+#   validation  7 conditions, each one shift beyond the seen ranges and milder than the unseen ones, on
+#               maps of their own (30000-30999), for choosing test-time rules
 #   sampled     12 conditions drawn from ranges outside the seen ones, on maps of their own
 #               (40000-40999): a second unseen distribution (issue 24)
 # Horizon: 2 steps per metre of the drawn route, at least 200, at most 1,600 (docs/tasks.md, "The
@@ -16,9 +17,10 @@
 # --observation state --retry-speed 20`, 100 draws per family on 98 distinct maps each): the share
 # of draws MetaDrive's IDM driver finishes within the horizon at 30 km/h, or driven again at 20 km/h
 # where it did not (at 30 km/h it grazes the kerb in roundabouts, which counts as off road):
-#   seen 0.97 (0.92 at 30 km/h), heldout 0.95 (0.84), validation 0.91 (0.81), unseen 129 of 130
-#   (every condition >= 0.95; 0.92 at 30 km/h), sampled 0.90 (0.77; taskcheck_sampled.json). Infeasible
-#   training draws are kept (docs/tasks.md).
+#   seen 0.97 (0.92 at 30 km/h), heldout 0.95 (0.84), unseen 129 of 130 (every condition >= 0.95;
+#   0.92 at 30 km/h), sampled 0.90 (0.77; taskcheck_sampled.json), validation: each of its 7 conditions
+#   >= 0.9 of 10 draws (taskcheck_validation.json; the seen-range family it replaced: 0.91 of 100).
+#   Infeasible training draws are kept (docs/tasks.md).
 name: drawn
 backend: metadrive
 description: >-
@@ -56,11 +58,22 @@ heldout:
     ranges: *seen_ranges
     pool: {seeds: [10000, 10999], num_blocks: [1, 3]}
 validation:
-  family:
-    count: 50
-    seed: 3
-    ranges: *seen_ranges
-    pool: {seeds: [30000, 30999], num_blocks: [1, 3]}
+  # What the test-time rules are chosen on (issue 23): 7 conditions, each one shift beyond the seen ranges,
+  # milder than the unseen condition of its kind and outside the sampled family's ranges (so choosing on them
+  # tunes on neither evaluated group), on maps of their own (30000-30999). Until 2026-12-21 this was a family
+  # of 50 conditions from the seen ranges: Pre-RL drove them at 0.83 before adapting, so the selection
+  # could only tell which rules do no harm, not which improve on a shift. A denser-traffic condition was
+  # tried and dropped: the IDM driver finished 6/10 draws at density 0.17, 16/20 at 0.16 (15/20 with
+  # cautious traffic) and 16/20 at 0.14, below the 0.9 a shipped group must reach. IDM over 10 draws
+  # each (`adaptdrive tasks check drawn --observation state --retry-speed 20 --groups validation
+  # --episodes 10`, benchmarks/results/taskcheck_validation.json): see docs/tasks.md.
+  - {name: validation-slippery,  vehicle: {tyre_friction: 0.52}, traffic: {vehicle_density: 0.05}, map: &val_maps {pool: {seeds: [30000, 30999], num_blocks: [1, 3]}}}
+  - {name: validation-mist,      weather: {preset: cloudy, fog_density: 50}, traffic: {vehicle_density: 0.05}, map: *val_maps}
+  - {name: validation-heavier,   vehicle: {mass: 1950, engine_force: 900}, traffic: {vehicle_density: 0.05}, map: *val_maps}
+  - {name: validation-showers,   weather: {preset: cloudy, precipitation: 45, wetness: 60}, traffic: {vehicle_density: 0.05}, map: *val_maps}
+  - {name: validation-underpowered, vehicle: {engine_force: 560, brake_force: 90}, traffic: {vehicle_density: 0.05}, map: *val_maps}
+  - {name: validation-twilight,  weather: {preset: dusk, sun_altitude: -25}, traffic: {vehicle_density: 0.05}, map: *val_maps}
+  - {name: validation-sluggish,  vehicle: {max_steering: 30}, traffic: {vehicle_density: 0.05}, map: *val_maps}
 unseen:
   # each one outside the seen ranges in one or two ways; every one on the held-out maps 20000-20999.
   # IDM driver, 10 episodes each (20 for dense and aggressive), 30 then 20 km/h: all 10/10 but aggressive
