@@ -287,6 +287,12 @@ class AdaptConfig:
                                       "comparable across rules of different batch sizes; empty: none)", factory=list)
     eval_episodes: int = field(1, doc="mean-action evaluation episodes per stream at each evaluation point (each "
                                       "its own env and reset seed; >= 20 for the adaptation benchmark)", ge=1, le=100)
+    eval_scenarios: Literal["fixed", "fresh"] = field(
+        "fixed", doc="which episodes a stream's evaluation points drive: fixed (the same ones at every point: maps "
+                     "drawn once per (adaptation seed, task, episode), the same reset seeds, so the change between "
+                     "points is the policy's and not the maps'; the maps do not depend on the rule, so rules are "
+                     "compared on the same maps too) or fresh (new reset seeds at every point, so a task that draws "
+                     "its map per episode drives new maps: the benchmarks' behaviour before 2026-12-22)")
     eval_stop: Literal["horizon", "episode"] = field(
         "horizon", doc="how long an evaluation env runs: horizon (the longest horizon of the tasks evaluated "
                        "together, resetting a car that ended early; its first episode counts) or episode (each "

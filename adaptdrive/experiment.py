@@ -396,7 +396,8 @@ class Experiment:
                                         on_episode=on_episode, on_update=on_update, device=self.device,
                                         eval_sampler=self.eval_sampler if evals else None,
                                         on_eval=on_eval, rules=[rule_of[m] for m, _, _ in chunk],
-                                        opt_states=[(opt_states or {}).get(m) for m, _, _ in chunk])
+                                        opt_states=[(opt_states or {}).get(m) for m, _, _ in chunk],
+                                        eval_seed=derive_seed(seed, 53))  # the same maps for every rule and chunk
             except WorkerError as err:
                 raise UserError(f"adaptation stopped ({names}): {err}; continue with --resume") from None
             finally:

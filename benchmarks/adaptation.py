@@ -96,6 +96,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--zero-shot-episodes", type=int, default=0,
                     help="mean-action episodes per task at 0 steps (default: --episodes; measured once per task, so "
                          "on a drawn suite episodes x seeds keeps point 0 as large as the later points)")
+    ap.add_argument("--eval-scenarios", choices=["fixed", "fresh"], default="fixed",
+                    help="fixed (default): each stream drives the same evaluation episodes at every point, 0 "
+                         "included, on maps drawn once per (seed, task) and shared by every rule; fresh: new "
+                         "episodes at every point and point 0 from the zero-shot phase (runs before 2026-12-22)")
     ap.add_argument("--root", default=str(ROOT / "runs" / "adaptation"), help="run directories (default runs/adaptation)")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/adaptation[_quick].json)")
     ap.add_argument("--quick", action="store_true", help="every part at toy scale (a few minutes)")
@@ -115,11 +119,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def points(upto: int, quick: bool, select: bool = False) -> list[int]:
-    """Evaluation points in env steps up to ``upto`` (0 comes from the zero-shot phase)."""
-    if quick:
-        return [500, 1000]
-    return [p for p in (SELECT_POINTS if select else EVAL_POINTS) if p <= upto]
+def points(upto: int, quick: bool, select: bool = False, fixed: bool = True) -> list[int]:
+    """Evaluation points in env steps up to ``upto``.
+
+    With fixed evaluation scenarios (``--eval-scenarios fixed``) every stream is also evaluated at 0 on
+    its own scenarios, so each point's gain is paired episode by episode with the same maps at 0;
+    with fresh ones point 0 comes from the zero-shot phase (once per task, other maps).
+    """
+    pts = [500, 1000] if quick else [p for p in (SELECT_POINTS if select else EVAL_POINTS) if p <= upto]
+    return [0, *pts] if fixed else pts
 
 
 # ---------------------------------------------------------------------------- setup
@@ -213,9 +221,10 @@ def finished(root: Path, name: str) -> bool:
 
 
 def phase_config(cfg: Any, group: str, n_tasks: int, steps: int, pts: list[int], episodes: int,
-                 selection: str | None = None) -> Any:
+                 selection: str | None = None, scenarios: str = "fixed") -> Any:
     a = dataclasses.replace(cfg.adapt, groups=[group], tasks_per_group=n_tasks, seen_tasks=0, steps=steps,
-                            eval_steps=pts, eval_at=[], eval_episodes=episodes, selection=selection, method_rules={})
+                            eval_steps=pts, eval_at=[], eval_episodes=episodes, selection=selection, method_rules={},
+                            eval_scenarios=scenarios)
     return dataclasses.replace(cfg, adapt=a)
 
 
@@ -260,7 +269,8 @@ def run_selection(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, g
     if finished(root, "select") and path.exists():
         return json.loads(path.read_text())
     pcfg = phase_config(cfg, "validation", args.val_tasks, args.select_steps,
-                        points(args.select_steps, args.quick, select=True), args.select_episodes or args.episodes)
+                        points(args.select_steps, args.quick, select=True, fixed=args.eval_scenarios == "fixed"),
+                        args.select_episodes or args.episodes, scenarios=args.eval_scenarios)
     exp = pool.open(root, "select", pcfg)
     try:
         t0 = time.perf_counter()
@@ -280,8 +290,8 @@ def run_evaluation(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, 
     root = Path(args.root)
     if finished(root, name):
         return
-    pcfg = phase_config(cfg, group, n_tasks, steps, points(steps, args.quick), args.episodes,
-                        selection=str(root / "select" / "selection.json"))
+    pcfg = phase_config(cfg, group, n_tasks, steps, points(steps, args.quick, fixed=args.eval_scenarios == "fixed"),
+                        args.episodes, selection=str(root / "select" / "selection.json"), scenarios=args.eval_scenarios)
     exp = pool.open(root, name, pcfg)
     try:
         t0 = time.perf_counter()
@@ -317,7 +327,9 @@ def curves_of(rows: list[dict], group: str, zero: dict[tuple[str, str], dict[str
               by_rule: bool = False) -> dict[str, dict[str, Any]]:
     """Per method (or ``method@rule``): success, route completion and gain per point over (task, seed) pairs, 95 % CIs.
 
-    ``zero[(method, task)]`` holds the zero-shot ``success_rate`` and ``route_completion`` (point 0).
+    Point 0 is the streams' own evaluation at 0 where they have one (fixed scenarios: the gain is
+    then paired on the same episodes); else ``zero[(method, task)]``, the zero-shot phase's
+    ``success_rate`` and ``route_completion``.
     """
     curves = sel.eval_curves(rows)
     route = sel.eval_curves(rows, metric="route_completion")
@@ -329,7 +341,8 @@ def curves_of(rows: list[dict], group: str, zero: dict[tuple[str, str], dict[str
         if not keys:
             continue
         pts = sorted({0} | {p for k in keys for p in curves[k]})
-        z = {k: zero.get((m, k[2]), {}) for k in keys}
+        z = {k: ({"success_rate": curves[k][0], "route_completion": route[k][0]} if 0 in curves[k]
+                 else zero.get((m, k[2]), {})) for k in keys}
         succ = {p: [z[k].get("success_rate", math.nan) if p == 0 else curves[k].get(p, math.nan) for k in keys]
                 for p in pts}
         rc = {p: [z[k].get("route_completion", math.nan) if p == 0 else route[k].get(p, math.nan) for k in keys]

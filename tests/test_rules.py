@@ -316,11 +316,47 @@ def test_streams_update_per_batch_of_their_own_size_and_evaluate_in_env_steps() 
     for r in res:
         assert [e["at_steps"] for e in r.evaluations] == [0] * 3 + [40] * 3 + [100] * 3
         assert [e["env_steps"] for e in r.evaluations][3::3] == [40, 100]
-    # 3 episodes per stream and point, each in its own env with its own reset seed
+    # 3 episodes per stream and point, each in its own env with its own reset seed; the same ones at
+    # every point (adapt.eval_scenarios: fixed, the default)
     assert [len(c["tasks"]) for c in ev.calls] == [6, 6, 6]
+    assert len({c["seed"] for c in ev.calls}) == 1
     seeds = {reset_seed(c["seed"], i, 0, 0) for c in ev.calls for i in range(len(c["tasks"]))}
-    assert len(seeds) == 18
+    assert len(seeds) == 6
     assert len({e["reward"] for e in res[0].evaluations[:3]}) == 3  # distinct starts: distinct episodes
+
+
+@pytest.mark.parametrize("scenarios", ["fixed", "fresh"])
+def test_fixed_evaluation_scenarios_measure_an_unchanged_policy_the_same_at_every_point(scenarios: str) -> None:
+    """A rule that does not move (step sizes 0) scores the same at every point with fixed scenarios, not with fresh."""
+    cfg, nets, theta, phi, tasks = point_setup()
+    adapt = AdaptConfig(steps=60, steps_per_update=20, eval_steps=[0, 20, 60], eval_episodes=3, lr=0.0,
+                        critic_lr=0.0, optimizer="adam", eval_scenarios=scenarios)
+    frozen = dataclasses.replace(adapt, rule="ppo", lr=1e-12, critic_lr=1e-12)  # ppo needs a step > 0
+    res = adapt_streams(nets, [(theta, phi)] * 2, InlineSampler(cfg, num_envs=2, seed=0), tasks,
+                        InnerConfig(segment_steps=20, n_step=5), adapt, seed=1, rules=[frozen, frozen],
+                        eval_sampler=InlineSampler(cfg, num_envs=2, seed=9))
+    for r in res:
+        by_point = [[round(e["reward"], 3) for e in r.evaluations if e["at_steps"] == p] for p in (0, 20, 60)]
+        assert (by_point[0] == by_point[1] == by_point[2]) == (scenarios == "fixed"), by_point
+
+
+def test_fixed_evaluation_scenarios_are_distinct_maps_chosen_by_the_eval_seed_and_the_task_alone() -> None:
+    from adaptdrive.learn.adapt import _Evaluator
+
+    task = load_taskset("drawn").validation[0]
+    adapt = AdaptConfig(eval_steps=[0, 1000], eval_episodes=4)
+
+    def maps(seed: int, eval_seed: int, tasks: list) -> list[int]:
+        ev = _Evaluator(None, None, tasks, adapt, seed, None, scenario_seed=eval_seed)
+        return [s.map.seed for s in ev.scenarios[tasks.index(task)]]
+
+    a = maps(1, 7, [task])
+    assert len(set(a)) == 4 and all(30000 <= m <= 30999 for m in a)
+    other = load_taskset("drawn").validation[1]
+    assert maps(2, 7, [other, task]) == a  # another call seed, another chunk layout: the same maps
+    assert maps(1, 8, [task]) != a  # another adaptation seed: other maps
+    assert _Evaluator(None, None, [task], dataclasses.replace(adapt, eval_scenarios="fresh"), 1, None,
+                      scenario_seed=7).scenarios[0] == [task] * 4  # fresh: the task draws its maps at each reset
 
 
 def test_joined_segments_bootstrap_like_one_long_segment() -> None:

@@ -18,7 +18,12 @@ touched: with ``AdaptConfig.eval_steps`` (e.g. ``[0, 1000, 2000, 5000, 10000]``)
 adaptation env steps reach each listed point (the unit that compares rules of different batch
 sizes), or with ``AdaptConfig.eval_at`` (e.g. ``[0, 1, 10, 50, 100, 500]``) when its count of
 accepted updates does. Each point runs ``AdaptConfig.eval_episodes`` episodes, each in its own env
-with its own reset seed (a task that draws its scenario per episode gives distinct scenarios). A
+with its own reset seed (a task that draws its scenario per episode gives distinct scenarios). With
+``AdaptConfig.eval_scenarios: fixed`` (the default) every point of a stream drives the *same*
+episodes: the scenarios are drawn once (:func:`~adaptdrive.tasks.distinct_draws`, distinct maps,
+from ``eval_seed`` and the task's name, so they do not depend on the rule or on which streams share
+the call) and every point reuses the first point's reset seed; the gain between two points is then
+paired episode by episode. ``fresh`` draws new reset seeds (and so new maps) at every point. A
 stream that ends below the last point is evaluated once more at the end (rows marked ``final``).
 With ``AdaptConfig.eval_stop: episode`` the evaluation envs run in rounds that stop when their
 episodes have ended (:func:`~adaptdrive.learn.evaluate.evaluate_episodes`) instead of for the
@@ -30,6 +35,7 @@ tasks' whole horizon.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
@@ -44,7 +50,7 @@ from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.learn.rules import UpdateRule, make_rule
 from adaptdrive.learn.rules import trust_region_step as trust_region_step  # its home before learn/rules.py
 from adaptdrive.sampling.base import Sampler, Segment, join_in_time
-from adaptdrive.tasks import DrivingTask
+from adaptdrive.tasks import DrivingTask, distinct_draws
 
 
 @dataclass
@@ -109,7 +115,8 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
                   eval_sampler: Sampler | None = None,
                   on_eval: Callable[[int, dict], None] | None = None,
                   rules: Sequence[AdaptConfig] | None = None,
-                  opt_states: Sequence[tuple[dict, dict] | None] | None = None) -> list[AdaptResult]:
+                  opt_states: Sequence[tuple[dict, dict] | None] | None = None,
+                  eval_seed: int | None = None) -> list[AdaptResult]:
     """:func:`adapt_on_task` for several independent streams at once (one env each, in lockstep).
 
     Stream ``i`` adapts ``inits[i]`` on ``tasks[i]`` exactly as :func:`adapt_on_task` would with
@@ -126,7 +133,9 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
 
     With ``adapt.eval_at`` (updates) or ``adapt.eval_steps`` (env steps), ``eval_sampler`` runs the
     mean-action evaluation episodes (module docstring); ``on_eval`` gets each row (task, stream,
-    updates, env_steps, with ``eval_steps`` also ``at_steps``, success, ...).
+    updates, env_steps, with ``eval_steps`` also ``at_steps``, success, ...). ``eval_seed`` (default
+    ``seed``) picks the fixed evaluation scenarios (``adapt.eval_scenarios: fixed``): give it per
+    adaptation seed, not per call, so that every rule and chunk layout is measured on the same maps.
 
     Raises:
         ConfigError: a device mismatch, streams that do not fit the sampler, evaluation points
@@ -158,7 +167,8 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     results = [AdaptResult(task=t.name) for t in tasks]
     pending: list[list[Segment]] = [[] for _ in tasks]
     ep_start = [0 for _ in tasks]
-    evaluator = _Evaluator(nets, eval_sampler, tasks, adapt, seeds[-1], on_eval)
+    evaluator = _Evaluator(nets, eval_sampler, tasks, adapt, seeds[-1], on_eval,
+                           scenario_seed=seed if eval_seed is None else eval_seed)
     evaluator.at(results, upds)
     for u in range(n_seg):
         steps = min(chunk, adapt.steps - results[0].env_steps)
@@ -212,18 +222,27 @@ def _update(nets: Networks, upd: UpdateRule, guard: UpdateGuard, res: AdaptResul
     return row
 
 
+def scenario_key(seed: int, task_name: str) -> int:
+    """The seed of a task's fixed evaluation scenarios under an adaptation seed (stable across processes)."""
+    return (int(seed) * 1_000_003 + zlib.crc32(task_name.encode())) % (2**31 - 1)
+
+
 class _Evaluator:
     """Mean-action episodes of each stream's policy at the ``adapt.eval_at`` updates or ``adapt.eval_steps`` env steps."""
 
     def __init__(self, nets: Networks, sampler: Sampler | None, tasks: Sequence[DrivingTask], adapt: AdaptConfig,
-                 seed: int, on_eval: Callable[[int, dict], None] | None) -> None:
+                 seed: int, on_eval: Callable[[int, dict], None] | None, *, scenario_seed: int = 0) -> None:
         self.nets, self.sampler, self.tasks, self.on_eval = nets, sampler, list(tasks), on_eval
         self.by_steps = bool(adapt.eval_steps)
         self.points = sorted(set(int(k) for k in (adapt.eval_steps or adapt.eval_at)))
         self.episodes = adapt.eval_episodes
         self.until_episode_end = adapt.eval_stop == "episode"
+        self.fixed = adapt.eval_scenarios == "fixed"
         # one evaluation call per (point, stream) at most, plus the final ones
         self.seeds = derive_seeds(seed, (len(self.points) + 1) * max(1, len(self.tasks)))
+        #: per stream, the scenarios its evaluation episodes drive (fixed: drawn once, for every point)
+        self.scenarios = [distinct_draws([t], self.episodes, scenario_key(scenario_seed, t.name)) if self.fixed
+                          else [t] * self.episodes for t in self.tasks]
         self.evaluated: list[set[int]] = [set() for _ in tasks]  # counts (updates or env steps) evaluated
         self.passed: list[set[int]] = [set() for _ in tasks]  # env-step points evaluated
         self.calls = 0
@@ -254,17 +273,18 @@ class _Evaluator:
         from adaptdrive.learn.evaluate import evaluate_episodes, evaluate_policy
 
         due = list(labels)
+        seed = self.seeds[0] if self.fixed else self.seeds[self.calls]
         if self.until_episode_end:  # adapt.eval_stop: episode -- each round of envs stops when its episodes end
             runs = [i for i in due for _ in range(self.episodes)]
             rows = evaluate_episodes(
                 lambda ix: make_act_fn(self.nets, [upds[runs[j]].theta for j in ix], deterministic=True),
-                self.sampler, [self.tasks[i] for i in runs], seed=self.seeds[self.calls])
+                self.sampler, [self.scenarios[i][r] for i in due for r in range(self.episodes)], seed=seed)
             for n, row in enumerate(rows):
                 row["repeat"] = n % self.episodes
                 del row["episode"]
-        else:
+        else:  # one env per stream drives its episodes in turn: a fixed seed repeats the same maps
             rows = evaluate_policy(self.nets, [upds[i].theta for i in due], self.sampler,
-                                   [self.tasks[i] for i in due], seed=self.seeds[self.calls], episodes=self.episodes)
+                                   [self.tasks[i] for i in due], seed=seed, episodes=self.episodes)
         self.calls += 1
         # rows come task-major, ``episodes`` per due stream, in the order of ``due``
         for n, row in enumerate(rows):
