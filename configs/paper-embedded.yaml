@@ -17,8 +17,8 @@
 # (adaptdrive.selection.DEFAULT_GRID, 6 rules: the NN controller at v3's inner step, and PPO fine-tuning at
 # 3e-5 to 3e-4 on 1,000-2,000-step batches, with a critic warm-up or a KL anchor) and `nn-sgd250-a001`,
 # the inner step this Meta-RL is meta-trained with (SGD, alpha 0.01 / omega 0.005, on 250 instead of 256
-# steps so every batch size shares the divisor 250) -- for every method on 4 validation conditions only
-# (maps 30000-30999), 10,000 env steps, mean-action success at 1k, 2k, 5k, 10k, 2 episodes per point, and
+# steps so every batch size shares the divisor 250) -- for every method on the first 4 validation conditions only
+# (slippery, mist, heavier, showers: each one shift beyond the seen ranges, maps 30000-30999), 10,000 env steps, mean-action success at 1k, 2k, 5k, 10k, 2 episodes per point, and
 # writes runs/paper-embedded-v4/select/selection.json. Every seed
 # then adapts each method with the rule chosen for it, frozen. One selection from seed 0's checkpoints,
 # not one per seed: 0.8 h instead of 2.4 h. **Pre-RL with its selected rule is the tuned fine-tuning
@@ -29,9 +29,9 @@
 # 0, 1k, 2k, 5k and 10k env steps.
 #
 # Evaluation episodes: ONE per stream and point, so >= 20 per (method, group, point) pooled over its
-# 8 conditions x 3 seeds = 24 streams, each on its own drawn scenario (every evaluation episode draws its
-# map from its own reset seed; the conditions differ, and 3 draws per condition from a 1,000-map pool
-# rarely repeat a map). 20 per stream would cost 20x the evaluation below (15M env steps, ~9 h): it does
+# 8 conditions x 3 seeds = 24 streams, each on its own drawn scenario, and the same one at every point
+# of the stream (adapt.eval_scenarios: fixed, the default since 2026-12-22: its map drawn once per seed
+# and condition, the same for every method), so each point's gain is paired on the same map. 20 per stream would cost 20x the evaluation below (15M env steps, ~9 h): it does
 # not fit. The intervals are over (task, seed) pairs, each pair's value at a point its one episode.
 # adapt.eval_stop: episode -- an evaluation round stops when its episodes end (~1.3x the ~380-step mean
 # length for a round of 2 envs, rounded up to 64-step chunks: ~530 env steps per episode) instead of
