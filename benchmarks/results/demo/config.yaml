@@ -107,6 +107,8 @@ adapt:
   lr: 0.0001
   critic_lr: 0.0003
   max_kl: 0.0
+  anchor_kl: 0.0
+  lr_schedule: constant
   optimizer: sgd
   epochs: 10
   minibatches: 16
@@ -134,6 +136,8 @@ adapt:
   - 4000
   - 6000
   eval_episodes: 1
+  eval_scenarios: fixed
+  eval_stop: horizon
   methods:
   - meta
   - pre
@@ -142,9 +146,10 @@ adapt:
   finetune_critic_lr: 0.0
   method_rules: {}
   selection: null
+  select: null
 run:
   root: runs
-  name: demo-final
+  name: demo-fixed
   checkpoint_every: 1
   eval_every: 0
   eval_episodes: 1
