@@ -292,7 +292,7 @@ class AdaptConfig:
                      "drawn once per (adaptation seed, task, episode), the same reset seeds, so the change between "
                      "points is the policy's and not the maps'; the maps do not depend on the rule, so rules are "
                      "compared on the same maps too) or fresh (new reset seeds at every point, so a task that draws "
-                     "its map per episode drives new maps: the benchmarks' behaviour before 2026-12-22)")
+                     "its map per episode drives new maps: the benchmarks' behaviour until 2026-12-21)")
     eval_stop: Literal["horizon", "episode"] = field(
         "horizon", doc="how long an evaluation env runs: horizon (the longest horizon of the tasks evaluated "
                        "together, resetting a car that ended early; its first episode counts) or episode (each "

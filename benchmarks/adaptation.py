@@ -99,7 +99,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--eval-scenarios", choices=["fixed", "fresh"], default="fixed",
                     help="fixed (default): each stream drives the same evaluation episodes at every point, 0 "
                          "included, on maps drawn once per (seed, task) and shared by every rule; fresh: new "
-                         "episodes at every point and point 0 from the zero-shot phase (runs before 2026-12-22)")
+                         "episodes at every point and point 0 from the zero-shot phase (the runs until 2026-12-21)")
     ap.add_argument("--root", default=str(ROOT / "runs" / "adaptation"), help="run directories (default runs/adaptation)")
     ap.add_argument("--out", default=None, help="results JSON (default benchmarks/results/adaptation[_quick].json)")
     ap.add_argument("--quick", action="store_true", help="every part at toy scale (a few minutes)")

@@ -30,7 +30,7 @@
 #
 # Evaluation episodes: ONE per stream and point, so >= 20 per (method, group, point) pooled over its
 # 8 conditions x 3 seeds = 24 streams, each on its own drawn scenario, and the same one at every point
-# of the stream (adapt.eval_scenarios: fixed, the default since 2026-12-22: its map drawn once per seed
+# of the stream (adapt.eval_scenarios: fixed, the default since 2026-12-21: its map drawn once per seed
 # and condition, the same for every method), so each point's gain is paired on the same map. 20 per stream would cost 20x the evaluation below (15M env steps, ~9 h): it does
 # not fit. The intervals are over (task, seed) pairs, each pair's value at a point its one episode.
 # adapt.eval_stop: episode -- an evaluation round stops when its episodes end (~1.3x the ~380-step mean

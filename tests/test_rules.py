@@ -327,7 +327,7 @@ def test_streams_update_per_batch_of_their_own_size_and_evaluate_in_env_steps() 
 
 @pytest.mark.parametrize("scenarios", ["fixed", "fresh"])
 def test_fixed_evaluation_scenarios_measure_an_unchanged_policy_the_same_at_every_point(scenarios: str) -> None:
-    """A rule that does not move (step sizes 0) scores the same at every point with fixed scenarios, not with fresh."""
+    """A rule that does not move (a 1e-12 step) scores the same at every point with fixed scenarios, not with fresh."""
     cfg, nets, theta, phi, tasks = point_setup()
     adapt = AdaptConfig(steps=60, steps_per_update=20, eval_steps=[0, 20, 60], eval_episodes=3, lr=0.0,
                         critic_lr=0.0, optimizer="adam", eval_scenarios=scenarios)
