@@ -720,16 +720,22 @@ def _stream_summary(res: Any) -> dict[str, float]:
 
     ``rejected_fraction`` and ``no_step_fraction`` are over the update attempts (accepted +
     rejected); ``shrunk_fraction`` is over the trust-region updates (step scale < 1, no-step ones
-    included). The report's test-time updates table averages them over streams.
+    included). The report's test-time updates table averages them over streams. For the PPO rule,
+    how far its updates moved the policy: ``mean_approx_kl`` (PPO's approximate KL to the batch's
+    policy, mean over the minibatch steps, then over updates) and ``kl_stopped_fraction`` (updates
+    whose epochs the KL early stop cut short).
     """
     attempts = max(1.0, float(res.updates + res.rejected))
     out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected),
            "no_step": float(res.no_step), "rejected_fraction": float(res.rejected) / attempts,
            "no_step_fraction": float(res.no_step) / attempts}
-    for key in ("kl", "step_scale", "grad_norm"):
+    for key in ("kl", "step_scale", "grad_norm", "train/approx_kl", "train/kl_stopped"):
         vals = np.array([u[key] for u in res.updates_log if key in u], dtype=float)
         if vals.size:
-            out[f"mean_{key}"] = float(vals.mean())
+            if key == "train/kl_stopped":
+                out["kl_stopped_fraction"] = float(vals.mean())
+                continue
+            out[f"mean_{key.split('/')[-1]}"] = float(vals.mean())
             if key == "step_scale":
                 out["shrunk_fraction"] = float((vals < 1.0).mean())
     return out

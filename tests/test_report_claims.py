@@ -184,6 +184,9 @@ def test_stream_summary_fractions() -> None:
     assert out["rejected_fraction"] == pytest.approx(0.1) and out["no_step_fraction"] == pytest.approx(0.04)
     assert out["shrunk_fraction"] == pytest.approx(2 / 3)
     assert stream_counts(out)["no_step_fraction"] == pytest.approx(0.04)
+    ppo = _stream_summary(SimpleNamespace(env_steps=4000, updates=2, rejected=0, no_step=0, updates_log=[
+        {"train/approx_kl": 0.01, "train/kl_stopped": 1.0}, {"train/approx_kl": 0.03, "train/kl_stopped": 0.0}]))
+    assert ppo["mean_approx_kl"] == pytest.approx(0.02) and ppo["kl_stopped_fraction"] == pytest.approx(0.5)
 
 
 def test_update_counts_per_method_and_group(tmp_path: Path) -> None:
