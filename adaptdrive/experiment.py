@@ -729,13 +729,11 @@ def _stream_summary(res: Any) -> dict[str, float]:
     out = {"env_steps": float(res.env_steps), "updates": float(res.updates), "rejected": float(res.rejected),
            "no_step": float(res.no_step), "rejected_fraction": float(res.rejected) / attempts,
            "no_step_fraction": float(res.no_step) / attempts}
-    for key in ("kl", "step_scale", "grad_norm", "train/approx_kl", "train/kl_stopped"):
+    for key, name in (("kl", "mean_kl"), ("step_scale", "mean_step_scale"), ("grad_norm", "mean_grad_norm"),
+                      ("train/approx_kl", "mean_approx_kl"), ("train/kl_stopped", "kl_stopped_fraction")):
         vals = np.array([u[key] for u in res.updates_log if key in u], dtype=float)
         if vals.size:
-            if key == "train/kl_stopped":
-                out["kl_stopped_fraction"] = float(vals.mean())
-                continue
-            out[f"mean_{key.split('/')[-1]}"] = float(vals.mean())
+            out[name] = float(vals.mean())
             if key == "step_scale":
                 out["shrunk_fraction"] = float((vals < 1.0).mean())
     return out

@@ -119,15 +119,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def points(upto: int, quick: bool, select: bool = False, fixed: bool = True) -> list[int]:
-    """Evaluation points in env steps up to ``upto``.
-
-    With fixed evaluation scenarios (``--eval-scenarios fixed``) every stream is also evaluated at 0 on
-    its own scenarios, so each point's gain is paired episode by episode with the same maps at 0;
-    with fresh ones point 0 comes from the zero-shot phase (once per task, other maps).
-    """
-    pts = [500, 1000] if quick else [p for p in (SELECT_POINTS if select else EVAL_POINTS) if p <= upto]
-    return [0, *pts] if fixed else pts
+def points(upto: int, quick: bool, select: bool = False) -> list[int]:
+    """Evaluation points in env steps up to ``upto`` (0 is added by :func:`phase_config` where it belongs)."""
+    if quick:
+        return [500, 1000]
+    return [p for p in (SELECT_POINTS if select else EVAL_POINTS) if p <= upto]
 
 
 # ---------------------------------------------------------------------------- setup
@@ -222,6 +218,13 @@ def finished(root: Path, name: str) -> bool:
 
 def phase_config(cfg: Any, group: str, n_tasks: int, steps: int, pts: list[int], episodes: int,
                  selection: str | None = None, scenarios: str = "fixed") -> Any:
+    """A phase's config: its group, budget, points and evaluation scenarios.
+
+    With fixed evaluation scenarios (``--eval-scenarios fixed``) every stream is also evaluated at 0 on
+    its own scenarios, so each point's gain is paired episode by episode with the same maps at 0;
+    with fresh ones point 0 comes from the zero-shot phase (once per task, other maps).
+    """
+    pts = [0, *pts] if scenarios == "fixed" else pts
     a = dataclasses.replace(cfg.adapt, groups=[group], tasks_per_group=n_tasks, seen_tasks=0, steps=steps,
                             eval_steps=pts, eval_at=[], eval_episodes=episodes, selection=selection, method_rules={},
                             eval_scenarios=scenarios)
@@ -269,8 +272,8 @@ def run_selection(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, g
     if finished(root, "select") and path.exists():
         return json.loads(path.read_text())
     pcfg = phase_config(cfg, "validation", args.val_tasks, args.select_steps,
-                        points(args.select_steps, args.quick, select=True, fixed=args.eval_scenarios == "fixed"),
-                        args.select_episodes or args.episodes, scenarios=args.eval_scenarios)
+                        points(args.select_steps, args.quick, select=True), args.select_episodes or args.episodes,
+                        scenarios=args.eval_scenarios)
     exp = pool.open(root, "select", pcfg)
     try:
         t0 = time.perf_counter()
@@ -290,8 +293,8 @@ def run_evaluation(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, 
     root = Path(args.root)
     if finished(root, name):
         return
-    pcfg = phase_config(cfg, group, n_tasks, steps, points(steps, args.quick, fixed=args.eval_scenarios == "fixed"),
-                        args.episodes, selection=str(root / "select" / "selection.json"), scenarios=args.eval_scenarios)
+    pcfg = phase_config(cfg, group, n_tasks, steps, points(steps, args.quick), args.episodes,
+                        selection=str(root / "select" / "selection.json"), scenarios=args.eval_scenarios)
     exp = pool.open(root, name, pcfg)
     try:
         t0 = time.perf_counter()

@@ -57,7 +57,7 @@ import torch
 
 from adaptdrive.config import AdaptConfig, InnerConfig
 from adaptdrive.errors import ConfigError
-from adaptdrive.learn.common import global_norm, leaf_copies, params_finite, set_lr
+from adaptdrive.learn.common import global_norm, leaf_copies, lr_scale, params_finite, set_lr
 from adaptdrive.learn.inner import (
     SegmentTensors,
     actor_critic_losses,
@@ -273,10 +273,9 @@ class UpdateRule:
 
         linear: 1 - (env steps already learnt from) / ``adapt.steps``, never below 0, so a stream
         of ``adapt.steps`` env steps in batches of K runs its updates at 1, 1 - K/steps, ...
+        (:func:`~adaptdrive.learn.common.lr_scale`, the schedule Pre-RL and Meta-RL run).
         """
-        if self.adapt.lr_schedule == "linear":
-            return max(0.0, 1.0 - self.env_steps / self.adapt.steps)
-        return 1.0
+        return lr_scale(self.adapt.lr_schedule, self.env_steps / self.adapt.steps)
 
     def _policy_on(self, batch: SegmentTensors) -> bool:
         """Whether this batch may move the policy (the critic warm-up is over); counts its env steps."""
