@@ -227,7 +227,7 @@ class SelectConfig:
 
 #: The AdaptConfig keys that make up a test-time update rule (``adapt.method_rules`` and selections set only these).
 RULE_KEYS: tuple[str, ...] = ("rule", "steps_per_update", "optimizer", "lr", "critic_lr", "max_kl", "anchor_kl",
-                              "lr_schedule", "epochs", "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps",
+                              "lr_schedule", "params", "epochs", "minibatches", "clip_ratio", "target_kl", "critic_warmup_steps",
                               "optimizer_state")
 AdaptMethod = Literal["meta", "pre", "pre-ft", "pre-adam", "rand"]
 #: The methods ``adapt.select`` chooses rules for (the fixed-rule baselines pre-ft and pre-adam are not).
@@ -258,6 +258,11 @@ class AdaptConfig:
         "constant", doc="any rule: the step sizes over the adaptation: constant, or linear (x (1 - env steps so far / "
                         "adapt.steps) at each update, as Pre-RL's own schedule decays, so the first batches move the "
                         "policy most and the last ones barely)")
+    params: Literal["all", "head"] = field(
+        "all", doc="any rule: which parameters adaptation moves: all, or head (the policy's output layer and "
+                   "log_std and the value network's output layer, Networks.head_keys / value_head_keys: ANIL's "
+                   "inner-loop set, the encoders kept as trained, so a noisy small-batch gradient moves ~0.5 k "
+                   "instead of ~0.1 M parameters)")
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="nn-controller's optimizer (sgd: the inner-loop rule "
                                                          "itself); ppo always runs Adam")
     epochs: int = field(10, doc="ppo: passes over each batch", ge=1, le=100)

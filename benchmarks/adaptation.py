@@ -11,7 +11,7 @@ under ``--root`` (kill the script and start the same command again: it continues
 2. ``select`` (:meth:`adaptdrive.experiment.Experiment.select_rules`): every method runs every
    rule of the grid (``--grid``, default :data:`adaptdrive.selection.DEFAULT_GRID`) for
    ``--select-steps`` env steps on ``--val-tasks`` validation tasks x ``--select-seeds`` seeds,
-   with mean-action evaluations after ``SELECT_POINTS``; per method the rule of highest success
+   with mean-action evaluations after ``EVAL_POINTS`` up to ``--select-steps``; per method the rule of highest success
    AUC wins and is written to ``select/selection.json``. No unseen or seen task takes part.
 3. ``unseen``: the chosen rules, read from that file unchanged (``adapt.selection``), adapt for
    ``--steps`` env steps on ``--unseen-tasks`` unseen tasks x ``--seeds``, evaluated after
@@ -56,7 +56,7 @@ from adaptdrive import selection as sel  # noqa: E402
 from adaptdrive.report.load import load_rows  # noqa: E402
 from adaptdrive.report.stats import mean_ci  # noqa: E402
 
-SELECT_POINTS = [1000, 2000, 5000, 10000]
+#: evaluation points of every phase, up to its budget (a 50k selection is scored on its 20k and 50k too)
 EVAL_POINTS = [1000, 2000, 5000, 10000, 20000, 50000]
 TARGET_STEPS = 10000
 GAIN_TARGET, HARM_LIMIT = 0.2, 0.05
@@ -119,11 +119,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def points(upto: int, quick: bool, select: bool = False) -> list[int]:
+def points(upto: int, quick: bool) -> list[int]:
     """Evaluation points in env steps up to ``upto`` (0 is added by :func:`phase_config` where it belongs)."""
     if quick:
         return [500, 1000]
-    return [p for p in (SELECT_POINTS if select else EVAL_POINTS) if p <= upto]
+    return [p for p in EVAL_POINTS if p <= upto]
 
 
 # ---------------------------------------------------------------------------- setup
@@ -272,7 +272,7 @@ def run_selection(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, g
     if finished(root, "select") and path.exists():
         return json.loads(path.read_text())
     pcfg = phase_config(cfg, "validation", args.val_tasks, args.select_steps,
-                        points(args.select_steps, args.quick, select=True), args.select_episodes or args.episodes,
+                        points(args.select_steps, args.quick), args.select_episodes or args.episodes,
                         scenarios=args.eval_scenarios)
     exp = pool.open(root, "select", pcfg)
     try:

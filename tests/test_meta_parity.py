@@ -248,7 +248,8 @@ def test_testtime_inner_loop_is_the_test_time_rule_update_for_update() -> None:
                                                ({"optimizer": "adam"}, "adapt.optimizer"),
                                                ({"max_kl": 0.01}, "adapt.max_kl"),
                                                ({"critic_warmup_steps": 100}, "adapt.critic_warmup_steps"),
-                                               ({"lr_schedule": "linear"}, "adapt.lr_schedule")])
+                                               ({"lr_schedule": "linear"}, "adapt.lr_schedule"),
+                                               ({"params": "head"}, "adapt.params")])
 def test_testtime_inner_loop_refuses_rules_it_cannot_run(adapt_kw: dict, key: str) -> None:
     from adaptdrive.config import AdaptConfig
 

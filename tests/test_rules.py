@@ -541,3 +541,48 @@ def test_the_linear_schedule_scales_each_update_by_the_share_of_steps_left(extra
     assert decayed.update(b) is not None  # the budget is spent: factor 0
     assert all(torch.equal(decayed.theta[k].detach(), before_t[k]) for k in before_t)
     assert all(torch.equal(decayed.phi[k].detach(), before_p[k]) for k in before_p)
+
+
+@pytest.mark.parametrize("extra", [{}, {"optimizer": "adam"}, {"rule": "ppo", "epochs": 2, "minibatches": 2}],
+                         ids=["sgd", "adam", "ppo"])
+def test_head_only_rules_leave_the_encoders_bit_identical_and_move_the_heads(extra: dict) -> None:
+    """adapt.params: head moves only Networks.head_keys / value_head_keys; SGD's head step is the full step's."""
+    nets, theta, phi, seg = tiny()
+    b = segment_tensors(seg, nets)
+    head = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, params="head"), seed=0)
+    for _ in range(2):
+        assert head.update(b) is not None
+    frozen_t = [k for k in theta if k not in nets.head_keys]
+    frozen_p = [k for k in phi if k not in nets.value_head_keys]
+    assert frozen_t and frozen_p
+    assert all(torch.equal(head.theta[k].detach(), theta[k]) for k in frozen_t)
+    assert all(torch.equal(head.phi[k].detach(), phi[k]) for k in frozen_p)
+    assert all(not torch.equal(head.theta[k].detach(), theta[k]) for k in ("mu.weight", "mu.bias"))
+    assert all(not torch.equal(head.phi[k].detach(), phi[k]) for k in nets.value_head_keys)
+    if not extra:  # one SGD step: the head moves exactly as in the full step (same gradient, same point)
+        one = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05, params="head"))
+        full = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05))
+        assert one.update(b) is not None and full.update(b) is not None
+        for k in nets.head_keys:
+            torch.testing.assert_close(one.theta[k].detach(), full.theta[k].detach(), rtol=0, atol=0)
+
+
+def test_head_only_with_the_checkpoints_adam_state_leaves_the_encoder_as_trained() -> None:
+    """A frozen parameter gets no gradient, so the checkpoint's Adam momentum cannot move it either."""
+    nets, theta, phi, seg = tiny()
+    b = segment_tensors(seg, nets)
+    warm = make_rule(nets, theta, phi, INNER, AdaptConfig(rule="ppo", lr=0.01, critic_lr=0.01, epochs=1,
+                                                          minibatches=1))
+    assert warm.update(b) is not None  # an Adam state with momentum on every parameter
+    state = (warm.opts[0].state_dict(), warm.opts[1].state_dict())
+    cfg = AdaptConfig(rule="ppo", lr=0.01, critic_lr=0.01, epochs=1, minibatches=1, params="head",
+                      optimizer_state="checkpoint")
+    head = make_rule(nets, theta, phi, INNER, cfg, opt_state=state)
+    assert head.update(b) is not None
+    assert all(torch.equal(head.theta[k].detach(), theta[k]) for k in theta if k not in nets.head_keys)
+
+
+def test_the_head_only_choice_is_checked_by_name() -> None:
+    nets, theta, phi, _ = tiny()
+    with pytest.raises(ConfigError, match="adapt.params"):
+        make_rule(nets, theta, phi, INNER, dataclasses.replace(AdaptConfig(), params="encoder"))

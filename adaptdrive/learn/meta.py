@@ -391,6 +391,8 @@ def testtime_inner(inner: InnerConfig, meta: MetaConfig, adapt: AdaptConfig | No
                           ("adapt.max_kl", adapt.max_kl > 0, "0 (no trust region)"),
                           ("adapt.anchor_kl", adapt.anchor_kl > 0, "0 (no anchor)"),
                           ("adapt.lr_schedule", adapt.lr_schedule != "constant", "constant"),
+                          ("adapt.params", adapt.params != "all", "all (the head-only inner loop is meta.variant: "
+                                                                  "head_only)"),
                           ("adapt.critic_warmup_steps", adapt.critic_warmup_steps > 0, "0 (no critic warm-up)")):
         if bad:
             raise ConfigError(key, getattr(adapt, key.split(".")[1]),

@@ -31,7 +31,12 @@ The menu, the same for every initialisation (Meta-RL, Pre-RL, Rand-RL; ``adapt.r
   the new task rather than to the seen ones), and a trust region (``adapt.max_kl``,
   :func:`trust_region_step`: each update's policy step shrunk until the mean KL(pi_old || pi_new)
   on the batch is at most the chosen bound, after TRPO, Schulman et al. 2015; 0: off, there is no
-  default bound).
+  default bound), and which parameters move (``adapt.params``: all, or head -- the output layers
+  of both networks and log_std, the encoders kept: the inner-loop set of ANIL, Raghu et al. 2020,
+  "Rapid Learning or Feature Reuse?", who found MAML's fast adaptation to be mostly the head's;
+  here a choice for every initialisation, Pre-RL's fine-tuning included). A frozen parameter gets
+  no gradient (``.grad`` None, so Adam skips it and its state, the checkpoint's included) and the
+  SGD step leaves it as it was: it stays bit-identical.
 
 Who uses what, so that each rule exists once:
 
@@ -232,7 +237,8 @@ def describe_rule(adapt: AdaptConfig, inner: InnerConfig) -> dict[str, Any]:
     """The rule as it runs: its name and every setting that matters to it, step sizes resolved (for run records)."""
     lr, critic_lr = step_sizes(adapt, inner)
     out: dict[str, Any] = {"rule": adapt.rule, "steps_per_update": adapt.steps_per_update, "lr": lr,
-                           "critic_lr": critic_lr, "lr_schedule": adapt.lr_schedule, "max_kl": adapt.max_kl,
+                           "critic_lr": critic_lr, "lr_schedule": adapt.lr_schedule, "params": adapt.params,
+                           "max_kl": adapt.max_kl,
                            "anchor_kl": adapt.anchor_kl,
                            "critic_warmup_steps": adapt.critic_warmup_steps}
     if adapt.rule == "ppo":
@@ -260,6 +266,8 @@ class UpdateRule:
         self.env_steps = 0
         #: the initialisation, the centre of ``adapt.anchor_kl``
         self.theta0 = {k: v.detach().clone() for k, v in theta.items()} if adapt.anchor_kl > 0 else None
+        #: the (theta, phi) keys adaptation leaves as they are (``adapt.params``)
+        self.frozen = frozen_keys(nets, self.theta, self.phi, adapt.params)
 
     def update(self, batch: SegmentTensors, scale: float = 1.0) -> dict[str, float] | None:
         """Learn from one batch; None when it was not finite (parameters untouched).
@@ -282,6 +290,12 @@ class UpdateRule:
         on = self.env_steps >= self.adapt.critic_warmup_steps
         self.env_steps += batch.steps
         return on
+
+    def _drop_frozen_grads(self) -> None:
+        """Forget the gradients of the frozen parameters (``adapt.params``): no optimiser step moves them."""
+        for params, keys in zip((self.theta, self.phi), self.frozen, strict=True):
+            for k in keys:
+                params[k].grad = None
 
     def _bound(self, before: Params, batch: SegmentTensors, info: dict[str, float]) -> None:
         """Apply the trust region (``adapt.max_kl``) to the step before -> self.theta, in place."""
@@ -310,6 +324,20 @@ class UpdateRule:
             for k, v in self.theta.items():
                 v.copy_(new_t[k])
         return info
+
+
+def frozen_keys(nets: Networks, theta: Params, phi: Params, params: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The (theta, phi) keys that ``adapt.params`` keeps fixed: none for all, all but the heads for head.
+
+    Raises:
+        ConfigError: an unknown choice.
+    """
+    if params == "all":
+        return (), ()
+    if params == "head":
+        return (tuple(k for k in theta if k not in nets.head_keys),
+                tuple(k for k in phi if k not in nets.value_head_keys))
+    raise ConfigError("adapt.params", params, "must be 'all' or 'head'")
 
 
 def _adam_pair(theta: Params, phi: Params, lr: float, critic_lr: float,
@@ -361,6 +389,8 @@ class NNControllerRule(UpdateRule):
             rule = dataclasses.replace(rule, alpha=rule.alpha * scale if policy else 0.0, omega=rule.omega * scale)
         res = inner_step(self.nets, self.theta, self.phi, batch, rule)
         new_t, new_p = {k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}
+        for new, old, keys in ((new_t, self.theta, self.frozen[0]), (new_p, self.phi, self.frozen[1])):
+            new.update({k: old[k].detach() for k in keys})  # adapt.params: the frozen ones stay as they were
         if not (params_finite(new_t) and params_finite(new_p)):
             return None
         info = {"critic_loss": res.critic_loss, "objective": res.objective, "grad_norm": res.grad_norm}
@@ -379,6 +409,7 @@ class NNControllerRule(UpdateRule):
         opt_t.zero_grad(set_to_none=True)
         opt_p.zero_grad(set_to_none=True)
         pl, cl = actor_critic_backward(self.nets, self.theta, self.phi, [batch], self.inner)
+        self._drop_frozen_grads()
         pol, val = list(self.theta.values()), list(self.phi.values())
         grads = [p.grad for p in pol + val if p.grad is not None]
         if not (np.isfinite(cl) and np.isfinite(pl) and all(bool(torch.isfinite(g).all()) for g in grads)):
@@ -430,6 +461,7 @@ class PPORule(UpdateRule):
             opt_p.zero_grad(set_to_none=True)
 
         def step(policy_loss: float, critic_loss: float) -> dict[str, float]:
+            self._drop_frozen_grads()
             pol, val = list(self.theta.values()), list(self.phi.values())
             gn, cgn = global_norm([p.grad for p in pol]), global_norm([p.grad for p in val])
             if not all(np.isfinite(x) for x in (policy_loss, critic_loss, gn, cgn)):
@@ -484,7 +516,7 @@ def make_rule(nets: Networks, theta: Params, phi: Params, inner: InnerConfig, ad
         inner: the TD settings (gamma, n or GAE, normalisation, entropy, gradient clip) and, for
             the NN controller, the default step sizes alpha and omega.
         adapt: the rule's settings (``rule``, ``steps_per_update``, ``lr``, ``critic_lr``,
-            ``optimizer``, ``lr_schedule``, ``max_kl``, ``anchor_kl``, ``critic_warmup_steps``; for ``ppo`` also ``epochs``,
+            ``optimizer``, ``lr_schedule``, ``params``, ``max_kl``, ``anchor_kl``, ``critic_warmup_steps``; for ``ppo`` also ``epochs``,
             ``minibatches``, ``clip_ratio``, ``target_kl``, ``optimizer_state``).
         seed: seeds the PPO rule's minibatch splits.
         opt_state: the checkpoint's (theta, phi) Adam states, used when ``adapt.optimizer_state``

@@ -92,6 +92,8 @@ def _rule_text(r: Mapping[str, Any]) -> str:
         extra.append(f"critic warm-up {int(r['critic_warmup_steps']):,}")
     if r.get("lr_schedule", "constant") != "constant":
         extra.append(f"{r['lr_schedule']} step-size decay")
+    if r.get("params", "all") != "all":
+        extra.append(f"{r['params']} only")
     return text + (f" ({', '.join(extra)})" if extra else "")
 
 
