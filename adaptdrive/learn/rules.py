@@ -35,8 +35,9 @@ The menu, the same for every initialisation (Meta-RL, Pre-RL, Rand-RL; ``adapt.r
   of both networks and log_std, the encoders kept: the inner-loop set of ANIL, Raghu et al. 2020,
   "Rapid Learning or Feature Reuse?", who found MAML's fast adaptation to be mostly the head's;
   here a choice for every initialisation, Pre-RL's fine-tuning included). A frozen parameter gets
-  no gradient (``.grad`` None, so Adam skips it and its state, the checkpoint's included) and the
-  SGD step leaves it as it was: it stays bit-identical.
+  no gradient (``.grad`` None, so Adam skips it and its state, the checkpoint's included; the SGD
+  step takes only the adapted keys, as the head-only inner loop does): it stays bit-identical, and
+  gradient clipping sees only the adapted parameters in every rule.
 
 Who uses what, so that each rule exists once:
 
@@ -238,8 +239,7 @@ def describe_rule(adapt: AdaptConfig, inner: InnerConfig) -> dict[str, Any]:
     lr, critic_lr = step_sizes(adapt, inner)
     out: dict[str, Any] = {"rule": adapt.rule, "steps_per_update": adapt.steps_per_update, "lr": lr,
                            "critic_lr": critic_lr, "lr_schedule": adapt.lr_schedule, "params": adapt.params,
-                           "max_kl": adapt.max_kl,
-                           "anchor_kl": adapt.anchor_kl,
+                           "max_kl": adapt.max_kl, "anchor_kl": adapt.anchor_kl,
                            "critic_warmup_steps": adapt.critic_warmup_steps}
     if adapt.rule == "ppo":
         out.update(optimizer="adam", epochs=adapt.epochs, minibatches=adapt.minibatches, clip_ratio=adapt.clip_ratio,
@@ -266,8 +266,8 @@ class UpdateRule:
         self.env_steps = 0
         #: the initialisation, the centre of ``adapt.anchor_kl``
         self.theta0 = {k: v.detach().clone() for k, v in theta.items()} if adapt.anchor_kl > 0 else None
-        #: the (theta, phi) keys adaptation leaves as they are (``adapt.params``)
-        self.frozen = frozen_keys(nets, self.theta, self.phi, adapt.params)
+        #: the (theta, phi) keys adaptation moves (``adapt.params``; None: all), as inner_step takes them
+        self.keys, self.value_keys = adapted_keys(nets, adapt.params)
 
     def update(self, batch: SegmentTensors, scale: float = 1.0) -> dict[str, float] | None:
         """Learn from one batch; None when it was not finite (parameters untouched).
@@ -293,9 +293,10 @@ class UpdateRule:
 
     def _drop_frozen_grads(self) -> None:
         """Forget the gradients of the frozen parameters (``adapt.params``): no optimiser step moves them."""
-        for params, keys in zip((self.theta, self.phi), self.frozen, strict=True):
-            for k in keys:
-                params[k].grad = None
+        for params, keys in ((self.theta, self.keys), (self.phi, self.value_keys)):
+            if keys is not None:
+                for k in params.keys() - set(keys):
+                    params[k].grad = None
 
     def _bound(self, before: Params, batch: SegmentTensors, info: dict[str, float]) -> None:
         """Apply the trust region (``adapt.max_kl``) to the step before -> self.theta, in place."""
@@ -326,17 +327,19 @@ class UpdateRule:
         return info
 
 
-def frozen_keys(nets: Networks, theta: Params, phi: Params, params: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """The (theta, phi) keys that ``adapt.params`` keeps fixed: none for all, all but the heads for head.
+def adapted_keys(nets: Networks, params: str) -> tuple[tuple[str, ...] | None, tuple[str, ...] | None]:
+    """The (theta, phi) keys that ``adapt.params`` lets move: None (all) for all, the heads for head.
+
+    In :func:`~adaptdrive.learn.inner.inner_step`'s ``keys`` / ``value_keys`` form; head is ANIL's
+    set, the one ``meta.variant: head_only`` adapts.
 
     Raises:
         ConfigError: an unknown choice.
     """
     if params == "all":
-        return (), ()
+        return None, None
     if params == "head":
-        return (tuple(k for k in theta if k not in nets.head_keys),
-                tuple(k for k in phi if k not in nets.value_head_keys))
+        return tuple(nets.head_keys), tuple(nets.value_head_keys)
     raise ConfigError("adapt.params", params, "must be 'all' or 'head'")
 
 
@@ -387,10 +390,8 @@ class NNControllerRule(UpdateRule):
         rule = self.sgd
         if scale != 1.0 or not policy:
             rule = dataclasses.replace(rule, alpha=rule.alpha * scale if policy else 0.0, omega=rule.omega * scale)
-        res = inner_step(self.nets, self.theta, self.phi, batch, rule)
+        res = inner_step(self.nets, self.theta, self.phi, batch, rule, keys=self.keys, value_keys=self.value_keys)
         new_t, new_p = {k: v.detach() for k, v in res.theta.items()}, {k: v.detach() for k, v in res.phi.items()}
-        for new, old, keys in ((new_t, self.theta, self.frozen[0]), (new_p, self.phi, self.frozen[1])):
-            new.update({k: old[k].detach() for k in keys})  # adapt.params: the frozen ones stay as they were
         if not (params_finite(new_t) and params_finite(new_p)):
             return None
         info = {"critic_loss": res.critic_loss, "objective": res.objective, "grad_norm": res.grad_norm}
