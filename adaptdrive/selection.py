@@ -28,27 +28,29 @@ FORMAT = "adaptdrive-selection/1"
 #: The default grid: rule keys (``adapt.method_rules`` form) per label, the same for every method.
 #: ``nn-sgd250``: the NN controller with the step meta-training's inner loop takes (SGD, alpha 0.1 and
 #: omega 0.05 on ~256 transitions: configs/paper-embedded-v3.yaml), 250 env steps per update; PPO
-#: fine-tuning (Pre-RL's own update) at 1e-4 on 2,000-step batches and at Pre-RL's peak step size
-#: (3e-4) on 1,000-step batches and on 2,000-step batches after a critic warm-up of one batch. Chosen
-#: by pilots on validation tasks only (docs/adaptation.md, "The default grid"); the batch sizes share
-#: a divisor of 250 so that streams of different rules still collect 250 steps per call. Two entries aim at
-#: doing no harm where the policy already drives (added after the urban run, which used the first four and
-#: lost seen success with ppo2k-1e-4): ``ppo2k-3e-5``, a third of its step size, and ``ppo2k-1e-4-anchor``,
-#: its update with the policy held within a mean KL of 0.02 of the initialisation (``adapt.anchor_kl``;
-#: 0.02 is the per-batch target KL, so at most about one batch's move in all).
+#: fine-tuning (Pre-RL's own update) at 1e-4 on 2,000-step batches, at Pre-RL's peak step size (3e-4)
+#: after a critic warm-up of one batch, at 3e-5 without a KL stop, held near its start
+#: (``ppo2k-1e-4-anchor``: within a mean KL of 0.02 of the initialisation, ``adapt.anchor_kl``), and
+#: on the output layers only (``ppo2k-head-3e-4-nokl``: ``adapt.params: head``, ANIL's inner-loop set).
+#: Chosen by pilots and measured selections on validation tasks only (docs/adaptation.md, "The default
+#: grid"); the batch sizes share a divisor of 250 so that streams of different rules still collect 250
+#: steps per call. Until 2026-12-23 it held ``ppo1k-3e-4`` and ``ppo2k-3e-5`` (target KL 0.02) where the
+#: last two stand: the KL stop cut most of those updates short (69 % of a 1e-4 rule's on the drawn
+#: validation conditions, adaptation_nokl.json), and the head-only rule won the drawn suite's 10k validation
+#: selection (adaptation_head.json).
 DEFAULT_GRID: dict[str, dict[str, Any]] = {
     "nn-sgd250": {"rule": "nn-controller", "steps_per_update": 250, "optimizer": "sgd", "lr": 0.1,
                   "critic_lr": 0.05},
     "ppo2k-1e-4": {"rule": "ppo", "steps_per_update": 2000, "lr": 1.0e-4, "critic_lr": 3.0e-4, "epochs": 10,
                    "minibatches": 16, "target_kl": 0.02},
-    "ppo1k-3e-4": {"rule": "ppo", "steps_per_update": 1000, "lr": 3.0e-4, "critic_lr": 1.0e-3, "epochs": 10,
-                   "minibatches": 8, "target_kl": 0.02},
     "ppo2k-3e-4-warm": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-4, "critic_lr": 1.0e-3, "epochs": 10,
                         "minibatches": 16, "target_kl": 0.02, "critic_warmup_steps": 2000},
-    "ppo2k-3e-5": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
-                   "minibatches": 16, "target_kl": 0.02},
     "ppo2k-1e-4-anchor": {"rule": "ppo", "steps_per_update": 2000, "lr": 1.0e-4, "critic_lr": 3.0e-4, "epochs": 10,
                           "minibatches": 16, "target_kl": 0.02, "anchor_kl": 0.02},
+    "ppo2k-3e-5-nokl": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-5, "critic_lr": 1.0e-4, "epochs": 10,
+                        "minibatches": 16, "target_kl": 0.0},
+    "ppo2k-head-3e-4-nokl": {"rule": "ppo", "steps_per_update": 2000, "lr": 3.0e-4, "critic_lr": 1.0e-3,
+                             "epochs": 10, "minibatches": 16, "target_kl": 0.0, "params": "head"},
 }
 
 #: A stream label ``method@rule`` names one grid cell (``pre@ppo1k``).

@@ -15,7 +15,9 @@
 #   - Rand-RL (a random initialisation).
 # After the first seed's training the selection (adapt.select) runs a grid of 7 rules -- the default grid
 # (adaptdrive.selection.DEFAULT_GRID, 6 rules: the NN controller at v3's inner step, and PPO fine-tuning at
-# 3e-5 to 3e-4 on 1,000-2,000-step batches, with a critic warm-up or a KL anchor) and `nn-sgd250-a001`,
+# 3e-5 to 3e-4 on 2,000-step batches, with a critic warm-up, a KL anchor, no KL stop, or on the output
+# layers only -- the last two replaced ppo1k-3e-4 and ppo2k-3e-5 on 2026-12-23, after the adaptation
+# benchmark measured them on the drawn suite's validation conditions, docs/adaptation.md) and `nn-sgd250-a001`,
 # the inner step this Meta-RL is meta-trained with (SGD, alpha 0.01 / omega 0.005, on 250 instead of 256
 # steps so every batch size shares the divisor 250) -- for every method on the first 4 validation conditions only
 # (slippery, mist, heavier, showers: each one shift beyond the seen ranges, maps 30000-30999), 10,000 env steps, mean-action success at 1k, 2k, 5k, 10k, 2 episodes per point, and
@@ -87,14 +89,14 @@ adapt: {steps: 10000, steps_per_update: 250, groups: [unseen, sampled, heldout, 
                    nn-sgd250: {rule: nn-controller, steps_per_update: 250, optimizer: sgd, lr: 0.1, critic_lr: 0.05},
                    ppo2k-1e-4: {rule: ppo, steps_per_update: 2000, lr: 1.0e-4, critic_lr: 3.0e-4, epochs: 10,
                                 minibatches: 16, target_kl: 0.02},
-                   ppo1k-3e-4: {rule: ppo, steps_per_update: 1000, lr: 3.0e-4, critic_lr: 1.0e-3, epochs: 10,
-                                minibatches: 8, target_kl: 0.02},
                    ppo2k-3e-4-warm: {rule: ppo, steps_per_update: 2000, lr: 3.0e-4, critic_lr: 1.0e-3, epochs: 10,
                                      minibatches: 16, target_kl: 0.02, critic_warmup_steps: 2000},
-                   ppo2k-3e-5: {rule: ppo, steps_per_update: 2000, lr: 3.0e-5, critic_lr: 1.0e-4, epochs: 10,
-                                minibatches: 16, target_kl: 0.02},
                    ppo2k-1e-4-anchor: {rule: ppo, steps_per_update: 2000, lr: 1.0e-4, critic_lr: 3.0e-4, epochs: 10,
                                        minibatches: 16, target_kl: 0.02, anchor_kl: 0.02},
+                   ppo2k-3e-5-nokl: {rule: ppo, steps_per_update: 2000, lr: 3.0e-5, critic_lr: 1.0e-4, epochs: 10,
+                                     minibatches: 16, target_kl: 0.0},
+                   ppo2k-head-3e-4-nokl: {rule: ppo, steps_per_update: 2000, lr: 3.0e-4, critic_lr: 1.0e-3,
+                                          epochs: 10, minibatches: 16, target_kl: 0.0, params: head},
                    nn-sgd250-a001: {rule: nn-controller, steps_per_update: 250, optimizer: sgd, lr: 0.01,
                                     critic_lr: 0.005}}}}
 run: {root: runs, checkpoint_every: 5, eval_every: 50, eval_episodes: 1, eval_tasks: 4}
