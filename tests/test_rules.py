@@ -290,7 +290,7 @@ class Recorder:
         self.inner, self.num_envs, self.calls = inner, inner.num_envs, []
 
     def collect(self, act: Any, tasks: Any, steps: int, envs_per_task: int = 1, reset: bool = True,
-                seed: int | None = None) -> Any:
+                seed: Any = None) -> Any:
         self.calls.append({"tasks": [t.name for t in tasks], "steps": steps, "seed": seed})
         return self.inner.collect(act, tasks, steps, envs_per_task=envs_per_task, reset=reset, seed=seed)
 
@@ -319,8 +319,8 @@ def test_streams_update_per_batch_of_their_own_size_and_evaluate_in_env_steps() 
     # 3 episodes per stream and point, each in its own env with its own reset seed; the same ones at
     # every point (adapt.eval_scenarios: fixed, the default)
     assert [len(c["tasks"]) for c in ev.calls] == [6, 6, 6]
-    assert len({c["seed"] for c in ev.calls}) == 1
-    seeds = {reset_seed(c["seed"], i, 0, 0) for c in ev.calls for i in range(len(c["tasks"]))}
+    assert len({tuple(c["seed"]) for c in ev.calls}) == 1  # one reset seed per episode, the same at every point
+    seeds = {reset_seed(s, 0, 0, 0) for c in ev.calls for s in c["seed"]}
     assert len(seeds) == 6
     assert len({e["reward"] for e in res[0].evaluations[:3]}) == 3  # distinct starts: distinct episodes
 
@@ -338,6 +338,28 @@ def test_fixed_evaluation_scenarios_measure_an_unchanged_policy_the_same_at_ever
     for r in res:
         by_point = [[round(e["reward"], 3) for e in r.evaluations if e["at_steps"] == p] for p in (0, 20, 60)]
         assert (by_point[0] == by_point[1] == by_point[2]) == (scenarios == "fixed"), by_point
+
+
+@pytest.mark.parametrize("eval_stop", ["horizon", "episode"])
+def test_a_streams_evaluation_episodes_do_not_depend_on_the_streams_evaluated_beside_it(eval_stop: str) -> None:
+    """Fixed scenarios: the same policy on the same task and eval seed drives the same episodes alone, first or second.
+
+    Every rule's stream on a task then starts from the same point-0 episodes (the selection compares
+    rules whose streams are batched differently); before, a reset seed followed from the episode's
+    place in the evaluation call, so the perception noise of weather conditions differed.
+    """
+    cfg, nets, theta, phi, tasks = point_setup()
+    adapt = AdaptConfig(steps=20, steps_per_update=20, eval_steps=[0, 20], eval_episodes=2, eval_stop=eval_stop)
+
+    def rewards(order: list[int], at: int) -> list[float]:
+        res = adapt_streams(nets, [(theta, phi)] * len(order), InlineSampler(cfg, num_envs=2, seed=0),
+                            [tasks[i] for i in order], InnerConfig(segment_steps=20, n_step=5), adapt, seed=1,
+                            eval_sampler=InlineSampler(cfg, num_envs=2, seed=9), eval_seed=5)
+        return [round(e["reward"], 6) for e in res[at].evaluations if e["at_steps"] == 0]
+
+    alone = rewards([0], 0)
+    assert len(set(alone)) == 2  # two distinct episodes
+    assert rewards([0, 1], 0) == alone == rewards([1, 0], 1)
 
 
 def test_fixed_evaluation_scenarios_are_distinct_maps_chosen_by_the_eval_seed_and_the_task_alone() -> None:

@@ -57,7 +57,8 @@ def test_mean_action_collections_equal_the_learner_side_ones() -> None:
             ProcessSampler(STATE, num_workers=2, seed=3, inference="worker", rollout_chunk=7) as worker_side:
         # 6 pairs on 2 workers: each worker takes the pairs the lockstep waves give it, so seeded and
         # unseeded (the workers' own reset counters) collections and reset=False streams all agree
-        for kwargs in (dict(seed=11), dict(seed=None), dict(seed=None, reset=False), dict(seed=4, reset=False)):
+        for kwargs in (dict(seed=11), dict(seed=None), dict(seed=None, reset=False), dict(seed=4, reset=False),
+                       dict(seed=[5, 6, 7])):  # one seed per task (the adaptation evaluator's fixed scenarios)
             want = learner_side.collect(act, _tasks(3, 200), 40, envs_per_task=2, **kwargs)
             got = worker_side.collect(act, _tasks(3, 200), 40, envs_per_task=2, **kwargs)
             _close(got, want)

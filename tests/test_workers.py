@@ -71,6 +71,22 @@ def test_equals_inline_seeded_and_unseeded(sampler: ProcessSampler) -> None:
     assert sampler.restarts == 0
 
 
+def test_per_task_seeds_give_a_task_the_same_episodes_wherever_it_stands(sampler: ProcessSampler) -> None:
+    """``collect(seed=[...])``: one seed per task; the task's data do not depend on its place in the call."""
+    def same_act(obs: np.ndarray, task_ids: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        return act(obs, np.zeros_like(task_ids))  # the actions must not read the task's place either
+
+    inline = InlineSampler(POINT, num_envs=2, seed=3)
+    tasks = _tasks(3)
+    got = sampler.collect(same_act, tasks, 60, envs_per_task=2, seed=[11, 12, 13])
+    assert_same(got, inline.collect(same_act, tasks, 60, envs_per_task=2, seed=[11, 12, 13]))
+    assert_same(sampler.collect(same_act, tasks[::-1], 60, envs_per_task=2, seed=[13, 12, 11])[::-1], got)
+    shared = sampler.collect(same_act, tasks, 60, envs_per_task=2, seed=11)  # one seed: the place matters
+    assert not np.array_equal(shared[1].obs, got[1].obs)
+    with pytest.raises(ValueError, match="per-task seeds"):
+        inline.collect(same_act, tasks, 10, seed=[1, 2])
+
+
 def test_reset_false_continues_a_stream(sampler: ProcessSampler) -> None:
     inline = InlineSampler(POINT, num_envs=2, seed=3)
     task = _tasks(1, horizon=200)

@@ -22,8 +22,10 @@ with its own reset seed (a task that draws its scenario per episode gives distin
 ``AdaptConfig.eval_scenarios: fixed`` (the default) every point of a stream drives the *same*
 episodes: the scenarios are drawn once (:func:`~adaptdrive.tasks.distinct_draws`, distinct maps,
 from ``eval_seed`` and the task's name, so they do not depend on the rule or on which streams share
-the call) and every point reuses the first point's reset seed; the gain between two points is then
-paired episode by episode. ``fresh`` draws new reset seeds (and so new maps) at every point. A
+the call) and each episode's reset seed follows from the same two and its repeat index alone
+(``_Evaluator.run_seeds``: it seeds the perception noise of weather and light), so every point of a
+stream, and every rule's stream on that task and seed, drives the same episodes; the gain between
+two points is then paired episode by episode. ``fresh`` draws new reset seeds (and so new maps) at every point. A
 stream that ends below the last point is evaluated once more at the end (rows marked ``final``).
 With ``AdaptConfig.eval_stop: episode`` the evaluation envs run in rounds that stop when their
 episodes have ended (:func:`~adaptdrive.learn.evaluate.evaluate_episodes`) instead of for the
@@ -49,7 +51,7 @@ from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.learn.rules import UpdateRule, make_rule
 from adaptdrive.learn.rules import trust_region_step as trust_region_step  # its home before learn/rules.py
-from adaptdrive.sampling.base import Sampler, Segment, join_in_time
+from adaptdrive.sampling.base import CollectSeed, Sampler, Segment, join_in_time, reset_seed
 from adaptdrive.tasks import DrivingTask, distinct_draws
 
 
@@ -243,6 +245,9 @@ class _Evaluator:
         #: per stream, the scenarios its evaluation episodes drive (fixed: drawn once, for every point)
         self.scenarios = [distinct_draws([t], self.episodes, scenario_key(scenario_seed, t.name)) if self.fixed
                           else [t] * self.episodes for t in self.tasks]
+        #: per stream (fixed), the reset seed of each of its evaluation episodes, from the task and scenario seed alone
+        self.run_seeds = [[reset_seed(scenario_key(scenario_seed, t.name), r, 0, 11) for r in range(self.episodes)]
+                          for t in self.tasks]
         self.evaluated: list[set[int]] = [set() for _ in tasks]  # counts (updates or env steps) evaluated
         self.passed: list[set[int]] = [set() for _ in tasks]  # env-step points evaluated
         self.calls = 0
@@ -273,7 +278,12 @@ class _Evaluator:
         from adaptdrive.learn.evaluate import evaluate_episodes, evaluate_policy
 
         due = list(labels)
-        seed = self.seeds[0] if self.fixed else self.seeds[self.calls]
+        # fixed: each episode's reset seed is its stream's own (run_seeds), so a stream drives the same
+        # episodes whichever streams are due with it -- every rule's stream on a task, not only every
+        # point of one stream, starts from the same episodes (the perception noise of weather and light
+        # follows from the reset seed). fresh: one seed per call.
+        seed: CollectSeed = ([s for i in due for s in self.run_seeds[i]] if self.fixed
+                             else self.seeds[self.calls])
         if self.until_episode_end:  # adapt.eval_stop: episode -- each round of envs stops when its episodes end
             runs = [i for i in due for _ in range(self.episodes)]
             rows = evaluate_episodes(

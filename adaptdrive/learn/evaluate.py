@@ -25,7 +25,7 @@ from adaptdrive.envs.base import LANE_KEYS
 from adaptdrive.learn.common import derive_seeds, leaf_copies
 from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
-from adaptdrive.sampling.base import ActFn, Sampler, reset_seed
+from adaptdrive.sampling.base import ActFn, CollectSeed, Sampler, reset_seed
 from adaptdrive.tasks import DrivingTask
 
 #: Fields of an evaluation row taken from the episode record.
@@ -34,7 +34,7 @@ EPISODE_FIELDS = ("success", "collision", "off_road", "route_completion", "episo
 
 
 def evaluate_policy(nets: Networks, thetas: Sequence[Params], sampler: Sampler, tasks: Sequence[DrivingTask], *,
-                    seed: int, episodes: int = 1) -> list[dict[str, Any]]:
+                    seed: CollectSeed, episodes: int = 1) -> list[dict[str, Any]]:
     """One mean-action episode per (task, repeat) for each task's policy; returns one row per episode.
 
     Args:
@@ -42,7 +42,8 @@ def evaluate_policy(nets: Networks, thetas: Sequence[Params], sampler: Sampler, 
         thetas: the policy of each task (one per entry of ``tasks``; the same dict may repeat).
         sampler: any sampler (episodes run ``len(tasks) * episodes`` envs in waves).
         tasks: the tasks.
-        seed: seeds the resets.
+        seed: seeds the resets: one seed, or one per (task, repeat) run in task-major order (each
+            run's episode then does not depend on which other runs share the call).
         episodes: episodes per task.
 
     Returns:
@@ -53,13 +54,14 @@ def evaluate_policy(nets: Networks, thetas: Sequence[Params], sampler: Sampler, 
     return evaluate_act(act, sampler, tasks, seed=seed, episodes=episodes)
 
 
-def evaluate_act(act: ActFn, sampler: Sampler, tasks: Sequence[DrivingTask], *, seed: int,
+def evaluate_act(act: ActFn, sampler: Sampler, tasks: Sequence[DrivingTask], *, seed: CollectSeed,
                  episodes: int = 1) -> list[dict[str, Any]]:
     """:func:`evaluate_policy` for any actor function (e.g. another library's policy, for comparisons).
 
     ``act`` sees ``task_ids`` indexing the runs ``(task, repeat)`` in task-major order; it should
     return the deterministic (mean) action. Each run is one env reset on its task and stepped for
-    the longest horizon of ``tasks``; the run's first episode is its row.
+    the longest horizon of ``tasks``; the run's first episode is its row. ``seed``: one seed, or
+    one per run (:func:`~adaptdrive.sampling.base.pair_seeding`).
     """
     runs = [(i, k) for i in range(len(tasks)) for k in range(episodes)]
     horizon = max(int(t.horizon) for t in tasks)
@@ -114,7 +116,8 @@ def adapted_params(nets: Networks, theta: Params, phi: Params, sampler: Sampler,
 
 
 def evaluate_episodes(make_act: Callable[[Sequence[int]], ActFn], sampler: Sampler,
-                      scenarios: Sequence[DrivingTask], *, seed: int, chunk: int = 64) -> list[dict[str, Any]]:
+                      scenarios: Sequence[DrivingTask], *, seed: int | Sequence[int],
+                      chunk: int = 64) -> list[dict[str, Any]]:
     """One mean-action episode per scenario, in rounds of ``sampler.num_envs``, each round until all its episodes end.
 
     Args:
@@ -124,15 +127,18 @@ def evaluate_episodes(make_act: Callable[[Sequence[int]], ActFn], sampler: Sampl
         sampler: any sampler that continues an env's episode with ``reset=False`` when the same
             tasks come again in the same order (inline, process).
         scenarios: concrete tasks, one episode each (a scenario with a map pool draws its map).
-        seed: seeds the resets (each chunk's collection is seeded; later chunks only continue). A
-            round's reset seeds follow from ``seed`` and the round's place, so samplers of the
-            same width (``num_envs``) drive the same episodes.
+        seed: seeds the resets (each chunk's collection is seeded; later chunks only continue). One
+            seed: a round's reset seeds follow from it and the round's place, so samplers of the
+            same width (``num_envs``) drive the same episodes. One seed per scenario: each
+            scenario's episode follows from its own seed alone, wherever it falls in the rounds.
         chunk: env steps per collection inside a round.
 
     Returns:
         One row per scenario, in order: ``task``, ``episode`` (its index) and :data:`EPISODE_FIELDS`
         (``reward``, ``length`` so named).
     """
+    if not isinstance(seed, (int, np.integer)) and len(seed) != len(scenarios):
+        raise ValueError(f"evaluate_episodes: {len(seed)} seeds for {len(scenarios)} scenarios (one each, or one int)")
     width = max(1, int(getattr(sampler, "num_envs", 1)))
     rows: list[dict[str, Any]] = []
     for start in range(0, len(scenarios), width):
@@ -144,8 +150,9 @@ def evaluate_episodes(make_act: Callable[[Sequence[int]], ActFn], sampler: Sampl
         while len(first) < len(idx) and done < cap:
             steps = min(chunk, cap - done)
             # seeded throughout: a continuing chunk moves no unseeded reset counter of the sampler
-            segs = sampler.collect(act, tasks, steps, envs_per_task=1, reset=done == 0,
-                                   seed=reset_seed(seed, start, done, 7))
+            round_seed = (reset_seed(seed, start, done, 7) if isinstance(seed, (int, np.integer))
+                          else [reset_seed(int(seed[i]), 0, done, 7) for i in idx])
+            segs = sampler.collect(act, tasks, steps, envs_per_task=1, reset=done == 0, seed=round_seed)
             for j, seg in enumerate(segs):
                 if j not in first and seg.episodes:
                     first[j] = seg.episodes[0]

@@ -11,12 +11,15 @@ Every sampler (in-process for tests, local worker processes, Ray actors) impleme
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence, Union
 
 import numpy as np
 
 from adaptdrive.envs.base import LANE_KEYS
 from adaptdrive.tasks import DrivingTask
+
+#: A collection's seed: None (the sampler's own counters), one int, or one int per task.
+CollectSeed = Union[int, Sequence[int], None]
 
 #: ``act(obs, task_ids) -> (actions, extras)``: ``obs`` is (B, C, H, W) uint8, ``task_ids`` (B,) int
 #: index into the collected task list; returns env actions (B, A) float32 in [-1, 1] and a dict of
@@ -62,14 +65,15 @@ class Sampler(Protocol):
     num_envs: int
 
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
-                envs_per_task: int = 1, reset: bool = True, seed: int | None = None) -> list[Segment]:
+                envs_per_task: int = 1, reset: bool = True, seed: CollectSeed = None) -> list[Segment]:
         """``steps`` steps of ``envs_per_task`` envs on each task; one :class:`Segment` per task.
 
         With ``reset=False`` an env already on the same task continues its episode (test-time
         adaptation collects consecutive segments of one long stream). With ``seed`` given, the
         j-th reset of the k-th env of task i inside this call uses :func:`reset_seed`
         ``(seed, i, k, j)``, so a collection is reproducible from its arguments alone (exact
-        resume); without it the sampler's own counters are used.
+        resume); without it the sampler's own counters are used. ``seed`` may also be one seed
+        per task (:func:`pair_seeding`): task i's episodes then do not depend on its place in the call.
         """
         ...
 
@@ -93,6 +97,23 @@ def combine_env_stats(stats: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "hit_rate": hits / (hits + misses), "reset_s_mean": (hit_s + miss_s) / (hits + misses),
             "reset_s_hit_mean": hit_s / hits if hits else None, "reset_s_miss_mean": miss_s / misses if misses else None,
             "cached_maps": [s["cached_maps"] for s in rows], "map_cache": rows[0]["map_cache"]}
+
+
+def pair_seeding(seed: CollectSeed, task_index: int, env_index: int) -> tuple[int, int, int] | None:
+    """The seeding ``(seed, task index, env index)`` of env ``env_index`` of task ``task_index`` in a collection.
+
+    One seed for the call gives ``(seed, task_index, env_index)``: a task's reset seeds depend on its
+    place among the call's tasks. One seed per task gives ``(seed[task_index], 0, env_index)``: the
+    same task with the same seed drives the same episodes whichever tasks share the call (the
+    adaptation evaluator's fixed scenarios, whose streams are batched differently per rule).
+    """
+    if seed is None:
+        return None
+    if isinstance(seed, (int, np.integer)):
+        return int(seed), task_index, env_index
+    if not 0 <= task_index < len(seed):
+        raise ValueError(f"collect seed: {len(seed)} per-task seeds given, task {task_index} has none")
+    return int(seed[task_index]), 0, env_index
 
 
 def reset_seed(seed: int, task_index: int, env_index: int, episode: int) -> int:

@@ -13,7 +13,7 @@ from typing import Any, Sequence
 from adaptdrive.config import SamplerConfig
 from adaptdrive.envs.base import EnvConfig
 from adaptdrive.errors import BackendUnavailable, ConfigError
-from adaptdrive.sampling.base import ActFn, Sampler, Segment
+from adaptdrive.sampling.base import ActFn, CollectSeed, Sampler, Segment
 from adaptdrive.tasks import DrivingTask
 
 
@@ -84,7 +84,7 @@ class PhaseThreads:
         _set_threads(self.learn_threads)
 
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int, envs_per_task: int = 1,
-                reset: bool = True, seed: int | None = None) -> list[Segment]:
+                reset: bool = True, seed: CollectSeed = None) -> list[Segment]:
         """:meth:`Sampler.collect` with ``collect_threads`` torch threads, restored afterwards."""
         _set_threads(self.collect_threads)
         try:

@@ -12,7 +12,16 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import ConfigError
-from adaptdrive.sampling.base import ActFn, Segment, assemble, episode_record, merge_envs, reset_seed
+from adaptdrive.sampling.base import (
+    ActFn,
+    CollectSeed,
+    Segment,
+    assemble,
+    episode_record,
+    merge_envs,
+    pair_seeding,
+    reset_seed,
+)
 from adaptdrive.tasks import DrivingTask
 
 
@@ -76,14 +85,14 @@ class InlineSampler:
         self.slots = [EnvSlot(make_env(env_cfg, i), seed * 1000 + i) for i in range(num_envs)]
 
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
-                envs_per_task: int = 1, reset: bool = True, seed: int | None = None) -> list[Segment]:
+                envs_per_task: int = 1, reset: bool = True, seed: CollectSeed = None) -> list[Segment]:
         """See :meth:`adaptdrive.sampling.base.Sampler.collect`; tasks are run in waves of ``num_envs``."""
         pairs = [(ti, k) for ti in range(len(tasks)) for k in range(envs_per_task)]
         per_task: dict[int, list[Segment]] = {ti: [] for ti in range(len(tasks))}
         for start in range(0, len(pairs), self.num_envs):
             wave = pairs[start:start + self.num_envs]
             for slot, (ti, k) in zip(self.slots, wave, strict=False):
-                slot.begin(None if seed is None else (seed, ti, k))
+                slot.begin(pair_seeding(seed, ti, k))
             for seg_ti, seg in self._run_wave(act, tasks, wave, steps, reset):
                 per_task[seg_ti].append(seg)
         return [merge_envs(per_task[ti]) for ti in range(len(tasks))]

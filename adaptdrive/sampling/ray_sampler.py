@@ -47,7 +47,7 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import AdaptdriveError, BackendUnavailable, ConfigError, WorkerError
-from adaptdrive.sampling.base import ActFn, Segment, assemble, episode_record, merge_envs
+from adaptdrive.sampling.base import ActFn, CollectSeed, Segment, assemble, episode_record, merge_envs, pair_seeding
 from adaptdrive.sampling.inline import EnvSlot
 from adaptdrive.tasks import DrivingTask
 
@@ -333,7 +333,7 @@ class RaySampler:
 
     # ------------------------------------------------------------------ collection
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int,
-                envs_per_task: int = 1, reset: bool = True, seed: int | None = None) -> list[Segment]:
+                envs_per_task: int = 1, reset: bool = True, seed: CollectSeed = None) -> list[Segment]:
         """See :meth:`adaptdrive.sampling.base.Sampler.collect`; pairs run in waves of ``num_workers``.
 
         A replaced actor has lost its env state, so with ``reset=False`` its pair restarts with a
@@ -365,14 +365,14 @@ class RaySampler:
         return [merge_envs(per_task[ti]) for ti in range(len(tasks))]
 
     def _begin_all(self, tasks: Sequence[DrivingTask], wave: list[tuple[int, int]], idx: list[int],
-                   bufs: dict[int, PairBuffer], counters: dict[int, int], reset: bool, seed: int | None) -> None:
+                   bufs: dict[int, PairBuffer], counters: dict[int, int], reset: bool, seed: CollectSeed) -> None:
         """(Re)start the pairs of ``idx`` on their actors, replacing actors that fail."""
         while idx:
             calls = {}
             for j in idx:
                 ti, k = wave[j]
                 bufs[j] = PairBuffer(tasks[ti], ti)
-                calls[j] = self.actors[j].begin.remote(tasks[ti], None if seed is None else (seed, ti, k), reset,
+                calls[j] = self.actors[j].begin.remote(tasks[ti], pair_seeding(seed, ti, k), reset,
                                                        self._episodes[j])
             results, failed = self._gather(calls, self.step_timeout)
             for j, (obs, n) in results.items():
@@ -382,7 +382,7 @@ class RaySampler:
             idx = sorted(failed)
 
     def _run_wave(self, act: ActFn, tasks: Sequence[DrivingTask], wave: list[tuple[int, int]], steps: int,
-                  reset: bool, seed: int | None) -> list[tuple[int, Segment]]:
+                  reset: bool, seed: CollectSeed) -> list[tuple[int, Segment]]:
         """Lockstep: one ``act`` call per step on all busy actors, then one ``step`` call each."""
         bufs: dict[int, PairBuffer] = {}
         counters: dict[int, int] = {}
@@ -409,7 +409,7 @@ class RaySampler:
         return [(bufs[j].task_index, bufs[j].segment()) for j in range(len(wave))]
 
     def _collect_segments(self, act: ActFn, tasks: Sequence[DrivingTask], waves: list[list[tuple[int, int]]],
-                          steps: int, reset: bool, seed: int | None) -> list[tuple[int, Segment]]:
+                          steps: int, reset: bool, seed: CollectSeed) -> list[tuple[int, Segment]]:
         """Segment mode: actor ``j`` runs pair ``j`` of every wave locally, one call per pair."""
         ray = self._ray
         act_ref = ray.put(act)
@@ -422,7 +422,7 @@ class RaySampler:
             if queues[j]:
                 ti, k = queues[j][0]
                 ref = self.actors[j].run_segment.remote(act_ref, tasks[ti], ti, steps, reset,
-                                                        None if seed is None else (seed, ti, k), self._episodes[j])
+                                                        pair_seeding(seed, ti, k), self._episodes[j])
                 running[ref] = (j, time.monotonic() + timeout)
 
         for j in range(self.num_envs):

@@ -73,7 +73,16 @@ import numpy as np
 
 from adaptdrive.envs.base import EnvConfig, make_env
 from adaptdrive.errors import ConfigError, UserError, WorkerError
-from adaptdrive.sampling.base import ActFn, Segment, assemble, episode_record, merge_envs, reset_seed
+from adaptdrive.sampling.base import (
+    ActFn,
+    CollectSeed,
+    Segment,
+    assemble,
+    episode_record,
+    merge_envs,
+    pair_seeding,
+    reset_seed,
+)
 from adaptdrive.tasks import DrivingTask
 
 log = logging.getLogger(__name__)
@@ -468,7 +477,7 @@ class ProcessSampler:
 
     # ------------------------------------------------------------------------------ public API
     def collect(self, act: ActFn, tasks: Sequence[DrivingTask], steps: int, envs_per_task: int = 1,
-                reset: bool = True, seed: int | None = None) -> list[Segment]:
+                reset: bool = True, seed: CollectSeed = None) -> list[Segment]:
         """See :meth:`adaptdrive.sampling.base.Sampler.collect`.
 
         Raises:
@@ -546,7 +555,7 @@ class ProcessSampler:
 
     # ------------------------------------------------------------------------------ the loop
     def _run(self, act: ActFn, tasks: Sequence[DrivingTask], pairs: list[_Pair], steps: int, reset: bool,
-             seed: int | None) -> None:
+             seed: CollectSeed) -> None:
         self._tasks, self._steps, self._reset, self._seed = tasks, steps, reset, seed
         pending = deque(pairs)
         acting = self._worker_policy is not None
@@ -578,7 +587,7 @@ class ProcessSampler:
     def _assign(self, slot: _Slot, pair: _Pair) -> None:
         """Give ``pair`` to ``slot``: like ``EnvSlot.begin`` + ``EnvSlot.ensure``."""
         slot.job = pair
-        slot.begin(None if self._seed is None else (self._seed, pair.ti, pair.k))
+        slot.begin(pair_seeding(self._seed, pair.ti, pair.k))
         if self.recycle_rss_mb and slot.task is not None and slot.task != self._tasks[pair.ti] \
                 and _rss_mb(slot.pid) > self.recycle_rss_mb:
             # the env is re-tasked (reset) anyway: a fresh process gives back what the old one
@@ -627,7 +636,7 @@ class ProcessSampler:
             policy, slot.policy_id = self._worker_policy, self._collections
         noise_seed = None
         if pair.t == 0:  # a fresh (or restarted) pair: its noise follows from the collection's arguments
-            entropy = ([self._seed, pair.ti, pair.k] if self._seed is not None
+            entropy = (list(pair_seeding(self._seed, pair.ti, pair.k)) if self._seed is not None
                        else [slot.seed, slot.episodes, self._collections, pair.ti, pair.k])
             noise_seed = int(np.random.SeedSequence(entropy).generate_state(1)[0])
         seeds = (*slot.seeding, slot.local_episodes) if slot.seeding is not None else (slot.seed, 0, 0, slot.episodes)
@@ -772,7 +781,7 @@ class ProcessSampler:
                     "" if slot.job is None else f"; collecting task {slot.job.ti} env {slot.job.k} again")
         if slot.job is not None:
             slot.job.restart()
-            slot.begin(None if self._seed is None else (self._seed, slot.job.ti, slot.job.k))
+            slot.begin(pair_seeding(self._seed, slot.job.ti, slot.job.k))
         self._spawn(slot)
 
     def _fatal(self, slot: _Slot, desc: tuple[str, str, str]) -> None:
