@@ -39,18 +39,23 @@
 # length for a round of 2 envs, rounded up to 64-step chunks: ~530 env steps per episode) instead of
 # running the drawn suite's 1,600-step horizon cap (3x the cost).
 #
-# Budget: the whole run <= 8 h wall on the 2-core machine. Rates measured there (2 workers): Pre-RL
-# training on drawn 400-600 env steps/s, Meta-RL at parity 300-350, an adaptation stream ~400, mean-action
+# Budget: the issue's bound is <= 8 h wall on the 2-core machine; this run needs about 9 h. Planned with
+# Meta-RL at parity at 300-350 env steps/s (the learning benchmark on urban); measured in the run of
+# 2026-12-23 on drawn: Meta-RL seed 0 4,230 s for 614,400 env steps (145/s in all: per 4,096-step
+# iteration 12.8 s of sampling and 11.5 s of outer steps with sampler.learn_threads 2, 13.3 s with 1),
+# Pre-RL ~335/s (9.7 s of sampling, 2.7 s of updates per iteration), an adaptation stream ~400, mean-action
 # evaluation about the training rate (~450).
-#   training   3 seeds x 614,400 x (Meta-RL at 300-350/s + Pre-RL at 400-600/s)      2.3 - 3.0 h
+#   training   3 seeds x 614,400 x (Meta-RL at 145/s + Pre-RL at 335/s)               5.1 h
 #   training evaluations (run.eval_every 50: 3 per run, 4 seen tasks, 1 episode)       0.18M steps  0.1 h
 #   selection  3 methods x 7 rules x 4 conditions x 1 seed x 10k = 0.84M at 400/s      0.6 h
 #              + 84 streams x 4 points x 2 episodes x ~530 = 0.36M at 450/s           0.2 h
 #   adaptation 3 methods x 4 groups x 8 conditions x 3 seeds = 288 streams x 10k
 #              = 2.88M at 400/s                                                        2.0 h
 #   evaluation 288 streams x 5 points x 1 episode x ~530 = 0.76M at 450/s              0.5 h
-#   total 5.7 - 6.4 h, plus worker start-up and map generation (misses of the 500-map cache) ~5-10 %:
-#   6 - 7 h.
+#   total ~8.5 h plus worker start-up and map generation: ~9 h, resumable across sessions
+#   (benchmarks/runs/paper-embedded-v4/, docs/results.md). Meta-RL's outer steps run each task's small
+#   graph apart (8 tasks of a few dozen rows each per step, 4x Pre-RL's update cost for the same 160 Adam steps): batching
+#   the tasks is the way under 8 h, not fewer steps.
 # Cut to fit, and why:
 #   - the 20k and 50k evaluation points: each 10k more adaptation per stream is 2.88M env steps (+2 h)
 #     on every group (adapt.steps is one length for all groups), so the curves stop at 10k, the AUC window;
@@ -68,7 +73,10 @@ seeds: [0, 1, 2]
 # (benchmarks/generalization.py: MAP_CACHE; the default 16 hits 2 % of the resets of a 1,000-map pool).
 # 4 workers in all (2 for the streams, 2 for the evaluation envs): up to ~6 GB of maps besides the engines.
 env: {backend: metadrive, observation: state, reward: {success: 10.0, collision: 5.0, off_road: 5.0}, map_cache: 500}
-sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 1}
+# learn_threads 2: the updates use both cores while the workers wait (Meta-RL's tasks side by side on two
+# threads, gradients equal to one thread's to ~1e-6, tests/test_meta_gradient.py; 11.5 s instead of 13.3 s per
+# iteration). The run of 2026-12-23 switched from 1 to 2 at Meta-RL seed 0's iteration 40.
+sampler: {kind: process, num_workers: 2, inference: worker, learn_threads: 2}
 # configs/learning.yaml's noise and discount (sigma exp(-1.5) = 0.22, gamma 0.995), which the parity
 # regime shares; inner.alpha / omega: meta-parity-a001's inner step (0.1 threw the policy off the road
 # after the inner step, benchmarks/results/learning_parity.json).
