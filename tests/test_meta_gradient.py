@@ -141,7 +141,7 @@ def test_critic_inner_step_is_clipped_and_its_meta_gradient_still_matches_finite
     cap = float(free_norm.detach()) / 4  # the critic gradient is 4x above the clip
     clipped_cfg = dataclasses.replace(free, max_grad_norm=cap)
     res = inner_step(nets, theta, phi, pre[0], clipped_cfg)
-    step = torch.sqrt(sum(((res.phi[k] - phi[k]) ** 2).sum() for k in phi))
+    step = torch.sqrt(sum(((res.phi[k] - phi[k]).detach() ** 2).sum() for k in phi))
     assert float(step) == pytest.approx(free.omega * cap, rel=1e-9)
     # same direction as the unclipped step, a quarter of its length
     for k in phi:
