@@ -711,7 +711,7 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[Experimen
         raise UserError(f"checkpoint {checkpoint} has unknown phase {state.get('phase')!r}")
     saved = from_dict(ExperimentConfig, state["config"])
     env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack,
-                              observation=saved.env.observation)
+                              observation=saved.env.observation, state_history=saved.env.state_history)
     return dataclasses.replace(cfg, model=saved.model, env=env), state
 
 

@@ -35,6 +35,15 @@ fog = episode({**clear, "name": "f", "weather": {"preset": "fog"}}, 5)
 out["lidar_clear_mean"], out["lidar_fog_mean"] = float(a[:, 19:].mean()), float(fog[:, 19:].mean())
 out["ego_part_equal_in_fog"] = bool(np.abs(a[:, :19] - fog[:, :19]).max() < 1e-4)
 env.close()
+env = MetaDriveEnv(EnvConfig(observation="state", state_history=2))
+h = episode(clear, 5, steps=10)
+out["hist_shape"] = list(h.shape[1:])
+out["hist_in_space"] = bool(all(env.observation_space.contains(o) for o in h))
+out["hist_base_diff"] = float(np.abs(h[:, :259] - a[:11]).max())
+out["hist_lag1_diff"] = float(np.abs(h[1:, 259:268] - h[:-1, :9]).max())
+out["hist_lag2_diff"] = float(np.abs(h[2:, 268:277] - h[:-2, :9]).max())
+out["hist_first_diff"] = float(np.abs(h[0, 259:] - np.tile(h[0, :9], 2)).max())
+env.close()
 print("@@RESULT " + json.dumps(out))
 """
 
@@ -92,6 +101,15 @@ def test_state_observation_contract(sim) -> None:
     assert s["repeat_max_diff"] < 1e-3  # same seed and actions: the same states (Bullet drifts ~1e-5)
     assert s["lidar_fog_mean"] > s["lidar_clear_mean"]  # fog hides what lies beyond the visibility radius
     assert s["ego_part_equal_in_fog"]  # fog degrades only the lidar rays
+
+
+@pytest.mark.metadrive
+def test_state_history_appends_the_previous_ego_entries(sim) -> None:
+    s = sim["state"]
+    assert s["hist_shape"] == [259 + 2 * 9] and s["hist_in_space"]
+    assert s["hist_base_diff"] < 1e-3  # the state itself is the one without a history
+    assert s["hist_lag1_diff"] == 0.0 and s["hist_lag2_diff"] == 0.0  # e_{t-1}, e_{t-2} exactly
+    assert s["hist_first_diff"] == 0.0  # the first observation's own ego entries fill the history
 
 
 @pytest.mark.metadrive

@@ -11,7 +11,8 @@ A backend is a real :class:`gymnasium.Env`:
     speed otherwise.
   - ``state``: ``Box(0, 1, (D,), float32)``, a state vector (MetaDrive: its 259-d lidar/state
     observation; ``point``: position, heading, speed). :data:`STATE_DIMS` gives D per backend;
-    CARLA has none and refuses it.
+    CARLA has none and refuses it. With ``EnvConfig.state_history`` K > 0 the ego entries of the K
+    previous observations follow (:class:`StateHistory`): D + K x :data:`STATE_EGO` entries.
 * ``action_space``: ``Box(-1, 1, (2,), float32)``: steering and throttle/brake.
 * ``reset(*, seed=None, options=None) -> (obs, info)``; ``step(a) -> (obs, r, terminated,
   truncated, info)``. ``terminated``: target reached, collision or (``EnvConfig.terminate_off_road``) off road.
@@ -52,6 +53,10 @@ BACKENDS = ("metadrive", "carla", "point")
 
 #: Length D of the ``state`` observation per backend (CARLA has none).
 STATE_DIMS = {"metadrive": 259, "point": 5}
+#: How many leading entries of the state vector describe the ego itself (MetaDrive: distances to the left and
+#: right road edge, heading error, speed, steering, the last action's two entries, yaw rate, lane offset;
+#: ``point``: all of it). :class:`StateHistory` keeps these of the previous steps.
+STATE_EGO = {"metadrive": 9, "point": 5}
 #: Speed at which the speed bar spans the whole view width (km/h).
 SPEED_BAR_FULL_KMH = 80.0
 #: Rows of the speed bar, at the bottom of the past-positions channel.
@@ -113,6 +118,34 @@ class EnvConfig:
     carla_timeout: float = field(10.0, doc="seconds to wait for a CARLA server before failing", gt=0, le=600)
     carla_tm_port: int = field(8000, doc="CARLA Traffic Manager port", ge=1, le=65535)
     carla_camera: bool = field(False, doc="CARLA: add an RGB camera observation under info['rgb']")
+    state_history: int = field(0, doc="state: append the ego entries (speed, steering, last action, yaw rate, lane "
+                                      "position; envs/base.py STATE_EGO) of the K previous steps, so the policy "
+                                      "can tell the car's response to its actions (grip, mass, steering) while it "
+                                      "drives (0: none; docs/architecture.md 'Observations')", ge=0, le=16)
+
+    def validate(self, path: str = "env") -> None:
+        """Cross-field checks: ``state_history`` needs the ``state`` observation.
+
+        Raises:
+            ConfigError: naming the offending key.
+        """
+        if self.state_history and self.observation != "state":
+            raise ConfigError(f"{path}.state_history", self.state_history,
+                              "needs env.observation: state (the history is of the state vector's ego entries); "
+                              "use 0 with env.observation: topdown")
+
+    @property
+    def state_dim(self) -> int:
+        """D of the backend's own state vector, before :attr:`state_history` (:data:`STATE_DIMS`).
+
+        Raises:
+            ConfigError: a backend without a state vector (CARLA).
+        """
+        if self.backend not in STATE_DIMS:
+            raise ConfigError("env.observation", "state",
+                              f"the {self.backend} backend has no state vector; use env.observation: topdown "
+                              f"(state is available on: {', '.join(STATE_DIMS)})")
+        return STATE_DIMS[self.backend]
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
@@ -122,11 +155,7 @@ class EnvConfig:
             ConfigError: the ``state`` observation on a backend that has none (CARLA).
         """
         if self.observation == "state":
-            if self.backend not in STATE_DIMS:
-                raise ConfigError("env.observation", "state",
-                                  f"the {self.backend} backend has no state vector; use env.observation: topdown "
-                                  f"(state is available on: {', '.join(STATE_DIMS)})")
-            return (STATE_DIMS[self.backend],)
+            return (self.state_dim + self.state_history * STATE_EGO[self.backend],)
         return (2 + self.frame_stack, self.obs_size, self.obs_size)
 
     @property
@@ -166,6 +195,42 @@ def draw_speed_bar(obs: np.ndarray, speed_kmh: float) -> np.ndarray:
 def action_space() -> gym.spaces.Box:
     """Steering and throttle/brake in [-1, 1]."""
     return gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+
+class StateHistory:
+    """The state observation with the ego entries of the K previous steps appended (``EnvConfig.state_history``).
+
+    At step t a backend returns ``[s_t, e_{t-1}, ..., e_{t-K}]``, e the first :data:`STATE_EGO`
+    entries of a state vector (speed, steering, last action, yaw rate, ...): from them a policy can
+    tell how the car answers its actions (acceleration for a throttle, yaw rate for a steering angle),
+    what a change of grip, mass or steering alters, without a gradient step -- the proprioceptive
+    history of policies trained under dynamics randomisation (Peng et al. 2018; RMA, Kumar et al. 2021,
+    learns an estimator from 50 such steps; here the raw K steps go to the policy). Before the first
+    step the episode's first entries stand in for the missing ones (as a frame stack starts). K = 0
+    (and the top-down observation) returns the observation unchanged.
+    """
+
+    def __init__(self, cfg: EnvConfig) -> None:
+        self.k = int(cfg.state_history) if cfg.observation == "state" else 0
+        self.ego = STATE_EGO.get(cfg.backend, 0)
+        self._past = np.zeros((self.k, self.ego), np.float32)
+        self._last = np.zeros(self.ego, np.float32)
+
+    def reset(self, obs: np.ndarray) -> np.ndarray:
+        """The first observation of an episode: its own ego entries fill the history."""
+        if not self.k:
+            return obs
+        self._last = np.array(obs[: self.ego], np.float32)
+        self._past = np.tile(self._last, (self.k, 1))
+        return np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32)
+
+    def step(self, obs: np.ndarray) -> np.ndarray:
+        """The observation after a step: the previous observation's ego entries join the history."""
+        if not self.k:
+            return obs
+        self._past = np.concatenate([self._last[None], self._past[:-1]])
+        self._last = np.array(obs[: self.ego], np.float32)
+        return np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32)
 
 
 class EpisodeTracker:

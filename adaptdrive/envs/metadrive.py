@@ -83,6 +83,7 @@ from adaptdrive.envs import offline, perception
 from adaptdrive.envs.base import (
     EnvConfig,
     EpisodeTracker,
+    StateHistory,
     StepEvents,
     action_space,
     draw_speed_bar,
@@ -407,6 +408,7 @@ class MetaDriveEnv(gym.Env):
             self.observation_space = observation_space(self.cfg)
             self.action_space = action_space()
             self.tracker = EpisodeTracker(self.cfg.reward)
+            self._history = StateHistory(self.cfg)
             self.task = _default_task()
             self._plan = plan_task(self.task, self.cfg)
             self._task_plan = self._plan
@@ -630,7 +632,7 @@ class MetaDriveEnv(gym.Env):
         info.update(task=self.task.name, task_fields=dict(self._fields), metadrive_seed=scenario,
                     map_seed=int(self.episode_task.map.seed), route_length_m=self._target_length,
                     horizon=self._horizon, map_stored=stored)
-        return self._obs(md_obs), info
+        return self._history.reset(self._obs(md_obs)), info
 
     def _set_spawn_lane(self, lane: int | None) -> None:
         """Spawn on ``lane`` of the first block, or (None) let MetaDrive draw the lane from the scenario seed."""
@@ -697,7 +699,7 @@ class MetaDriveEnv(gym.Env):
         terminated = events.ends_episode(self.cfg.terminate_off_road)
         truncated = bool(not terminated and self._t >= self._horizon)
         info["task"], info["map_seed"] = self.task.name, int(self.episode_task.map.seed)
-        return self._obs(md_obs), reward, terminated, truncated, info
+        return self._history.step(self._obs(md_obs)), reward, terminated, truncated, info
 
     def close(self) -> None:
         """Close the MetaDrive engine and free this process for another env."""
@@ -717,8 +719,8 @@ class MetaDriveEnv(gym.Env):
     def _obs(self, md_obs: np.ndarray) -> np.ndarray:
         if self.cfg.observation == "state":
             vec = np.asarray(md_obs, dtype=np.float32).reshape(-1)
-            if vec.shape != self.cfg.obs_shape:
-                raise RuntimeError(f"MetaDrive returned a state of shape {vec.shape}, expected {self.cfg.obs_shape}")
+            if vec.shape != (self.cfg.state_dim,):
+                raise RuntimeError(f"MetaDrive returned a state of shape {vec.shape}, expected ({self.cfg.state_dim},)")
             return perception.apply_state(vec, self._plan.view, self._rng, LIDAR_SLICE)
         obs = view_to_uint8(md_obs)
         if obs.shape != self.cfg.obs_shape:

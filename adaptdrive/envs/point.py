@@ -22,7 +22,15 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from adaptdrive.envs.base import EnvConfig, EpisodeTracker, StepEvents, action_space, draw_speed_bar, observation_space
+from adaptdrive.envs.base import (
+    EnvConfig,
+    EpisodeTracker,
+    StateHistory,
+    StepEvents,
+    action_space,
+    draw_speed_bar,
+    observation_space,
+)
 from adaptdrive.tasks import DrivingTask, draw_scenario, episode_horizon
 
 ARENA = 30.0  # half side in metres
@@ -51,6 +59,7 @@ class PointDriveEnv(gym.Env):
         self.observation_space = observation_space(self.cfg)
         self.action_space = action_space()
         self.tracker = EpisodeTracker(self.cfg.reward)
+        self._history = StateHistory(self.cfg)
         self.task = DrivingTask(name="point-default")
         self.episode_task = self.task  # the task, or the episode's draw from its map pool
         self.horizon = self.task.horizon
@@ -143,7 +152,7 @@ class PointDriveEnv(gym.Env):
         info["task"] = self.task.name
         info["task_fields"] = self.task_fields()
         info["map_seed"], info["horizon"] = int(self.episode_task.map.seed), self.horizon
-        return self._obs(), info
+        return self._history.reset(self._obs()), info
 
     def step(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(2), -1, 1)
@@ -161,7 +170,7 @@ class PointDriveEnv(gym.Env):
         terminated = bool(ev.arrived or ev.collided)
         truncated = bool(not terminated and self.t >= self.horizon)
         info["task"], info["map_seed"] = self.task.name, int(self.episode_task.map.seed)
-        return self._obs(), r, terminated, truncated, info
+        return self._history.step(self._obs()), r, terminated, truncated, info
 
     def render(self) -> np.ndarray:
         obs = self._obs() if self.cfg.observation == "topdown" else np.zeros((3, 8, 8), np.uint8)
