@@ -24,7 +24,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline
   (``pre-lane2-500k``: the same at 500k env steps, a screening run);
 * ``pre-hist4``: ``pre`` with ``env.state_history=4`` (the ego entries of the 4 previous steps appended to
-  the state: the car's response to its actions, from which grip, mass and steering show), 1.5M env steps;
+  the state: the car's response to its actions, from which grip, mass and steering show), 1.5M env steps
+  (``pre-hist4-500k``: the same at 500k env steps, a screening run);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -104,6 +105,8 @@ METHODS: dict[str, dict[str, Any]] = {
     # the state with the ego entries of the 4 previous steps (env.state_history, envs/base.py: StateHistory): can
     # the policy tell grip, mass and steering from the car's response and so hold on the unseen dynamics?
     "pre-hist4": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 1_500_000},
+    # the same for 500k env steps: a screening run, against pre and pre-s1 at their 500k points
+    "pre-hist4-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 500_000},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
