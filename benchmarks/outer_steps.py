@@ -13,7 +13,10 @@ Configurations: ``tasks-10x4`` (the ``meta`` regime: 10 passes x 4 minibatches o
 each task's validation segment per step) second-order and first-order, first-order with the inner
 step re-run once per pass instead of once per step (``meta.outer_readapt: pass``), and ``parity``
 (the ``meta-parity`` regime's outer loop: rows 10 x 16, first-order, ``outer_readapt: pass``,
-``pre_update_weight`` 1, ``critic: regress``).
+``pre_update_weight`` 1, ``critic: regress``). Configurations with ``outer_readapt: pass`` run each
+outer step's tasks as one batched pass (``MetaLearner(batched_outer=True)``, the default, from
+2026-12-23 on; entries dated before ran them one by one); ``parity-per-task`` is ``parity`` on the
+per-task path (``batched_outer=False``), the same gradients summed in another order.
 
     python benchmarks/outer_steps.py [--iterations N] [--configs NAME ...]
 
@@ -56,6 +59,9 @@ CONFIGS = {
     "parity": dict(BASE, outer_minibatches=16, outer_minibatch_by="rows", variant="first_order", outer_readapt="pass",
                    pre_update_weight=1.0, critic="regress"),
 }
+CONFIGS["parity-per-task"] = CONFIGS["parity"]
+#: configurations run with ``batched_outer=False``
+PER_TASK = {"parity-per-task"}
 
 
 class RandomSampler:
@@ -91,7 +97,7 @@ def main() -> int:
     sampler = RandomSampler()
     results = {}
     for name in args.configs:
-        ml = MetaLearner(nets, INNER, MetaConfig(**CONFIGS[name]), seed=0)
+        ml = MetaLearner(nets, INNER, MetaConfig(**CONFIGS[name]), seed=0, batched_outer=name not in PER_TASK)
         outer, inner, steps = [], [], 0.0
         for it in range(args.iterations + 1):
             d = ml.iteration(sampler, TASKS, seed=it).as_dict()
@@ -99,7 +105,7 @@ def main() -> int:
                 outer.append(d["time/outer_s"])
                 inner.append(d["time/inner_s"])
                 steps = d.get("meta/outer_updates", 0.0)
-        results[name] = {"config": CONFIGS[name], "outer_updates": steps, "outer_s": [round(x, 3) for x in outer],
+        results[name] = {"config": CONFIGS[name], "batched_outer": name not in PER_TASK, "outer_updates": steps, "outer_s": [round(x, 3) for x in outer],
                          "outer_s_median": round(statistics.median(outer), 3),
                          "inner_s_median": round(statistics.median(inner), 3)}
         print(f"{name}: {steps:.0f} outer Adam steps, outer {statistics.median(outer):.2f} s per iteration "

@@ -92,7 +92,15 @@ from adaptdrive.learn.inner import (
     segment_tensors,
     td_errors,
 )
-from adaptdrive.learn.policy import Networks, Params, make_act_fn, policy_dist, values
+from adaptdrive.learn.policy import (
+    Networks,
+    Params,
+    make_act_fn,
+    policy_dist,
+    shifted_log_prob,
+    shifted_values,
+    values,
+)
 from adaptdrive.learn.rules import FlatBatch, flatten_for_epochs, step_sizes
 from adaptdrive.sampling.base import Sampler, Segment
 from adaptdrive.tasks import DrivingTask
@@ -417,6 +425,9 @@ class MetaLearner(LearnerState):
         adapt: Meta-RL's test-time rule (``adapt.for_method('meta')``), needed by
             ``meta.inner_procedure: testtime`` (:func:`testtime_inner`; ``self.inner`` is then the
             derived inner loop and ``self.val_steps`` the validation segment's length).
+        batched_outer: run an outer step's tasks as one batched pass where the configuration allows
+            (:meth:`_batched_outer_backward`: the same gradient, summed in another order); False
+            keeps the per-task passes everywhere (the tests compare the two).
 
     Example::
 
@@ -429,7 +440,7 @@ class MetaLearner(LearnerState):
 
     def __init__(self, nets: Networks, inner: InnerConfig, meta: MetaConfig, *, device: str | torch.device = "cpu",
                  seed: int = 0, envs_per_task: int = 1, max_rejections: int = 5,
-                 adapt: AdaptConfig | None = None) -> None:
+                 adapt: AdaptConfig | None = None, batched_outer: bool = True) -> None:
         if torch.device(device) != nets.device:
             raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
         meta.validate("meta")
@@ -454,6 +465,7 @@ class MetaLearner(LearnerState):
         self.generator.manual_seed(seed)
         self.outer = UpdateGuard(max_rejections)
         self.iterations = 0
+        self.batched_outer = bool(batched_outer)
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
@@ -620,12 +632,14 @@ class MetaLearner(LearnerState):
         for epoch in range(meta.outer_steps):
             if meta.outer_readapt == "pass":
                 held = self._held_updates(results, step_batches, val_batches, epoch == 0)
+            stacks: dict[tuple[int, ...], tuple[Params, Params]] = {}
             if by_rows:
                 val_parts = [self._row_parts(b.steps, chunks_n) for b in val_batches]
                 pre_parts = ([self._row_parts(f.rows, chunks_n) for f in pre_flat] if pre_flat is not None
                              else None)
                 minibatches = [(list(range(m)), c) for c in range(chunks_n)]
             else:
+                pre_parts = None
                 order = (torch.randperm(m, generator=self.generator).tolist() if chunks_n > 1 else list(range(m)))
                 minibatches = [([int(i) for i in chunk], None) for chunk in np.array_split(np.array(order), chunks_n)]
             for idx, c in minibatches:
@@ -649,17 +663,113 @@ class MetaLearner(LearnerState):
                 self.opt_theta.zero_grad(set_to_none=True)
                 self.opt_phi.zero_grad(set_to_none=True)
                 first = step == 0 and chunks_n == 1
-                losses = outer_backward(self.nets, leaves, jobs, [val_batches[i] for i in idx], self.inner,
-                                        meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
-                                        clip=0.0 if first else meta.outer_clip, threads=threads,
-                                        val_rows=val_rows, extras=extras, adapted_critic=not regress,
-                                        fixed=None if held is None or step == 0 else [held[i][2] for i in idx])
+                pre_rows = None if pre_parts is None or c is None else [pre_parts[i][c] for i in idx]
+                if self._batchable(held, val_batches, idx, val_rows, pre_flat, pre_rows):
+                    losses = self._batched_outer_backward(idx, held, val_batches, None if first else behaviour,
+                                                          0.0 if first else meta.outer_clip, val_rows, pre_flat,
+                                                          pre_rows, val_targets, stacks)
+                else:
+                    losses = outer_backward(self.nets, leaves, jobs, [val_batches[i] for i in idx], self.inner,
+                                            meta.dice, old_logps=None if first else [behaviour[i] for i in idx],
+                                            clip=0.0 if first else meta.outer_clip, threads=threads,
+                                            val_rows=val_rows, extras=extras, adapted_critic=not regress,
+                                            fixed=None if held is None or step == 0 else [held[i][2] for i in idx])
                 v = self._step(losses)
                 step += 1
                 if v["meta/rejected"]:
                     return v
         v["meta/outer_updates"] = float(step)
         return v
+
+    def _batchable(self, held: list | None, val_batches: Sequence[SegmentTensors], idx: Sequence[int],
+                   val_rows: Sequence[Tensor] | None, pre_flat: Sequence[FlatBatch] | None,
+                   pre_rows: Sequence[Tensor] | None) -> bool:
+        """Whether an outer step can run as one batched pass (:meth:`_batched_outer_backward`).
+
+        It needs every task's adapted parameters as theta + Delta_i with d theta'_i / d theta = I
+        (``outer_readapt: pass`` and the ``first_order`` variant, so that step 0's inner results are
+        of that form too), no DiCE term, no learned step sizes, and as many scored rows in every
+        task (so that the mean over all rows is the mean of the tasks' means).
+        """
+        if (not self.batched_outer or held is None or self.meta.dice or self.lrs or self.value_lrs
+                or self.meta.variant != "first_order"):
+            return False
+        sizes = {val_batches[i].steps if val_rows is None else int(val_rows[j].numel()) for j, i in enumerate(idx)}
+        if pre_flat is not None:
+            pre_sizes = {pre_flat[i].rows if pre_rows is None else int(pre_rows[j].numel())
+                         for j, i in enumerate(idx)}
+            if len(pre_sizes) != 1:
+                return False
+        return len(sizes) == 1
+
+    def _batched_outer_backward(self, idx: Sequence[int], held: list[tuple[Params, Params, tuple[Tensor, Tensor]]],
+                                val_batches: Sequence[SegmentTensors], behaviour: Sequence[Tensor] | None,
+                                clip: float, val_rows: Sequence[Tensor] | None,
+                                pre_flat: Sequence[FlatBatch] | None, pre_rows: Sequence[Tensor] | None,
+                                val_targets: Sequence[Tensor] | None,
+                                stacks: dict[tuple[int, ...], tuple[Params, Params]]) -> dict[str, float]:
+        """One outer step on the tasks ``idx`` as one batched pass; returns what :func:`outer_backward` does.
+
+        The same losses as the per-task path (:func:`task_outer_losses` at theta'_i = theta +
+        Delta theta_i with the held advantages and targets, plus the :meth:`_extra_loss` terms at
+        theta, phi), averaged over the tasks; but the m adapted policies and critics run as one
+        :func:`~adaptdrive.learn.policy.shifted_log_prob` / ``shifted_values`` call, the terms at
+        theta, phi run once on the tasks' rows concatenated (equal row counts: the mean over all
+        rows is the mean of the tasks' means), and one ``autograd.grad`` replaces m. Measured:
+        ``benchmarks/outer_steps.py`` (``parity`` against ``parity-per-task``). ``stacks``: the pass's
+        held updates stacked per task set (filled here; a new dict for every pass).
+        """
+        meta, nets, m = self.meta, self.nets, len(idx)
+        regress, w = meta.critic == "regress", meta.pre_update_weight
+        rv = [slice(None) if val_rows is None else val_rows[j] for j in range(m)]
+
+        def val(get: Callable[[int, slice | Tensor], Tensor]) -> Tensor:  # per task, its scored rows: (m, B, ...)
+            return torch.stack([get(i, rv[j]) for j, i in enumerate(idx)])
+
+        if tuple(idx) not in stacks:  # a pass's steps share its held updates: stacked once per pass
+            stacks[tuple(idx)] = ({k: torch.stack([held[i][0][k] for i in idx]) for k in self.theta},
+                                  {k: torch.stack([held[i][1][k] for i in idx]) for k in self.phi})
+        d_th, d_ph = stacks[tuple(idx)]
+        obs = val(lambda i, r: nets.to_input(val_batches[i].obs[r]))
+        adv = val(lambda i, r: held[i][2][0][r])
+        targets = val(lambda i, r: held[i][2][1][r])
+        logp = shifted_log_prob(nets, self.theta, d_th, obs, val(lambda i, r: val_batches[i].actions[r]))
+        if behaviour is not None and clip > 0:
+            ratio = torch.exp(logp - val(lambda i, r: behaviour[i][r]))
+            surrogate = torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean(-1)
+        else:
+            surrogate = (logp * adv).mean(-1)
+        pl = -surrogate.mean()
+        with torch.no_grad() if regress else torch.enable_grad():  # regress: reported, not minimised
+            acl = (0.5 * (targets - shifted_values(nets, self.phi, d_ph, obs, self.theta, d_th)) ** 2).mean()
+        cl = None if regress else acl
+        epl = None
+        if pre_flat is not None:
+            rp = [slice(None) if pre_rows is None else pre_rows[j] for j in range(m)]
+            pre = [pre_flat[i] for i in idx]
+
+            def rows(name: str) -> Tensor:  # one FlatBatch field's scored pre-update rows of every task, concatenated
+                return torch.cat([getattr(p, name)[r] for p, r in zip(pre, rp, strict=True)])
+
+            if w > 0:
+                obj, _ = policy_objective(nets, self.theta, rows("obs"), rows("actions"), rows("adv"), 0.0,
+                                          rows("old_logp"), meta.outer_clip)
+                epl = -w * obj
+                if not regress:
+                    cl = cl + w * critic_loss(rows("targets") - values(nets, self.phi, rows("obs"), self.theta))
+            if regress:
+                all_obs = torch.cat([rows("obs"), *(val_batches[i].obs[rv[j]] for j, i in enumerate(idx))])
+                all_t = torch.cat([rows("targets"), *(val_targets[i][rv[j]] for j, i in enumerate(idx))])
+                cl = critic_loss(all_t - values(nets, self.phi, all_obs, self.theta))
+        loss = pl + (0.0 if epl is None else epl) + (0.0 if cl is None else cl)
+        leaves = [*self.theta.values(), *self.phi.values()]
+        for p, g in zip(leaves, torch.autograd.grad(loss, leaves, allow_unused=True), strict=True):
+            p.grad = g
+        out = {"loss": float(pl.detach()), "critic_loss": float((acl if cl is None else cl).detach()),
+               "adapted_critic_loss": float(acl.detach())}
+        if pre_flat is not None:
+            out["extra_policy_loss"] = 0.0 if epl is None else float(epl.detach())
+        return out
 
     def _reptile_step(self, results: Sequence[InnerResult], step_batches: Sequence[Sequence[SegmentTensors]],
                       inner_info: dict[str, list[float]]) -> dict[str, float]:

@@ -326,6 +326,73 @@ def values(nets: Networks, phi: Params, obs: np.ndarray | Tensor, theta: Params 
     return _value_forward(nets, phi, x)
 
 
+def _shifted_linear(x: Tensor, weight: Tensor, bias: Tensor, d_weight: Tensor, d_bias: Tensor) -> Tensor:
+    """``F.linear`` of ``x[i]`` ``(m, B, in)`` with ``weight + d_weight[i]``, ``bias + d_bias[i]``: ``(m, B, out)``.
+
+    Computed as x W^T + b on all m x B rows at once plus the constant shifts' own products, so the
+    gradient reaches ``weight`` as one matrix product over every row rather than as m per-task
+    weight gradients summed (the shifts take no gradient of their own).
+    """
+    m, rows = x.shape[0], x.shape[1]
+    shared = F.linear(x.reshape(m * rows, -1), weight, bias).reshape(m, rows, -1)
+    return shared + torch.baddbmm(d_bias.unsqueeze(1), x, d_weight.transpose(1, 2))
+
+
+def _shifted_mlp(params: Params, deltas: Params, x: Tensor, layers: int) -> Tensor:
+    """:func:`_mlp_encoder` with ``params + deltas[i]`` on ``x[i]`` (:func:`_shifted_linear`)."""
+    for i in range(layers):
+        w, b = f"encoder.net.{2 * i}.weight", f"encoder.net.{2 * i}.bias"
+        x = torch.tanh(_shifted_linear(x, params[w], params[b], deltas[w], deltas[b]))
+    return x
+
+
+def shifted_log_prob(nets: Networks, theta: Params, deltas: Params, obs: Tensor, actions: Tensor) -> Tensor:
+    """The log-probs log pi_{theta + Delta_i}(a|s) of m constant shifts of one theta: ``(m, B)``.
+
+    ``deltas`` entries are ``(m, ...)`` (no gradient of their own), ``obs`` ``(m, B, ...)`` already
+    the networks' input (:meth:`Networks.to_input`), ``actions`` ``(m, B, A)``. The values are those
+    of :func:`policy_dist` with theta + deltas[i] on ``obs[i]``; with the MLP the gradient reaches
+    theta through one pass (:func:`_shifted_linear`), the CNN runs m parameter sets under
+    :func:`torch.func.vmap`. Meta-RL's batched outer step (``MetaLearner._batched_outer_backward``).
+    """
+    if len(nets.obs_shape) == 1:
+        h = _shifted_mlp(theta, deltas, obs, len(nets.model.mlp_hidden))
+        mu = torch.tanh(_shifted_linear(h, theta["mu.weight"], theta["mu.bias"], deltas["mu.weight"],
+                                        deltas["mu.bias"]))
+        log_std = theta["log_std"] + deltas["log_std"]
+    else:
+        thetas = {k: v.unsqueeze(0) + deltas[k] for k, v in theta.items()}
+        mu, log_std = torch.func.vmap(lambda th, x: _policy_forward(nets, th, x))(thetas, obs)
+    if log_std.dim() == mu.dim() - 1:  # one state-independent log_std per task: (m, A) -> (m, 1, A)
+        log_std = log_std.unsqueeze(1)
+    std = torch.clamp(log_std, min=nets.model.min_log_std).exp().expand_as(mu)
+    return torch.distributions.Normal(mu, std, validate_args=False).log_prob(actions).sum(-1)
+
+
+def shifted_values(nets: Networks, phi: Params, deltas: Params, obs: Tensor, theta: Params | None = None,
+                   theta_deltas: Params | None = None) -> Tensor:
+    """V_{phi + Delta_i}(s) of m constant shifts of one phi on ``obs[i]``: ``(m, B)`` (see :func:`shifted_log_prob`).
+
+    With ``ModelConfig.shared_encoder`` the critic reads the detached features of theta +
+    ``theta_deltas[i]``, as :func:`values` reads theta's.
+    """
+    if nets.model.shared_encoder and (theta is None or theta_deltas is None):
+        raise ConfigError("model.shared_encoder", True, "shifted_values() needs theta and its shifts")
+    if len(nets.obs_shape) != 1:
+        phis = {k: v.unsqueeze(0) + deltas[k] for k, v in phi.items()}
+        if nets.model.shared_encoder:
+            thetas = {k: v.unsqueeze(0) + theta_deltas[k] for k, v in theta.items()}
+            return torch.func.vmap(lambda ph, th, x: _value_forward(nets, ph, _features(nets, th, x).detach()))(
+                phis, thetas, obs)
+        return torch.func.vmap(lambda ph, x: _value_forward(nets, ph, x))(phis, obs)
+    if nets.model.shared_encoder:
+        h = torch.relu(_shifted_linear(_shifted_mlp(theta, theta_deltas, obs, len(nets.model.mlp_hidden)).detach(),
+                                       phi["fc.weight"], phi["fc.bias"], deltas["fc.weight"], deltas["fc.bias"]))
+    else:
+        h = _shifted_mlp(phi, deltas, obs, len(nets.model.mlp_hidden))
+    return _shifted_linear(h, phi["v.weight"], phi["v.bias"], deltas["v.weight"], deltas["v.bias"]).squeeze(-1)
+
+
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
