@@ -25,7 +25,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   (``pre-lane2-500k``: the same at 500k env steps, a screening run);
 * ``pre-hist4``: ``pre`` with ``env.state_history=4`` (the ego entries of the 4 previous steps appended to
   the state: the car's response to its actions, from which grip, mass and steering show), 1.5M env steps
-  (``pre-hist4-500k``: the same at 500k env steps, a screening run);
+  (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0 and 1, screening runs);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -107,6 +107,7 @@ METHODS: dict[str, dict[str, Any]] = {
     "pre-hist4": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 1_500_000},
     # the same for 500k env steps: a screening run, against pre and pre-s1 at their 500k points
     "pre-hist4-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 500_000},
+    "pre-hist4-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "seed=1"], "budget": 500_000},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
