@@ -24,8 +24,9 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline
   (``pre-lane2-500k``: the same at 500k env steps, a screening run);
 * ``pre-hist4``: ``pre`` with ``env.state_history=4`` (the ego entries of the 4 previous steps appended to
-  the state: the car's response to its actions, from which grip, mass and steering show), 1.5M env steps
-  (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0 and 1, screening runs);
+  the state: the car's response to its actions, from which grip, mass and steering show), 3M env steps, the
+  held-out target's budget (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0
+  and 1, screening runs);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -104,7 +105,7 @@ METHODS: dict[str, dict[str, Any]] = {
     "pre-lane2-500k": {"overrides": LANE2, "budget": 500_000},
     # the state with the ego entries of the 4 previous steps (env.state_history, envs/base.py: StateHistory): can
     # the policy tell grip, mass and steering from the car's response and so hold on the unseen dynamics?
-    "pre-hist4": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 1_500_000},
+    "pre-hist4": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 3_000_000},
     # the same for 500k env steps: a screening run, against pre and pre-s1 at their 500k points
     "pre-hist4-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 500_000},
     "pre-hist4-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "seed=1"], "budget": 500_000},
