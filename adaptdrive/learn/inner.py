@@ -132,6 +132,17 @@ def advantages(deltas: Tensor, inner: InnerConfig) -> Tensor:
     return standardise(adv) if inner.normalize_delta else adv
 
 
+def surrogate_objective(logp: Tensor, adv: Tensor, old_logp: Tensor | None = None, clip: float = 0.0) -> Tensor:
+    """The surrogate mean log pi(a|s) adv, or with ``old_logp`` and ``clip > 0`` PPO's clipped ratio (:func:`policy_objective`).
+
+    Any shape: the mean runs over every entry (for m tasks of equal row counts, the mean of their means).
+    """
+    if old_logp is not None and clip > 0:
+        ratio = torch.exp(logp - old_logp)
+        return torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
+    return (logp * adv).mean()
+
+
 def policy_objective(nets: Networks, theta: Params, obs: Tensor, actions: Tensor, adv: Tensor,
                      entropy_coef: float, old_logp: Tensor | None = None,
                      clip: float = 0.0) -> tuple[Tensor, Tensor]:
@@ -148,11 +159,7 @@ def policy_objective(nets: Networks, theta: Params, obs: Tensor, actions: Tensor
     """
     dist = policy_dist(nets, theta, obs)
     logp = dist.log_prob(actions)
-    if old_logp is not None and clip > 0:
-        ratio = torch.exp(logp - old_logp)
-        obj = torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean()
-    else:
-        obj = (logp * adv).mean()
+    obj = surrogate_objective(logp, adv, old_logp, clip)
     if entropy_coef:
         obj = obj + entropy_coef * dist.entropy().mean()
     return obj, logp

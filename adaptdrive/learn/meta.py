@@ -90,6 +90,7 @@ from adaptdrive.learn.inner import (
     inner_step,
     policy_objective,
     segment_tensors,
+    surrogate_objective,
     td_errors,
 )
 from adaptdrive.learn.policy import (
@@ -686,13 +687,13 @@ class MetaLearner(LearnerState):
                    pre_rows: Sequence[Tensor] | None) -> bool:
         """Whether an outer step can run as one batched pass (:meth:`_batched_outer_backward`).
 
-        It needs every task's adapted parameters as theta + Delta_i with d theta'_i / d theta = I
-        (``outer_readapt: pass`` and the ``first_order`` variant, so that step 0's inner results are
-        of that form too), no DiCE term, no learned step sizes, and as many scored rows in every
-        task (so that the mean over all rows is the mean of the tasks' means).
+        It needs every task's adapted parameters as theta + Delta_i with d theta'_i / d theta = I:
+        ``outer_readapt: pass`` (held updates), which :meth:`MetaConfig.validate` allows only with the
+        ``first_order`` variant and no DiCE (so step 0's inner results are of that form too, and no
+        step sizes are learned); and as many scored rows in every task (so that the mean over all
+        rows is the mean of the tasks' means).
         """
-        if (not self.batched_outer or held is None or self.meta.dice or self.lrs or self.value_lrs
-                or self.meta.variant != "first_order"):
+        if not self.batched_outer or held is None:
             return False
         sizes = {val_batches[i].steps if val_rows is None else int(val_rows[j].numel()) for j, i in enumerate(idx)}
         if pre_flat is not None:
@@ -734,14 +735,9 @@ class MetaLearner(LearnerState):
         adv = val(lambda i, r: held[i][2][0][r])
         targets = val(lambda i, r: held[i][2][1][r])
         logp = shifted_log_prob(nets, self.theta, d_th, obs, val(lambda i, r: val_batches[i].actions[r]))
-        if behaviour is not None and clip > 0:
-            ratio = torch.exp(logp - val(lambda i, r: behaviour[i][r]))
-            surrogate = torch.min(ratio * adv, torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv).mean(-1)
-        else:
-            surrogate = (logp * adv).mean(-1)
-        pl = -surrogate.mean()
+        pl = -surrogate_objective(logp, adv, None if behaviour is None else val(lambda i, r: behaviour[i][r]), clip)
         with torch.no_grad() if regress else torch.enable_grad():  # regress: reported, not minimised
-            acl = (0.5 * (targets - shifted_values(nets, self.phi, d_ph, obs, self.theta, d_th)) ** 2).mean()
+            acl = critic_loss(targets - shifted_values(nets, self.phi, d_ph, obs, self.theta, d_th))
         cl = None if regress else acl
         epl = None
         if pre_flat is not None:
