@@ -258,11 +258,12 @@ class AdaptConfig:
         "constant", doc="any rule: the step sizes over the adaptation: constant, or linear (x (1 - env steps so far / "
                         "adapt.steps) at each update, as Pre-RL's own schedule decays, so the first batches move the "
                         "policy most and the last ones barely)")
-    params: Literal["all", "head"] = field(
+    params: Literal["all", "head", "bias"] = field(
         "all", doc="any rule: which parameters adaptation moves: all, or head (the policy's output layer and "
                    "log_std and the value network's output layer, Networks.head_keys / value_head_keys: ANIL's "
                    "inner-loop set, the encoders kept as trained, so a noisy small-batch gradient moves ~0.5 k "
-                   "instead of ~0.1 M parameters)")
+                   "instead of ~0.1 M parameters), or bias (the policy's action offsets only, mu.bias: one number "
+                   "per action entry, e.g. how much more or less throttle than trained; the critic moves whole)")
     optimizer: Literal["sgd", "adam"] = field("sgd", doc="nn-controller's optimizer (sgd: the inner-loop rule "
                                                          "itself); ppo always runs Adam")
     epochs: int = field(10, doc="ppo: passes over each batch", ge=1, le=100)

@@ -589,6 +589,28 @@ def test_head_only_rules_leave_the_encoders_bit_identical_and_move_the_heads(ext
             torch.testing.assert_close(one.theta[k].detach(), full.theta[k].detach(), rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("extra", [{}, {"optimizer": "adam"}, {"rule": "ppo", "epochs": 2, "minibatches": 2}],
+                         ids=["sgd", "adam", "ppo"])
+def test_bias_only_rules_move_the_action_offsets_and_the_critic_and_nothing_else(extra: dict) -> None:
+    """adapt.params: bias moves mu.bias of the policy (bit-identical elsewhere) and every critic weight."""
+    nets, theta, phi, seg = tiny()
+    b = segment_tensors(seg, nets)
+    rule = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, params="bias"), seed=0)
+    for _ in range(2):
+        assert rule.update(b) is not None
+    assert nets.bias_keys == ("mu.bias",)
+    assert all(torch.equal(rule.theta[k].detach(), theta[k]) for k in theta if k != "mu.bias")
+    assert not torch.equal(rule.theta["mu.bias"].detach(), theta["mu.bias"])
+    assert all(not torch.equal(rule.phi[k].detach(), phi[k]) for k in phi)
+    if not extra:  # one SGD step: the offsets move exactly as in the full step (same gradient, same point)
+        one = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05, params="bias"))
+        full = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05))
+        assert one.update(b) is not None and full.update(b) is not None
+        torch.testing.assert_close(one.theta["mu.bias"].detach(), full.theta["mu.bias"].detach(), rtol=0, atol=0)
+        for k in phi:
+            torch.testing.assert_close(one.phi[k].detach(), full.phi[k].detach(), rtol=0, atol=0)
+
+
 def test_head_only_with_the_checkpoints_adam_state_leaves_the_encoder_as_trained() -> None:
     """A frozen parameter gets no gradient, so the checkpoint's Adam momentum cannot move it either."""
     nets, theta, phi, seg = tiny()

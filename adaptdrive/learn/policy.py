@@ -141,6 +141,8 @@ class Networks:
     value: ValueNet
     head_keys: tuple[str, ...] = ("mu.weight", "mu.bias", "log_std")
     value_head_keys: tuple[str, ...] = ("v.weight", "v.bias")
+    #: the policy's action offsets (``adapt.params: bias``): the bias of the mean head
+    bias_keys: tuple[str, ...] = ("mu.bias",)
     policy_keys: tuple[str, ...] = field(default_factory=tuple)
     value_keys: tuple[str, ...] = field(default_factory=tuple)
 

@@ -331,7 +331,14 @@ def adapted_keys(nets: Networks, params: str) -> tuple[tuple[str, ...] | None, t
     """The (theta, phi) keys that ``adapt.params`` lets move: None (all) for all, the heads for head.
 
     In :func:`~adaptdrive.learn.inner.inner_step`'s ``keys`` / ``value_keys`` form; head is ANIL's
-    set, the one ``meta.variant: head_only`` adapts.
+    set, the one ``meta.variant: head_only`` adapts. bias is the policy's action offsets only
+    (:attr:`Networks.bias_keys`, ``mu.bias``: the pre-``tanh`` mean of each action entry shifted by
+    one number, the same in every state) with the whole critic: a policy gradient on two numbers
+    is far less noisy than one on ~0.1 M, and the offset is the knob a new condition most plainly
+    asks for (a slower, earlier-braking driver on ice or in dense traffic:
+    ``benchmarks/adapt_headroom.py`` measures what it can buy). The smallest of the context
+    sets of CAVIA (Zintgraf et al., ICML 2019) and of bias-only fine-tuning (BitFit, Ben Zaken et
+    al., ACL 2022), here the action bias of a trained policy, with no meta-training of the set.
 
     Raises:
         ConfigError: an unknown choice.
@@ -340,7 +347,9 @@ def adapted_keys(nets: Networks, params: str) -> tuple[tuple[str, ...] | None, t
         return None, None
     if params == "head":
         return tuple(nets.head_keys), tuple(nets.value_head_keys)
-    raise ConfigError("adapt.params", params, "must be 'all' or 'head'")
+    if params == "bias":
+        return tuple(nets.bias_keys), None
+    raise ConfigError("adapt.params", params, "must be 'all', 'head' or 'bias'")
 
 
 def _adam_pair(theta: Params, phi: Params, lr: float, critic_lr: float,
