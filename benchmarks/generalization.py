@@ -18,7 +18,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   each evaluation scenario (MAML's post-adaptation test);
 * ``sb3-ppo``, ``sb3-sac``: Stable-Baselines3 PPO (the learning benchmark's) and SAC (MLP 256x256,
   replay buffer 200k, batch 256, one gradient step per vector step of 2 envs) on
-  :func:`adaptdrive.make_gym_env` (the same env, reward and tasks);
+  :func:`adaptdrive.make_gym_env` (the same env, reward and tasks); ``sb3-ppo-hist4``,
+  ``sb3-sac-hist4``: the same on ``pre-hist4``'s observation (``env.state_history=4``);
 * ``pre-cnn``: Pre-RL with the CNN on the 64 px top-down view (the learning benchmark's ``pre-cnn``);
 * ``pre-lane``, ``pre-lane2``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
   ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline
@@ -26,7 +27,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
 * ``pre-hist4``: ``pre`` with ``env.state_history=4`` (the ego entries of the 4 previous steps appended to
   the state: the car's response to its actions, from which grip, mass and steering show), 3M env steps, the
   held-out target's budget (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0
-  and 1, screening runs);
+  and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -109,6 +110,12 @@ METHODS: dict[str, dict[str, Any]] = {
     # the same for 500k env steps: a screening run, against pre and pre-s1 at their 500k points
     "pre-hist4-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 500_000},
     "pre-hist4-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "seed=1"], "budget": 500_000},
+    # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
+    # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
+    "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
+    # the peers on the same observation (a peer gets the same env): SB3 PPO and SAC with the history
+    "sb3-ppo-hist4": {"algorithm": "ppo", "sets": ["env.state_history=4"], "budget": 2_000_000},
+    "sb3-sac-hist4": {"algorithm": "sac", "sets": ["env.state_history=4"], "budget": 1_000_000},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
@@ -189,7 +196,7 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
         sac = lambda venv: sac_model(venv, quick=args.quick)  # noqa: E731
         run_sb3(method, root, ns, make_model=sac if spec["algorithm"] == "sac" else ppo_model,
                 algorithm=spec["algorithm"], evaluation=group_evaluation(tasks, args.episodes), budget=budget,
-                sets=tuple(sets))
+                sets=(*sets, *spec.get("sets", ())))
     else:
         run_adaptdrive(method, root, ns, overrides=[*spec["overrides"], *FAMILY, *sets], budget=budget)
     done = root / method / MEASURED_BY
