@@ -34,7 +34,9 @@ The menu, the same for every initialisation (Meta-RL, Pre-RL, Rand-RL; ``adapt.r
   default bound), and which parameters move (``adapt.params``: all, or head -- the output layers
   of both networks and log_std, the encoders kept: the inner-loop set of ANIL, Raghu et al. 2020,
   "Rapid Learning or Feature Reuse?", who found MAML's fast adaptation to be mostly the head's;
-  here a choice for every initialisation, Pre-RL's fine-tuning included). A frozen parameter gets
+  here a choice for every initialisation, Pre-RL's fine-tuning included; or bias -- the policy's
+  action offsets ``mu.bias`` only, the critic whole: CAVIA's and BitFit's smallest set, see
+  :func:`adapted_keys`). A frozen parameter gets
   no gradient (``.grad`` None, so Adam skips it and its state, the checkpoint's included; the SGD
   step takes only the adapted keys, as the head-only inner loop does): it stays bit-identical, and
   gradient clipping sees only the adapted parameters in every rule.
