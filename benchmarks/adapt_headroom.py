@@ -14,6 +14,8 @@ reset seeds from that benchmark's). It reports per condition the success at ever
 **oracle** offset (the best per condition, chosen on the very episodes it is scored on: an upper
 bound of what adapting this number could give, never a result), and the best single offset of the
 validation group applied everywhere (a non-adaptive "drive more cautiously", chosen on validation).
+Each offset's mean episode reward is recorded beside its success: a rule that adapts by the reward
+can find only an offset the reward prefers.
 
     python benchmarks/adapt_headroom.py --checkpoint zoo:pre-drawn --episodes 16
 
@@ -86,10 +88,11 @@ def main() -> int:
                     rows = evaluate_episodes(lambda ix, th=th: make_act_fn(nets, [th] * len(ix), deterministic=True),
                                              exp.sampler, scenarios, seed=reset)
                     s = group_summary(rows)
-                    row["offsets"][str(b)] = {k: s[k] for k in ("success_rate", "collision_rate", "off_road_rate",
-                                                                "route_completion", "mean_speed_kmh")}
+                    row["offsets"][str(b)] = {k: s[k] for k in ("success_rate", "reward", "collision_rate",
+                                                                "off_road_rate", "route_completion",
+                                                                "mean_speed_kmh")}
                     row["offsets"][str(b)]["successes"] = [bool(r["success"]) for r in rows]
-                    print(f"{task.name:28s} b={b:+.2f}: success {s['success_rate']:.2f} collision "
+                    print(f"{task.name:28s} b={b:+.2f}: success {s['success_rate']:.2f} reward {s['reward']:.1f} collision "
                           f"{s['collision_rate']:.2f} off road {s['off_road_rate']:.2f} "
                           f"{s['mean_speed_kmh']:.1f} km/h", flush=True)
                 cells[task.name] = row
