@@ -23,7 +23,7 @@ from adaptdrive.errors import ConfigError, UserError
 from adaptdrive.learn.adapt import adapt_streams
 from adaptdrive.learn.baselines import PretrainLearner
 from adaptdrive.learn.inner import segment_tensors
-from adaptdrive.learn.policy import build_networks
+from adaptdrive.learn.policy import Networks, build_networks
 from adaptdrive.learn.rules import NNControllerRule, PPORule, make_rule
 from adaptdrive.sampling.base import Segment, join_in_time, reset_seed
 from adaptdrive.sampling.inline import InlineSampler
@@ -565,50 +565,36 @@ def test_the_linear_schedule_scales_each_update_by_the_share_of_steps_left(extra
     assert all(torch.equal(decayed.phi[k].detach(), before_p[k]) for k in before_p)
 
 
-@pytest.mark.parametrize("extra", [{}, {"optimizer": "adam"}, {"rule": "ppo", "epochs": 2, "minibatches": 2}],
-                         ids=["sgd", "adam", "ppo"])
-def test_head_only_rules_leave_the_encoders_bit_identical_and_move_the_heads(extra: dict) -> None:
-    """adapt.params: head moves only Networks.head_keys / value_head_keys; SGD's head step is the full step's."""
-    nets, theta, phi, seg = tiny()
-    b = segment_tensors(seg, nets)
-    head = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, params="head"), seed=0)
-    for _ in range(2):
-        assert head.update(b) is not None
-    frozen_t = [k for k in theta if k not in nets.head_keys]
-    frozen_p = [k for k in phi if k not in nets.value_head_keys]
-    assert frozen_t and frozen_p
-    assert all(torch.equal(head.theta[k].detach(), theta[k]) for k in frozen_t)
-    assert all(torch.equal(head.phi[k].detach(), phi[k]) for k in frozen_p)
-    assert all(not torch.equal(head.theta[k].detach(), theta[k]) for k in ("mu.weight", "mu.bias"))
-    assert all(not torch.equal(head.phi[k].detach(), phi[k]) for k in nets.value_head_keys)
-    if not extra:  # one SGD step: the head moves exactly as in the full step (same gradient, same point)
-        one = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05, params="head"))
-        full = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05))
-        assert one.update(b) is not None and full.update(b) is not None
-        for k in nets.head_keys:
-            torch.testing.assert_close(one.theta[k].detach(), full.theta[k].detach(), rtol=0, atol=0)
+#: adapt.params -> (the theta keys, the phi keys) it moves (None: all of them)
+MOVED = {"head": (Networks.head_keys, Networks.value_head_keys), "bias": (Networks.bias_keys, None)}
 
 
+@pytest.mark.parametrize("params", sorted(MOVED))
 @pytest.mark.parametrize("extra", [{}, {"optimizer": "adam"}, {"rule": "ppo", "epochs": 2, "minibatches": 2}],
                          ids=["sgd", "adam", "ppo"])
-def test_bias_only_rules_move_the_action_offsets_and_the_critic_and_nothing_else(extra: dict) -> None:
-    """adapt.params: bias moves mu.bias of the policy (bit-identical elsewhere) and every critic weight."""
+def test_partial_rules_move_their_parameters_and_leave_the_others_bit_identical(extra: dict, params: str) -> None:
+    """adapt.params: head moves Networks.head_keys / value_head_keys (ANIL's set), bias moves mu.bias and the
+    whole critic; every other parameter stays bit-identical; one SGD step moves the chosen ones as the full step does."""
     nets, theta, phi, seg = tiny()
     b = segment_tensors(seg, nets)
-    rule = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, params="bias"), seed=0)
+    moved_t, moved_p = MOVED[params]
+    moved_p = tuple(phi) if moved_p is None else moved_p
+    rule = make_rule(nets, theta, phi, INNER, AdaptConfig(**extra, lr=0.3, critic_lr=0.05, params=params), seed=0)
     for _ in range(2):
         assert rule.update(b) is not None
-    assert nets.bias_keys == ("mu.bias",)
-    assert all(torch.equal(rule.theta[k].detach(), theta[k]) for k in theta if k != "mu.bias")
-    assert not torch.equal(rule.theta["mu.bias"].detach(), theta["mu.bias"])
-    assert all(not torch.equal(rule.phi[k].detach(), phi[k]) for k in phi)
-    if not extra:  # one SGD step: the offsets move exactly as in the full step (same gradient, same point)
-        one = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05, params="bias"))
+    frozen_t = [k for k in theta if k not in moved_t]
+    assert frozen_t and (params != "head" or len(moved_p) < len(phi))
+    assert all(torch.equal(rule.theta[k].detach(), theta[k]) for k in frozen_t)
+    assert all(torch.equal(rule.phi[k].detach(), phi[k]) for k in phi if k not in moved_p)
+    assert all(not torch.equal(rule.theta[k].detach(), theta[k]) for k in ("mu.weight", "mu.bias") if k in moved_t)
+    assert all(not torch.equal(rule.phi[k].detach(), phi[k]) for k in moved_p)
+    if not extra:  # one SGD step: the chosen parameters move exactly as in the full step (same gradient, same point)
+        one = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05, params=params))
         full = make_rule(nets, theta, phi, INNER, AdaptConfig(lr=0.3, critic_lr=0.05))
         assert one.update(b) is not None and full.update(b) is not None
-        torch.testing.assert_close(one.theta["mu.bias"].detach(), full.theta["mu.bias"].detach(), rtol=0, atol=0)
-        for k in phi:
-            torch.testing.assert_close(one.phi[k].detach(), full.phi[k].detach(), rtol=0, atol=0)
+        for mine, ref, keys in ((one.theta, full.theta, moved_t), (one.phi, full.phi, moved_p)):
+            for k in keys:
+                torch.testing.assert_close(mine[k].detach(), ref[k].detach(), rtol=0, atol=0)
 
 
 def test_head_only_with_the_checkpoints_adam_state_leaves_the_encoder_as_trained() -> None:
