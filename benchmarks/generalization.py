@@ -27,7 +27,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
 * ``pre-hist4``: ``pre`` with ``env.state_history=4`` (the ego entries of the 4 previous steps appended to
   the state: the car's response to its actions, from which grip, mass and steering show), 3M env steps, the
   held-out target's budget (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0
-  and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation);
+  and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation; ``pre-500k``: their control,
+  no history on the same 500k schedule);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -110,6 +111,9 @@ METHODS: dict[str, dict[str, Any]] = {
     # the same for 500k env steps: a screening run, against pre and pre-s1 at their 500k points
     "pre-hist4-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4"], "budget": 500_000},
     "pre-hist4-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "seed=1"], "budget": 500_000},
+    # the control of the 500k screens: no history, its step sizes decayed to 0 at 500k as theirs were (pre's and
+    # pre-s1's 500k points are at 2/3 of the peak step size, mid-way through a 1.5M schedule, not a like-for-like)
+    "pre-500k": {"overrides": OVERRIDES["pre"], "budget": 500_000},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
