@@ -28,7 +28,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   the state: the car's response to its actions, from which grip, mass and steering show), 3M env steps, the
   held-out target's budget (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0
   and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation; ``pre-500k``: their control,
-  no history on the same 500k schedule);
+  no history on the same 500k schedule; ``pre-g999-500k``: ``pre-500k`` at gamma 0.999, also evaluated on the
+  validation family);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -114,6 +115,13 @@ METHODS: dict[str, dict[str, Any]] = {
     # the control of the 500k screens: no history, its step sizes decayed to 0 at 500k as theirs were (pre's and
     # pre-s1's 500k points are at 2/3 of the peak step size, mid-way through a 1.5M schedule, not a like-for-like)
     "pre-500k": {"overrides": OVERRIDES["pre"], "budget": 500_000},
+    # the discount: at gamma 0.995 the discounted return from an episode's start prefers zoo:pre-drawn's own fast
+    # driver to one 9 km/h slower on every validation condition, while the episode reward and success prefer the
+    # slower one (benchmarks/results/adapt_headroom_reward.json): does gamma 0.999 (a 1,000-step horizon, longer
+    # than a route) learn a driver that stays on the road? Against pre-500k, the same schedule; also evaluated on
+    # the validation family, the group a regime should be chosen on
+    "pre-g999-500k": {"overrides": [*OVERRIDES["pre"], "inner.gamma=0.999"], "budget": 500_000,
+                      "groups": ["validation"]},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
@@ -191,7 +199,8 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
     """Train one method with its evaluations (resumed when its run exists)."""
     spec = METHODS[method]
     tasks = tasks_file(method, root, args)
-    sets = [f"tasks={tasks}", "run.eval_groups=[" + ", ".join(GROUPS) + "]", f"run.eval_group_episodes={args.episodes}",
+    groups = (*GROUPS, *spec.get("groups", ()))
+    sets = [f"tasks={tasks}", "run.eval_groups=[" + ", ".join(groups) + "]", f"run.eval_group_episodes={args.episodes}",
             f"env.map_cache={MAP_CACHE}"]
     sets += QUICK if args.quick else []
     budget = budget_of(method, args)
