@@ -14,8 +14,9 @@ reset seeds from that benchmark's). It reports per condition the success at ever
 **oracle** offset (the best per condition, chosen on the very episodes it is scored on: an upper
 bound of what adapting this number could give, never a result), and the best single offset of the
 validation group applied everywhere (a non-adaptive "drive more cautiously", chosen on validation).
-Each offset's mean episode reward is recorded beside its success: a rule that adapts by the reward
-can find only an offset the reward prefers.
+Each offset's mean episode reward is recorded beside its success, and its mean *discounted* return
+from the episode's start at the config's ``inner.gamma`` (the objective a learner climbs): a rule
+that adapts by the reward can find only an offset that objective prefers.
 
     python benchmarks/adapt_headroom.py --checkpoint zoo:pre-drawn --episodes 16
 
@@ -45,6 +46,42 @@ def offset_theta(theta: dict, b: float) -> dict:
     bias[THROTTLE] += b
     out["mu.bias"] = bias
     return out
+
+
+class DiscountingSampler:
+    """A sampler proxy for :func:`~adaptdrive.learn.evaluate.evaluate_episodes` that also sums each episode's discounted reward.
+
+    ``evaluate_episodes`` drives a round of envs in chunks that continue the same episodes (one env per
+    scenario); this proxy keeps, per env of the round, sum_t gamma^t r_t over the steps up to and
+    including its first episode end (``returns``, in scenario order), the objective a learner with
+    discount ``gamma`` climbs from the episode's start.
+    """
+
+    def __init__(self, sampler: Any, gamma: float) -> None:
+        self.sampler, self.gamma = sampler, float(gamma)
+        self.num_envs = getattr(sampler, "num_envs", 1)
+        self.returns: list[float] = []
+        self._round: list[list[float]] = []  # per env of the round: [discounted sum, steps so far, ended]
+
+    def collect(self, act: Any, tasks: Any, steps: int, **kw: Any) -> Any:
+        if kw.get("reset"):
+            self.returns += [r for r, _, _ in self._round]
+            self._round = [[0.0, 0, 0] for _ in tasks]
+        segs = self.sampler.collect(act, tasks, steps, **kw)
+        for acc, seg in zip(self._round, segs, strict=True):
+            rewards, dones = seg.rewards[:, 0], seg.dones[:, 0]
+            for r, d in zip(rewards, dones, strict=True):
+                if acc[2]:
+                    break
+                acc[0] += self.gamma ** acc[1] * float(r)
+                acc[1] += 1
+                acc[2] = int(bool(d))
+        return segs
+
+    def finish(self) -> list[float]:
+        """The discounted returns of every episode since the last call, in order."""
+        out, self.returns, self._round = self.returns + [r for r, _, _ in self._round], [], []
+        return out
 
 
 def main() -> int:
@@ -85,14 +122,16 @@ def main() -> int:
                 row: dict[str, Any] = {"group": group, "offsets": {}}
                 for b in args.offsets:
                     th = offset_theta(theta, b)
+                    disc = DiscountingSampler(exp.sampler, cfg.inner.gamma)
                     rows = evaluate_episodes(lambda ix, th=th: make_act_fn(nets, [th] * len(ix), deterministic=True),
-                                             exp.sampler, scenarios, seed=reset)
-                    s = group_summary(rows)
-                    row["offsets"][str(b)] = {k: s[k] for k in ("success_rate", "reward", "collision_rate",
+                                             disc, scenarios, seed=reset)
+                    s = {**group_summary(rows), "discounted_return": float(sum(disc.finish()) / len(rows))}
+                    row["offsets"][str(b)] = {k: s[k] for k in ("success_rate", "reward", "discounted_return", "collision_rate",
                                                                 "off_road_rate", "route_completion",
                                                                 "mean_speed_kmh")}
                     row["offsets"][str(b)]["successes"] = [bool(r["success"]) for r in rows]
-                    print(f"{task.name:28s} b={b:+.2f}: success {s['success_rate']:.2f} reward {s['reward']:.1f} collision "
+                    print(f"{task.name:28s} b={b:+.2f}: success {s['success_rate']:.2f} reward {s['reward']:.1f} "
+                          f"discounted {s['discounted_return']:.1f} collision "
                           f"{s['collision_rate']:.2f} off road {s['off_road_rate']:.2f} "
                           f"{s['mean_speed_kmh']:.1f} km/h", flush=True)
                 cells[task.name] = row
