@@ -341,6 +341,8 @@ def adapted_keys(nets: Networks, params: str) -> tuple[tuple[str, ...] | None, t
     ``benchmarks/adapt_headroom.py`` measures what it can buy). The smallest of the context
     sets of CAVIA (Zintgraf et al., ICML 2019) and of bias-only fine-tuning (BitFit, Ben Zaken et
     al., ACL 2022), here the action bias of a trained policy, with no meta-training of the set.
+    Measured on the drawn suite (docs/adaptation.md, "The action offsets only"): the selected bias
+    rule left the unseen success flat and the car's speed unchanged in 10k env steps.
 
     Raises:
         ConfigError: an unknown choice.
