@@ -29,7 +29,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   held-out target's budget (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0
   and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation; ``pre-500k``: their control,
   no history on the same 500k schedule; ``pre-g999-500k``: ``pre-500k`` at gamma 0.999, also evaluated on the
-  validation family);
+  validation family; ``pre-hist4-g999-500k``: both changes);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -122,6 +122,9 @@ METHODS: dict[str, dict[str, Any]] = {
     # the validation family, the group a regime should be chosen on
     "pre-g999-500k": {"overrides": [*OVERRIDES["pre"], "inner.gamma=0.999"], "budget": 500_000,
                       "groups": ["validation"]},
+    # both: the ego history at gamma 0.999, against pre-hist4-500k (chosen on validation)
+    "pre-hist4-g999-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999"],
+                            "budget": 500_000, "groups": ["validation"]},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
