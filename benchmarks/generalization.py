@@ -125,6 +125,8 @@ METHODS: dict[str, dict[str, Any]] = {
     # both: the ego history at gamma 0.999, against pre-hist4-500k (chosen on validation)
     "pre-hist4-g999-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999"],
                             "budget": 500_000, "groups": ["validation"]},
+    "pre-hist4-g999-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999", "seed=1"],
+                               "budget": 500_000, "groups": ["validation"]},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
