@@ -29,7 +29,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   held-out target's budget (``pre-hist4-500k``, ``pre-hist4-500k-s1``: the same at 500k env steps, seeds 0
   and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation; ``pre-500k``: their control,
   no history on the same 500k schedule; ``pre-g999-500k``: ``pre-500k`` at gamma 0.999, also evaluated on the
-  validation family; ``pre-hist4-g999-500k``: both changes);
+  validation family; ``pre-hist4-g999-500k``, ``-s1``: both changes; ``pre-hist4-g999``: both at 3M;
+  ``pre-hist4-g999-lane2-500k``: both with the lane charge at 2.0);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -127,6 +128,13 @@ METHODS: dict[str, dict[str, Any]] = {
                             "budget": 500_000, "groups": ["validation"]},
     "pre-hist4-g999-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999", "seed=1"],
                                "budget": 500_000, "groups": ["validation"]},
+    # the regime both screens chose (seeds 0 and 1), at the held-out target's budget: its step sizes decay to 0
+    # at 3M, so its 500k point is mid-schedule and not the 500k screens' like-for-like
+    "pre-hist4-g999": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999"],
+                       "budget": 3_000_000, "groups": ["validation"]},
+    # the per-step lane charge at 2.0 on that regime, a 500k screen against pre-hist4-g999-500k (clean success)
+    "pre-hist4-g999-lane2-500k": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999"],
+                                  "budget": 500_000, "groups": ["validation"]},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
