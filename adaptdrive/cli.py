@@ -69,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     cmd("pretrain", "Pre-RL: the same actor-critic trained across the seen tasks (needs pretrain.env_step_budget).", resume=True)
     p = cmd("adapt", "Test-time adaptation of a checkpoint (or of a random init) on a task group; adaptation curves.")
     p.add_argument("--checkpoint", default=None, help="meta-train or pretrain checkpoint, or zoo:NAME for a shipped agent "
-                                                      "(adaptdrive zoo list; default: random init = Rand-RL)")
+                                                      "(adaptdrive zoo list; default: random init = Rand-RL); its "
+                                                      "networks, observation and discount (inner.gamma, unless --set) are used")
     cmd("compare", "Meta-train + pretrain + random on the same budget, adapt all three on unseen and seen tasks, report.", resume=True)
     p = cmd("evaluate", "No learning: success rate, reward and infractions of a checkpoint per task.")
     p.add_argument("--checkpoint", default=None, help="checkpoint to evaluate, or zoo:NAME (default: random init)")
@@ -226,7 +227,7 @@ def cmd_zoo(args: argparse.Namespace) -> int:
 
 
 def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, dict, str]:
-    from adaptdrive.experiment import checkpoint_config, load_init, open_experiment
+    from adaptdrive.experiment import checkpoint_config, load_init, open_experiment, override_keys
 
     cfg = _load_cfg(args)
     if command == "adapt" and cfg.adapt.select is not None:
@@ -236,7 +237,7 @@ def _init_from_args(args: argparse.Namespace, command: str) -> tuple[Any, dict, 
                           "finished one with adapt.selection=PATH (set adapt.select=null)")
     state = None
     if args.checkpoint:
-        cfg, state = checkpoint_config(args.checkpoint, cfg)
+        cfg, state = checkpoint_config(args.checkpoint, cfg, override_keys(args.overrides))
     exp = open_experiment(cfg, command, quiet=args.quiet)
     theta, phi, method = load_init(state, exp.networks(cfg.seed), cfg.seed)
     return exp, theta, phi, method

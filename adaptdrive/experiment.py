@@ -700,8 +700,15 @@ def open_experiment(cfg: ExperimentConfig, command: str, *, resume: str | None =
     return Experiment(cfg, run, quiet=quiet)
 
 
-def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[ExperimentConfig, dict[str, Any]]:
-    """``cfg`` with the network and observation settings of ``checkpoint`` (they must match it)."""
+def checkpoint_config(checkpoint: str, cfg: ExperimentConfig,
+                      explicit: tuple[str, ...] | list[str] = ()) -> tuple[ExperimentConfig, dict[str, Any]]:
+    """``cfg`` with the network and observation settings and the discount of ``checkpoint``.
+
+    The networks and the observation must match the checkpoint's, so they are always taken from it.
+    The discount ``inner.gamma`` is what the checkpoint's critic estimates (V at that gamma), so a
+    test-time rule that bootstraps from that critic uses it too, unless ``inner.gamma`` is among the
+    ``explicit`` keys (the ``--set`` overrides of the command line), which win.
+    """
     import dataclasses
 
     from adaptdrive.schema import from_dict
@@ -712,7 +719,15 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig) -> tuple[Experimen
     saved = from_dict(ExperimentConfig, state["config"])
     env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack,
                               observation=saved.env.observation, state_history=saved.env.state_history)
-    return dataclasses.replace(cfg, model=saved.model, env=env), state
+    inner = cfg.inner
+    if "inner.gamma" not in explicit:
+        inner = dataclasses.replace(inner, gamma=saved.inner.gamma)
+    return dataclasses.replace(cfg, model=saved.model, env=env, inner=inner), state
+
+
+def override_keys(overrides: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """The dotted keys of ``KEY=VALUE`` overrides (``--set``), for :func:`checkpoint_config`'s ``explicit``."""
+    return tuple(item.split("=", 1)[0].strip() for item in overrides)
 
 
 def _stream_summary(res: Any) -> dict[str, float]:

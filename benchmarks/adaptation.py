@@ -131,7 +131,7 @@ def base_config(args: argparse.Namespace) -> Any:
     """The config every phase starts from: --config, --set, --tasks; networks and observation from the checkpoints."""
     from adaptdrive.config import load_config
     from adaptdrive.errors import UserError
-    from adaptdrive.experiment import checkpoint_config
+    from adaptdrive.experiment import checkpoint_config, override_keys
 
     # the workers act themselves (sampler.inference: worker): no pipe round trip per step
     over = ["sampler.inference=worker", *args.overrides] + ([f"tasks={args.tasks}"] if args.tasks else [])
@@ -139,9 +139,15 @@ def base_config(args: argparse.Namespace) -> Any:
     ckpts = [c for c in (args.pre, args.meta) if c]
     if not ckpts:
         raise UserError("give at least one checkpoint (--pre and/or --meta)")
-    cfg, _ = checkpoint_config(ckpts[0], cfg)
+    # the discount follows the checkpoint (its critic's), unless --set inner.gamma=... names one for all
+    explicit = override_keys(args.overrides)
+    cfg, _ = checkpoint_config(ckpts[0], cfg, explicit)
     for other in ckpts[1:]:
-        c2, _ = checkpoint_config(other, cfg)
+        c2, _ = checkpoint_config(other, cfg, explicit)
+        if c2.inner.gamma != cfg.inner.gamma:
+            raise UserError(f"inner.gamma: checkpoints {ckpts[0]} and {other} were trained at gamma {cfg.inner.gamma} "
+                            f"and {c2.inner.gamma}; the benchmark adapts every method at one discount: choose it "
+                            "with --set inner.gamma=VALUE")
         arch = ("channels", "hidden", "mlp_hidden", "shared_encoder", "min_log_std")
         if any(getattr(c2.model, k) != getattr(cfg.model, k) for k in arch) or c2.env.obs_shape != cfg.env.obs_shape:
             raise UserError(f"checkpoints {ckpts[0]} and {other} have different networks or observations; the "

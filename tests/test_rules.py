@@ -493,15 +493,18 @@ def test_cli_adapt_with_the_ppo_rule_and_env_step_evaluations(tmp_path: Path) ->
     assert main(argv[:-4] + ["--set", "adapt.lr=0", "--set", "run.name=bad"]) == 2  # ppo needs a chosen step size
 
 
-def test_cli_adapt_starts_from_the_checkpoints_adam_state(tmp_path: Path) -> None:
+def test_cli_adapt_starts_from_the_checkpoints_adam_state_and_discount(tmp_path: Path) -> None:
+    import yaml
+
     from adaptdrive.cli import main
+    from adaptdrive.experiment import checkpoint_config, override_keys
     from adaptdrive.report.load import load_rows
 
     common = ["--quiet", "--set", "tasks=point", "--set", "env.backend=point", "--set", "env.observation=state",
               "--set", "sampler.kind=inline", "--set", "sampler.num_workers=1", "--set", "model.mlp_hidden=[16]",
               "--set", f"run.root={tmp_path}", "--set", "inner.segment_steps=20"]
     assert main(["pretrain", *common, "--set", "run.name=pre", "--set", "pretrain.env_step_budget=160",
-                 "--set", "pretrain.tasks_per_iteration=2"]) == 0
+                 "--set", "pretrain.tasks_per_iteration=2", "--set", "inner.gamma=0.9"]) == 0
     ckpt = tmp_path / "pre" / "checkpoints" / "pretrain-seed0.pt"
     argv = ["adapt", *common, "--checkpoint", str(ckpt), "--set", "run.name=ft", "--set", "adapt.groups=[unseen]",
             "--set", "adapt.tasks_per_group=1", "--set", "adapt.steps=80", "--set", "adapt.rule=ppo",
@@ -510,6 +513,12 @@ def test_cli_adapt_starts_from_the_checkpoints_adam_state(tmp_path: Path) -> Non
     assert main(argv) == 0
     stream = [r for r in load_rows(tmp_path / "ft") if r.get("kind") == "adapt-stream"][0]
     assert stream["method"] == "pre" and stream["rule"]["optimizer_state"] == "checkpoint" and stream["updates"] == 2
+    # the rule bootstraps from the checkpoint's critic at the discount it was trained at (0.9, not the default) ...
+    assert yaml.safe_load((tmp_path / "ft" / "config.yaml").read_text())["inner"]["gamma"] == 0.9
+    # ... unless the command line sets one
+    base = load_config(None, ["tasks=point", "env.backend=point", "inner.gamma=0.95"])
+    assert checkpoint_config(str(ckpt), base)[0].inner.gamma == 0.9
+    assert checkpoint_config(str(ckpt), base, override_keys(["inner.gamma=0.95"]))[0].inner.gamma == 0.95
 
 
 @pytest.mark.parametrize("extra", [{"rule": "ppo", "epochs": 2, "minibatches": 2}, {}, {"optimizer": "adam"}],
