@@ -20,6 +20,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   replay buffer 200k, batch 256, one gradient step per vector step of 2 envs) on
   :func:`adaptdrive.make_gym_env` (the same env, reward and tasks); ``sb3-ppo-hist4``,
   ``sb3-sac-hist4``: the same on ``pre-hist4``'s observation (``env.state_history=4``);
+  ``sb3-ppo-hist4-g999-500k``: SB3 PPO with the history at gamma 0.999, 500k env steps (the regime's settings);
 * ``pre-cnn``: Pre-RL with the CNN on the 64 px top-down view (the learning benchmark's ``pre-cnn``);
 * ``pre-lane``, ``pre-lane2``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
   ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline
@@ -141,6 +142,11 @@ METHODS: dict[str, dict[str, Any]] = {
     # the peers on the same observation (a peer gets the same env): SB3 PPO and SAC with the history
     "sb3-ppo-hist4": {"algorithm": "ppo", "sets": ["env.state_history=4"], "budget": 2_000_000},
     "sb3-sac-hist4": {"algorithm": "sac", "sets": ["env.state_history=4"], "budget": 1_000_000},
+    # the peer at equal env steps against the 500k screens of the chosen regime, with both settings that regime's
+    # tuning found (the history and gamma 0.999; SB3's own hyperparameters otherwise): what was tuned for
+    # Pre-RL (the discount, two values; the history, three) is given to the peer, not tuned again for it
+    "sb3-ppo-hist4-g999-500k": {"algorithm": "ppo", "sets": ["env.state_history=4"], "kwargs": {"gamma": 0.999},
+                                "budget": 500_000, "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
@@ -219,8 +225,10 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
     budget = budget_of(method, args)
     ns = argparse.Namespace(**{**vars(args), "eval_every": eval_every(method, args)})
     if "algorithm" in spec:
-        sac = lambda venv: sac_model(venv, quick=args.quick)  # noqa: E731
-        run_sb3(method, root, ns, make_model=sac if spec["algorithm"] == "sac" else ppo_model,
+        kw = spec.get("kwargs", {})
+        sac = lambda venv: sac_model(venv, quick=args.quick, **kw)  # noqa: E731
+        ppo = lambda venv: ppo_model(venv, **kw)  # noqa: E731
+        run_sb3(method, root, ns, make_model=sac if spec["algorithm"] == "sac" else ppo,
                 algorithm=spec["algorithm"], evaluation=group_evaluation(tasks, args.episodes), budget=budget,
                 sets=(*sets, *spec.get("sets", ())))
     else:
@@ -230,11 +238,11 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
         done.write_text(json.dumps(provenance()) + "\n")
 
 
-def sac_model(venv: Any, seed: int = 0, quick: bool = False) -> Any:
+def sac_model(venv: Any, seed: int = 0, quick: bool = False, gamma: float = 0.99) -> Any:
     """SB3 SAC: MLP 256x256, replay buffer 200k (saved with each evaluation, for resuming), batch 256, 10k random steps."""
     from stable_baselines3 import SAC
 
-    return SAC("MlpPolicy", venv, learning_rate=3e-4, buffer_size=200_000, batch_size=256, gamma=0.99, tau=0.005,
+    return SAC("MlpPolicy", venv, learning_rate=3e-4, buffer_size=200_000, batch_size=256, gamma=gamma, tau=0.005,
                learning_starts=256 if quick else 10_000, train_freq=1, gradient_steps=1, seed=seed, device="cpu",
                verbose=0, policy_kwargs={"net_arch": [256, 256]})
 

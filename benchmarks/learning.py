@@ -180,11 +180,11 @@ def _stage_done(run_dir: Path, phase: str) -> bool:
 
 
 # ---------------------------------------------------------------------------------------- SB3 PPO
-def ppo_model(venv: Any, seed: int = 0) -> Any:
+def ppo_model(venv: Any, seed: int = 0, gamma: float = 0.99) -> Any:
     """The SB3 PPO of the learning benchmark (MLP 256x256, 512 steps per env per update, 10 epochs of 64)."""
     from stable_baselines3 import PPO
 
-    return PPO("MlpPolicy", venv, n_steps=512, batch_size=64, n_epochs=10, learning_rate=3e-4, gamma=0.99,
+    return PPO("MlpPolicy", venv, n_steps=512, batch_size=64, n_epochs=10, learning_rate=3e-4, gamma=gamma,
                gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=seed, device="cpu", verbose=0,
                policy_kwargs={"net_arch": {"pi": [256, 256], "vf": [256, 256]}})
 
