@@ -239,9 +239,10 @@ class AdaptConfig:
     """Test-time adaptation: the same procedure and the same menu of update rules for every initialisation."""
 
     steps: int = field(10000, doc="env steps of adaptation per task (paper: 10,000)", ge=1)
-    rule: Literal["nn-controller", "ppo"] = field(
+    rule: Literal["nn-controller", "ppo", "none"] = field(
         "nn-controller", doc="test-time update rule (learn/rules.py): nn-controller (the paper's n-step TD "
-                             "actor-critic step, eq. 5-8) or ppo (Pre-RL's own PPO-style update on each batch)")
+                             "actor-critic step, eq. 5-8), ppo (Pre-RL's own PPO-style update on each batch) or "
+                             "none (no update: the do-not-adapt entry of a selection grid)")
     steps_per_update: int = field(20, doc="batch size: env steps per update (paper: 20, so 10,000 steps = 500 "
                                           "updates; ppo: e.g. 1,000-2,000)", ge=1)
     lr: float = field(0.0, doc="policy step size at test time (0: inner.alpha for nn-controller; ppo needs one > 0)",

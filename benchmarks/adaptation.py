@@ -12,7 +12,9 @@ under ``--root`` (kill the script and start the same command again: it continues
    rule of the grid (``--grid``, default :data:`adaptdrive.selection.DEFAULT_GRID`) for
    ``--select-steps`` env steps on ``--val-tasks`` validation tasks x ``--select-seeds`` seeds,
    with mean-action evaluations after ``EVAL_POINTS`` up to ``--select-steps``; per method the rule of highest success
-   AUC wins and is written to ``select/selection.json``. No unseen or seen task takes part.
+   AUC wins and is written to ``select/selection.json``. No unseen or seen task takes part. The
+   grid always holds ``none`` (no update, the initialisation driven unchanged; ``--without-none``
+   leaves it out), so a learning rule is chosen only where it beats not adapting.
 3. ``unseen``: the chosen rules, read from that file unchanged (``adapt.selection``), adapt for
    ``--steps`` env steps on ``--unseen-tasks`` unseen tasks x ``--seeds``, evaluated after
    0, 1k, 2k, 5k, 10k, 20k and 50k env steps.
@@ -64,6 +66,8 @@ METHOD_ORDER = ("meta", "pre", "rand")
 LABELS = {"meta": "Meta-RL", "pre": "Pre-RL", "rand": "Rand-RL"}
 COLORS = {"meta": "#d62728", "pre": "#1f77b4", "rand": "#2ca02c"}
 PHASES = ("zero-shot", "select", "unseen", "seen")
+#: the do-not-adapt entry every grid gets (--without-none: not); 2,000-step batches share the grids' divisor of 250
+NONE_LABEL, NONE_RULE = "none", {"rule": "none", "steps_per_update": 2000}
 QUICK_GRID = {"nn-sgd250": sel.DEFAULT_GRID["nn-sgd250"],
               "ppo500": {**sel.DEFAULT_GRID["ppo2k-1e-4"], "steps_per_update": 500, "minibatches": 8}}
 
@@ -82,6 +86,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="config override (repeatable)")
     ap.add_argument("--tasks", default=None, help="task suite or file (default: the config's, urban)")
     ap.add_argument("--grid", default=None, help="YAML {label: {rule keys}} (default: adaptdrive.selection.DEFAULT_GRID)")
+    ap.add_argument("--without-none", action="store_true",
+                    help=f"leave out the grid's do-not-adapt entry ({NONE_LABEL!r}: rule none, added to every grid "
+                         "that has none, so a learning rule is chosen only where it beats not adapting)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="adaptation seeds (default 0 1 2)")
     ap.add_argument("--select-seeds", type=int, nargs="+", default=[0, 1], help="selection seeds (default 0 1)")
     ap.add_argument("--val-tasks", type=int, default=2, help="validation tasks in the selection (default 2)")
@@ -516,10 +523,23 @@ def run_phases(args: argparse.Namespace, cfg: Any, inits: dict, opts: dict, grid
             wall[name] = time.perf_counter() - t0
 
 
+def with_none(grid: dict[str, Any], without: bool = False) -> dict[str, Any]:
+    """``grid`` with the do-not-adapt entry last (:data:`NONE_LABEL`), unless it has a ``none`` rule or ``without``.
+
+    Not adapting is the baseline every rule must beat on the validation tasks (do no harm): with it
+    in the grid the selection can choose it, and the frozen evaluation then drives the initialisation
+    unchanged, so its gain is 0 by construction and no harmful rule is shipped by default.
+    """
+    if without or any(dict(keys).get("rule") == "none" for keys in grid.values()):
+        return dict(grid)
+    return {**grid, NONE_LABEL: dict(NONE_RULE)}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     grid = yaml.safe_load(Path(args.grid).read_text()) if args.grid else (QUICK_GRID if args.quick else
                                                                          sel.DEFAULT_GRID)
+    grid = with_none(grid, args.without_none)
     wall: dict[str, float] = {}
     if not args.report_only:
         import torch

@@ -144,6 +144,21 @@ def test_a_zero_step_size_leaves_the_parameters_bit_identical(cfg: AdaptConfig) 
     assert all(torch.equal(rule.phi[k].detach(), phi[k]) for k in phi)
 
 
+def test_the_none_rule_moves_nothing_counts_its_steps_and_is_a_grid_entry() -> None:
+    nets, theta, phi, seg = tiny()
+    rule = make_rule(nets, theta, phi, INNER, AdaptConfig(rule="none", lr=1.0, critic_lr=1.0))
+    for _ in range(3):
+        assert rule.update(segment_tensors(seg, nets)) == {"policy_step": 0.0}
+    assert rule.env_steps == 3 * seg.obs.shape[0]
+    assert all(torch.equal(rule.theta[k].detach(), theta[k]) for k in theta)
+    assert all(torch.equal(rule.phi[k].detach(), phi[k]) for k in phi)
+    cfg = load_config(None, ["adapt.select={grid: {none: {rule: none, steps_per_update: 2000}, "
+                             "ppo: {rule: ppo, lr: 1.0e-4, critic_lr: 3.0e-4}}}"])
+    assert cfg.adapt.with_rule(cfg.adapt.select.grid["none"]).rule == "none"
+    with pytest.raises(ConfigError, match="adapt.rule"):
+        load_config(None, ["adapt.rule=frozen"])
+
+
 def test_ppo_kl_early_stop_trust_region_and_critic_warmup() -> None:
     nets, theta, phi, seg = tiny()
     b = segment_tensors(seg, nets)
@@ -426,7 +441,8 @@ def _experiment(tmp: Path, name: str, extra: list[str]) -> Any:
 def test_the_selection_touches_only_validation_tasks_and_the_evaluation_reads_its_choice(tmp_path: Path) -> None:
     grid = {"sgd": {"rule": "nn-controller", "lr": 0.01, "critic_lr": 0.01},
             "ppo": {"rule": "ppo", "steps_per_update": 40, "lr": 1.0e-3, "critic_lr": 1.0e-3, "epochs": 2,
-                    "minibatches": 2}}
+                    "minibatches": 2},
+            "none": {"rule": "none", "steps_per_update": 40}}  # the do-not-adapt entry, scored like the others
     exp = _experiment(tmp_path, "select", ["adapt.groups=[validation]", "adapt.steps=80",
                                            "adapt.eval_steps=[40, 80]", "adapt.eval_episodes=2"])
     nets = exp.networks(0)
@@ -442,7 +458,8 @@ def test_the_selection_touches_only_validation_tasks_and_the_evaluation_reads_it
     validation = {"p-val-0", "p-val-1"}
     assert touched == validation  # never an unseen or a seen task
     assert set(out["chosen"]) == {"pre", "rand"} and out["tasks"] == sorted(validation)
-    assert set(out["scores"]["pre"]) == {"sgd", "ppo"} and out["scores"]["pre"]["ppo"]["n"] == 4  # 2 tasks x 2 seeds
+    assert set(out["scores"]["pre"]) == {"sgd", "ppo", "none"} and out["scores"]["pre"]["ppo"]["n"] == 4  # 2 x 2 seeds
+    assert out["scores"]["pre"]["none"]["n"] == 4
     for m, c in out["chosen"].items():
         best = max(out["scores"][m], key=lambda r: out["scores"][m][r]["auc"])
         assert out["scores"][m][c["label"]]["auc"] == out["scores"][m][best]["auc"]

@@ -24,6 +24,9 @@ The menu, the same for every initialisation (Meta-RL, Pre-RL, Rand-RL; ``adapt.r
   (``adapt.optimizer_state``) at a chosen step size. It is the fine-tuning baseline of Mandi et al.
   (NeurIPS 2022, "On the Effectiveness of Fine-tuning Versus Meta-reinforcement Learning"):
   multi-task pretraining, then the pretraining algorithm itself run on the new task.
+* ``none`` (:class:`NoUpdateRule`): drives and learns nothing; the parameters stay the
+  initialisation's, bit for bit. It is the grid's "do not adapt" entry: a selection that holds it
+  chooses a learning rule only where one beats not adapting on the validation tasks (do no harm).
 * For every rule: a step-size schedule (``adapt.lr_schedule``: constant, or linear, each
   update's step sizes times 1 - (env steps before its batch) / ``adapt.steps``, the linear decay
   Pre-RL's own pretraining runs), a critic warm-up (``adapt.critic_warmup_steps``: the first N adaptation env
@@ -78,7 +81,7 @@ from adaptdrive.learn.inner import (
 from adaptdrive.learn.policy import Networks, Params, gaussian_kl_of, policy_dist, policy_mean_log_std, values
 
 #: Names of the rules, as ``adapt.rule`` takes them.
-RULE_NAMES: tuple[str, ...] = ("nn-controller", "ppo")
+RULE_NAMES: tuple[str, ...] = ("nn-controller", "ppo", "none")
 
 #: ``step(policy_loss, critic_loss) -> stats``: take (or refuse) one optimiser step on the gradients in place.
 StepFn = Callable[[float, float], dict[str, float]]
@@ -228,6 +231,8 @@ def step_sizes(adapt: AdaptConfig, inner: InnerConfig) -> tuple[float, float]:
     Raises:
         ConfigError: the PPO rule with a step size left at 0.
     """
+    if adapt.rule == "none":
+        return 0.0, 0.0
     if adapt.rule == "ppo":
         for key, val in (("adapt.lr", adapt.lr), ("adapt.critic_lr", adapt.critic_lr)):
             if val <= 0:
@@ -441,6 +446,17 @@ class NNControllerRule(UpdateRule):
         return info
 
 
+class NoUpdateRule(UpdateRule):
+    """``none``: no update; the stream drives the initialisation unchanged (the "do not adapt" grid entry)."""
+
+    name = "none"
+
+    def update(self, batch: SegmentTensors, scale: float = 1.0) -> dict[str, float] | None:
+        """Count the batch's env steps and move nothing (see :meth:`UpdateRule.update`)."""
+        self.env_steps += batch.steps
+        return {"policy_step": 0.0}
+
+
 class PPORule(UpdateRule):
     """``ppo``: Pre-RL's own PPO-style update (:func:`ppo_epochs`) on each K-step batch, always with Adam.
 
@@ -553,4 +569,6 @@ def make_rule(nets: Networks, theta: Params, phi: Params, inner: InnerConfig, ad
         return NNControllerRule(nets, theta, phi, inner, adapt, lr=lr, critic_lr=critic_lr, opt_state=state)
     if adapt.rule == "ppo":
         return PPORule(nets, theta, phi, inner, adapt, lr=lr, critic_lr=critic_lr, seed=seed, opt_state=state)
+    if adapt.rule == "none":
+        return NoUpdateRule(nets, theta, phi, inner, adapt, lr=lr, critic_lr=critic_lr)
     raise ConfigError("adapt.rule", adapt.rule, "must be one of " + ", ".join(RULE_NAMES))
