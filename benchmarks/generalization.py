@@ -15,7 +15,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
 * ``pre``, ``pre-s1``: Pre-RL on the state observation, the learning regime (``configs/learning.yaml``)
   on the family, seeds 0 and 1;
 * ``meta``: Meta-RL (the learning benchmark's ``meta`` overrides), evaluated after its inner step on
-  each evaluation scenario (MAML's post-adaptation test);
+  each evaluation scenario (MAML's post-adaptation test); ``meta-hist4-g999-500k``: Meta-RL at parity
+  (``meta-parity-a001``, ``zoo:meta-urban``'s regime) with the history at gamma 0.999, 500k env steps;
 * ``sb3-ppo``, ``sb3-sac``: Stable-Baselines3 PPO (the learning benchmark's) and SAC (MLP 256x256,
   replay buffer 200k, batch 256, one gradient step per vector step of 2 envs) on
   :func:`adaptdrive.make_gym_env` (the same env, reward and tasks); ``sb3-ppo-hist4``,
@@ -136,6 +137,10 @@ METHODS: dict[str, dict[str, Any]] = {
     # the per-step lane charge at 2.0 on that regime, a 500k screen against pre-hist4-g999-500k (clean success)
     "pre-hist4-g999-lane2-500k": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999"],
                                   "budget": 500_000, "groups": ["validation"]},
+    # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
+    # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
+    "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], "env.state_history=4",
+                                           "inner.gamma=0.999"], "budget": 500_000, "groups": ["validation"]},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
