@@ -32,7 +32,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   and 1, screening runs; ``pre-hist1-500k``: one previous step only, the ablation; ``pre-500k``: their control,
   no history on the same 500k schedule; ``pre-g999-500k``: ``pre-500k`` at gamma 0.999, also evaluated on the
   validation family; ``pre-hist4-g999-500k``, ``-s1``: both changes; ``pre-hist4-g999``: both at 3M;
-  ``pre-hist4-g999-lane2-500k``: both with the lane charge at 2.0; ``pre-hist4-g999-ends50-500k``: both with
+  ``pre-hist4-g999-lane2-500k``: both with the lane charge at 2.0 (``pre-hist4-g999-lane2``: at 3M); ``pre-hist4-g999-ends50-500k``: both with
   the terminal terms at 50 instead of 10 / 5 / 5);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
@@ -135,6 +135,10 @@ METHODS: dict[str, dict[str, Any]] = {
     # at 3M, so its 500k point is mid-schedule and not the 500k screens' like-for-like
     "pre-hist4-g999": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999"],
                        "budget": 3_000_000, "groups": ["validation"]},
+    # the regime with the lane charge at 2.0, which its 500k screen chose on validation (success 0.81 both,
+    # clean success 0.78 against 0.29), at the held-out target's budget
+    "pre-hist4-g999-lane2": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999"],
+                             "budget": 3_000_000, "groups": ["validation"]},
     # the per-step lane charge at 2.0 on that regime, a 500k screen against pre-hist4-g999-500k (clean success)
     "pre-hist4-g999-lane2-500k": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999"],
                                   "budget": 500_000, "groups": ["validation"]},
