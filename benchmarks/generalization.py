@@ -33,7 +33,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   no history on the same 500k schedule; ``pre-g999-500k``: ``pre-500k`` at gamma 0.999, also evaluated on the
   validation family; ``pre-hist4-g999-500k``, ``-s1``: both changes; ``pre-hist4-g999``: both at 3M;
   ``pre-hist4-g999-lane2-500k``: both with the lane charge at 2.0 (``pre-hist4-g999-lane2``: at 3M); ``pre-hist4-g999-ends50-500k``: both with
-  the terminal terms at 50 instead of 10 / 5 / 5; ``pre-hist4-g999-lane2-ends50-500k``: with both);
+  the terminal terms at 50 instead of 10 / 5 / 5; ``pre-hist4-g999-lane2-ends50-500k``, ``-s1``: with both; ``pre-hist4-g999-lane2-ends50``: at 3M);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -155,6 +155,16 @@ METHODS: dict[str, dict[str, Any]] = {
                                                        "env.reward.success=50.0", "env.reward.collision=50.0",
                                                        "env.reward.off_road=50.0"], "budget": 500_000,
                                          "groups": ["validation"]},
+    # its second seed, and the regime it makes (chosen on validation, 0.90 against 0.81 for each change alone)
+    # at the held-out target's budget
+    "pre-hist4-g999-lane2-ends50-500k-s1": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999",
+                                                          "env.reward.success=50.0", "env.reward.collision=50.0",
+                                                          "env.reward.off_road=50.0", "seed=1"], "budget": 500_000,
+                                            "groups": ["validation"]},
+    "pre-hist4-g999-lane2-ends50": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999",
+                                                  "env.reward.success=50.0", "env.reward.collision=50.0",
+                                                  "env.reward.off_road=50.0"], "budget": 3_000_000,
+                                    "groups": ["validation"]},
     # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
     # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
     "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], "env.state_history=4",
