@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config
+from adaptdrive.config import AdaptConfig, ExperimentConfig, dump_config, parse_override
 from adaptdrive.errors import ConfigError, UserError, WorkerError
 from adaptdrive.health import CollapseRule, collapse_check
 from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
@@ -727,7 +727,7 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig,
 
 def override_keys(overrides: list[str] | tuple[str, ...]) -> tuple[str, ...]:
     """The dotted keys of ``KEY=VALUE`` overrides (``--set``), for :func:`checkpoint_config`'s ``explicit``."""
-    return tuple(item.split("=", 1)[0].strip() for item in overrides)
+    return tuple(parse_override(item)[0] for item in overrides)
 
 
 def _stream_summary(res: Any) -> dict[str, float]:
