@@ -95,6 +95,10 @@ FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5", "sampler.inference=worke
 MEASURED_BY = "measured_by.json"
 #: ``pre`` with the per-step lane charge at 2.0 (``pre-lane2``, ``pre-lane2-500k``).
 LANE2 = [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"]
+#: the regime the 500k screens chose: the ego history of 4 steps at gamma 0.999
+HIST4_G999 = ["env.state_history=4", "inner.gamma=0.999"]
+#: the ends priced at 50: success bonus, collision and off-road penalties (MetaDrive's 10 / 5 / 5)
+ENDS50 = ["env.reward.success=50.0", "env.reward.collision=50.0", "env.reward.off_road=50.0"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
 METHODS: dict[str, dict[str, Any]] = {
     "pre": {"overrides": OVERRIDES["pre"], "budget": 3_000_000},
@@ -127,48 +131,40 @@ METHODS: dict[str, dict[str, Any]] = {
     "pre-g999-500k": {"overrides": [*OVERRIDES["pre"], "inner.gamma=0.999"], "budget": 500_000,
                       "groups": ["validation"]},
     # both: the ego history at gamma 0.999, against pre-hist4-500k (chosen on validation)
-    "pre-hist4-g999-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999"],
+    "pre-hist4-g999-500k": {"overrides": [*OVERRIDES["pre"], *HIST4_G999],
                             "budget": 500_000, "groups": ["validation"]},
-    "pre-hist4-g999-500k-s1": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999", "seed=1"],
+    "pre-hist4-g999-500k-s1": {"overrides": [*OVERRIDES["pre"], *HIST4_G999, "seed=1"],
                                "budget": 500_000, "groups": ["validation"]},
     # the regime both screens chose (seeds 0 and 1), at the held-out target's budget: its step sizes decay to 0
     # at 3M, so its 500k point is mid-schedule and not the 500k screens' like-for-like
-    "pre-hist4-g999": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999"],
+    "pre-hist4-g999": {"overrides": [*OVERRIDES["pre"], *HIST4_G999],
                        "budget": 3_000_000, "groups": ["validation"]},
     # the regime with the lane charge at 2.0, which its 500k screen chose on validation (success 0.81 both,
     # clean success 0.78 against 0.29), at the held-out target's budget
-    "pre-hist4-g999-lane2": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999"],
+    "pre-hist4-g999-lane2": {"overrides": [*LANE2, *HIST4_G999],
                              "budget": 3_000_000, "groups": ["validation"]},
     # the per-step lane charge at 2.0 on that regime, a 500k screen against pre-hist4-g999-500k (clean success)
-    "pre-hist4-g999-lane2-500k": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999"],
+    "pre-hist4-g999-lane2-500k": {"overrides": [*LANE2, *HIST4_G999],
                                   "budget": 500_000, "groups": ["validation"]},
     # the ends priced higher: at MetaDrive's terminal terms (success +10, collision and off road -5) an episode
     # that crashes at 80 % of its route keeps ~4/5 of the reward of one that arrives, so the return barely tells
     # them apart; here each end is worth 50 (a quarter of a route's progress), a 500k screen against
     # pre-hist4-g999-500k (chosen on validation; the metric, success, is unchanged)
-    "pre-hist4-g999-ends50-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=4", "inner.gamma=0.999",
-                                                 "env.reward.success=50.0", "env.reward.collision=50.0",
-                                                 "env.reward.off_road=50.0"], "budget": 500_000,
+    "pre-hist4-g999-ends50-500k": {"overrides": [*OVERRIDES["pre"], *HIST4_G999, *ENDS50], "budget": 500_000,
                                    "groups": ["validation"]},
     # both reward changes: the lane charge and the ends at 50 (each tied the regime's validation success alone)
-    "pre-hist4-g999-lane2-ends50-500k": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999",
-                                                       "env.reward.success=50.0", "env.reward.collision=50.0",
-                                                       "env.reward.off_road=50.0"], "budget": 500_000,
+    "pre-hist4-g999-lane2-ends50-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "budget": 500_000,
                                          "groups": ["validation"]},
     # its second seed, and the regime it makes (chosen on validation, 0.90 against 0.81 for each change alone)
     # at the held-out target's budget
-    "pre-hist4-g999-lane2-ends50-500k-s1": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999",
-                                                          "env.reward.success=50.0", "env.reward.collision=50.0",
-                                                          "env.reward.off_road=50.0", "seed=1"], "budget": 500_000,
+    "pre-hist4-g999-lane2-ends50-500k-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "seed=1"], "budget": 500_000,
                                             "groups": ["validation"]},
-    "pre-hist4-g999-lane2-ends50": {"overrides": [*LANE2, "env.state_history=4", "inner.gamma=0.999",
-                                                  "env.reward.success=50.0", "env.reward.collision=50.0",
-                                                  "env.reward.off_road=50.0"], "budget": 3_000_000,
+    "pre-hist4-g999-lane2-ends50": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "budget": 3_000_000,
                                     "groups": ["validation"]},
     # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
     # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
-    "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], "env.state_history=4",
-                                           "inner.gamma=0.999"], "budget": 500_000, "groups": ["validation"]},
+    "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], *HIST4_G999], "budget": 500_000,
+                             "groups": ["validation"]},
     # the ablation: one previous step only (the car's last response: speed change and yaw rate); does K=1 carry
     # the gain of K=4, i.e. is it the accelerations, or does telling grip and mass apart need the longer window?
     "pre-hist1-500k": {"overrides": [*OVERRIDES["pre"], "env.state_history=1"], "budget": 500_000},
