@@ -93,8 +93,10 @@ FAMILY = ["run.eval_tasks=1", "run.checkpoint_every=5", "sampler.inference=worke
 #: In a finished method's run directory: the date and the benchmark command that finished it (the JSON's
 #: ``measured_by``, so a --report-only rebuild keeps saying which command measured each method).
 MEASURED_BY = "measured_by.json"
+#: the per-step lane charge at 2.0 (env settings only, so an SB3 peer's env takes them too)
+LANE_STEP2 = ["env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"]
 #: ``pre`` with the per-step lane charge at 2.0 (``pre-lane2``, ``pre-lane2-500k``).
-LANE2 = [*OVERRIDES["pre"], "env.reward.opposite_step=2.0", "env.reward.sidewalk_step=2.0"]
+LANE2 = [*OVERRIDES["pre"], *LANE_STEP2]
 #: the regime the 500k screens chose: the ego history of 4 steps at gamma 0.999
 HIST4_G999 = ["env.state_history=4", "inner.gamma=0.999"]
 #: the ends priced at 50: success bonus, collision and off-road penalties (MetaDrive's 10 / 5 / 5)
@@ -176,6 +178,12 @@ METHODS: dict[str, dict[str, Any]] = {
     # Pre-RL (the discount, two values; the history, three) is given to the peer, not tuned again for it
     "sb3-ppo-hist4-g999-500k": {"algorithm": "ppo", "sets": ["env.state_history=4"], "kwargs": {"gamma": 0.999},
                                 "budget": 500_000, "groups": ["validation"]},
+    # the peers on the chosen regime's whole env (the history, the lane charge, the ends at 50) and its discount,
+    # against pre-hist4-g999-lane2-ends50-500k at equal env steps: SB3 PPO again, and SAC (PGDrive's strongest)
+    "sb3-ppo-regime-500k": {"algorithm": "ppo", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
+                            "kwargs": {"gamma": 0.999}, "budget": 500_000, "groups": ["validation"]},
+    "sb3-sac-regime-500k": {"algorithm": "sac", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
+                            "kwargs": {"gamma": 0.999}, "budget": 500_000, "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
@@ -258,7 +266,7 @@ def train(method: str, root: Path, args: argparse.Namespace) -> None:
         sac = lambda venv: sac_model(venv, quick=args.quick, **kw)  # noqa: E731
         ppo = lambda venv: ppo_model(venv, **kw)  # noqa: E731
         run_sb3(method, root, ns, make_model=sac if spec["algorithm"] == "sac" else ppo,
-                algorithm=spec["algorithm"], evaluation=group_evaluation(tasks, args.episodes), budget=budget,
+                algorithm=spec["algorithm"], evaluation=group_evaluation(tasks, args.episodes, groups), budget=budget,
                 sets=(*sets, *spec.get("sets", ())))
     else:
         run_adaptdrive(method, root, ns, overrides=[*spec["overrides"], *FAMILY, *sets], budget=budget)
@@ -276,7 +284,7 @@ def sac_model(venv: Any, seed: int = 0, quick: bool = False, gamma: float = 0.99
                verbose=0, policy_kwargs={"net_arch": [256, 256]})
 
 
-def group_evaluation(tasks: str, episodes: int) -> Any:
+def group_evaluation(tasks: str, episodes: int, groups: tuple[str, ...] = GROUPS) -> Any:
     """``evaluate(act, sampler, env_steps) -> row`` of another library's policy on the groups' evaluation episodes.
 
     The same scenarios as adaptdrive's learners drive (:func:`adaptdrive.experiment.group_scenarios`),
@@ -289,7 +297,7 @@ def group_evaluation(tasks: str, episodes: int) -> Any:
     from adaptdrive.tasks import load_taskset
 
     taskset = load_taskset(tasks)
-    plans = {g: group_scenarios(taskset, g, episodes) for g in GROUPS}
+    plans = {g: group_scenarios(taskset, g, episodes) for g in groups}
 
     def evaluate(act: Any, sampler: Any, steps: int) -> dict[str, Any]:
         out: dict[str, Any] = {"groups": {}}
