@@ -1,20 +1,26 @@
-"""Evidence for the paper's two claims: v4 on drawn scenarios (default), v3 on the urban suite (``--v3``).
+"""Evidence for the paper's two claims: v5 on drawn scenarios (default), v4 (``--v4``), v3 on urban (``--v3``).
 
-v4 runs ``adaptdrive compare --config configs/paper-embedded.yaml`` on the ``drawn`` suite: per seed
+v5 runs ``adaptdrive compare --config configs/paper-embedded.yaml`` on the ``drawn`` suite in the regime the
+generalization benchmark chose (the ego history, gamma 0.999, the lane charge, the ends at 50): per seed
 Meta-RL (the parity regime), Pre-RL on the same env-step budget and Rand-RL; after the first seed's
 training the validation selection chooses each method's test-time rule (``adapt.select``, in
 ``<run>/select/``); every seed then adapts each method with its rule, frozen, on unseen, sampled,
 heldout and seen conditions, with mean-action evaluations in env steps. It copies the report,
-figures, results.json and the selection to ``benchmarks/results/paper-embedded-v4/``
-(``paper-embedded-v4-quick/`` with ``--quick``), stamped with the command, machine and date. The
-config's header has the budget arithmetic (<= 8 h on the 2-core machine).
+figures, results.json and the selection to ``benchmarks/results/paper-embedded-v5/``
+(``paper-embedded-v5-quick/`` with ``--quick``), stamped with the command, machine and date. The
+config's header has the budget arithmetic (<= 8 h on the 2-core machine). The selection grid holds
+``none`` (no update), so choosing not to adapt is an outcome the validation can reach.
+
+v4 (``--v4``: ``configs/paper-embedded-v4.yaml``, the same protocol in the regime of 2026-12-23, no
+history, gamma 0.995) writes ``benchmarks/results/paper-embedded-v4/``; its run stays resumable.
 
 v3 (``--v3``: ``configs/paper-embedded-v3.yaml``, the urban suite, the paper's 20-step rule, Pre-RL
 fine-tuned with Adam) writes ``benchmarks/results/paper-embedded/`` (``paper-embedded-quick/``).
 
-    python benchmarks/paper.py            # v4, the full run (6-7 h on 2 cores; resumable)
-    python benchmarks/paper.py --quick    # v4, every part of the pipeline at toy scale (minutes)
-    python benchmarks/paper.py --resume runs/paper-embedded-v4   # continue an interrupted run
+    python benchmarks/paper.py            # v5, the full run (~6.5 h on 2 cores; resumable)
+    python benchmarks/paper.py --quick    # v5, every part of the pipeline at toy scale (minutes)
+    python benchmarks/paper.py --resume runs/paper-embedded-v5   # continue an interrupted run (any version)
+    python benchmarks/paper.py --v4       # v4 (drawn, the regime of 2026-12-23)
     python benchmarks/paper.py --v3       # v3 (urban)
 """
 
@@ -51,12 +57,16 @@ QUICK_V4 = ["seeds=[0,1]", "meta.env_step_budget=1024", "meta.meta_batch=2", "in
             "adapt.steps=1000", "adapt.tasks_per_group=1", "adapt.eval_steps=[0,500,1000]", "adapt.eval_episodes=1",
             "adapt.select.tasks=1", "adapt.select.steps=1000", "adapt.select.eval_steps=[500,1000]",
             "adapt.select.eval_episodes=1", "adapt.select.grid=" + json.dumps(QUICK_GRID)]
+#: v5's toy scale: v4's, with the selection grid's ``none`` entry beside its 2 rules.
+QUICK_V5 = [*QUICK_V4[:-1], "adapt.select.grid=" + json.dumps({"none": {"rule": "none", "steps_per_update": 500},
+                                                                **QUICK_GRID})]
 #: (config, results name, quick overrides) per version.
-VERSIONS = {"v4": ("paper-embedded.yaml", "paper-embedded-v4", QUICK_V4),
+VERSIONS = {"v5": ("paper-embedded.yaml", "paper-embedded-v5", QUICK_V5),
+            "v4": ("paper-embedded-v4.yaml", "paper-embedded-v4", QUICK_V4),
             "v3": ("paper-embedded-v3.yaml", "paper-embedded", QUICK)}
 
 DESIGN_V4 = """
-## Task distribution design (v4)
+## Task distribution design (v4, v5)
 
 The `drawn` suite (adaptdrive/suites/drawn.yaml, docs/tasks.md): a task is a driving condition
 (weather and light, vehicle dynamics, traffic) and every episode draws its map from the condition's
@@ -92,14 +102,17 @@ were feasible).
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="toy scale: every part of the pipeline in minutes")
-    ap.add_argument("--v3", action="store_true", help="run v3 (configs/paper-embedded-v3.yaml, urban suite) instead "
-                                                      "of v4")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--v4", action="store_true", help="run v4 (configs/paper-embedded-v4.yaml, drawn suite, the "
+                                                         "regime of 2026-12-23) instead of v5")
+    which.add_argument("--v3", action="store_true", help="run v3 (configs/paper-embedded-v3.yaml, urban suite) "
+                                                         "instead of v5")
     ap.add_argument("--resume", default=None, help="continue this run directory")
     ap.add_argument("--root", default=str(ROOT / "runs"), help="where the run directory goes (default: runs/)")
     ap.add_argument("--report-only", default=None, metavar="RUN_DIR",
                     help="no running: rebuild the report of RUN_DIR (e.g. an interrupted run) and copy it")
     args = ap.parse_args()
-    version = "v3" if args.v3 else "v4"
+    version = "v3" if args.v3 else "v4" if args.v4 else "v5"
     config, name, quick = VERSIONS[version]
     if args.quick:
         name += "-quick"
@@ -130,22 +143,25 @@ def main() -> int:
     if rc != 0:
         return rc
     wall = time.time() - t0
-    command = "python benchmarks/paper.py" + (" --v3" if args.v3 else "") + (" --quick" if args.quick else "")
+    command = ("python benchmarks/paper.py" + (" --v3" if args.v3 else "") + (" --v4" if args.v4 else "")
+               + (" --quick" if args.quick else ""))
     return publish(run_dir, name, command, ["adaptdrive", *argv], wall, version)
 
 
 def _version_of(run_dir: Path) -> str:
-    """v3 for a run on the urban suite, else v4 (what the run's saved config says)."""
+    """What the run's saved config says: v3 on the urban suite, v5 with the ego history, else v4."""
     import yaml
 
     try:
-        tasks = (yaml.safe_load((run_dir / "config.yaml").read_text()) or {}).get("tasks")
+        saved = yaml.safe_load((run_dir / "config.yaml").read_text()) or {}
     except (OSError, yaml.YAMLError):
-        tasks = None
-    return "v3" if tasks == "urban" else "v4"
+        saved = {}
+    if saved.get("tasks") == "urban":
+        return "v3"
+    return "v5" if (saved.get("env") or {}).get("state_history") else "v4"
 
 
-def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: float, version: str = "v4") -> int:
+def publish(run_dir: Path, name: str, command: str, cli_argv: list[str], wall: float, version: str = "v5") -> int:
     """Copy the report of ``run_dir`` (and its selection.json) to benchmarks/results/<name>/ with its provenance."""
     out = ROOT / "benchmarks" / "results" / name
     out.mkdir(parents=True, exist_ok=True)

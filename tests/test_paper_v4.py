@@ -1,7 +1,9 @@
-"""The paper run v4 (issue 24): its config, the selection stage of ``compare``, and the report's claims on numbers.
+"""The paper runs v4 and v5 (issue 24): their configs, the selection stage of ``compare``, the report's claims.
 
 * the v4 config validates, holds the learning regime (Pre-RL) and the parity regime (Meta-RL), and
   its --quick overrides validate too; bad ``adapt.select`` values give one-line errors;
+* the v5 config is v4's protocol in the regime the generalization benchmark chose (the ego history,
+  gamma 0.999, the lane charge, the ends at 50) with ``none`` in its selection grid;
 * the selection stage touches validation tasks only, writes ``<run>/select/selection.json``, is not
   rerun when finished and resumes a killed one from its finished streams;
 * the claims' text is generated from the numbers: synthetic runs for each outcome (shown; not shown,
@@ -28,7 +30,8 @@ from adaptdrive.selection import DEFAULT_GRID
 from adaptdrive.tasks import load_taskset
 
 ROOT = Path(__file__).resolve().parent.parent
-V4 = ROOT / "configs" / "paper-embedded.yaml"
+V4 = ROOT / "configs" / "paper-embedded-v4.yaml"
+V5 = ROOT / "configs" / "paper-embedded.yaml"
 
 #: A point-backend suite with every group the v4 run uses, each drawing its map from a pool of its own.
 POINT_SUITE = """\
@@ -86,6 +89,40 @@ def test_the_v4_config_validates_with_the_learning_and_parity_regimes() -> None:
     assert len(quick.seeds) == 2 and len(quick.adapt.select.grid) == 2 and quick.adapt.tasks_per_group == 1
     v3 = load_config(ROOT / "configs" / "paper-embedded-v3.yaml", paper.QUICK)
     assert v3.tasks == "urban" and v3.adapt.select is None
+
+
+def test_the_v5_config_is_v4s_protocol_in_the_chosen_regime_with_none_in_the_grid(tmp_path: Path) -> None:
+    v4, v5 = load_config(V4), load_config(V5)
+    generalization, learning = _benchmark("generalization"), _benchmark("learning")
+    # the regime of generalization.py's pre-hist4-g999-lane2-ends50(-500k): Pre-RL's env, discount and update
+    budget = f"pretrain.env_step_budget={v5.meta.env_step_budget}"
+    chosen = load_config(ROOT / "configs" / "learning.yaml", [
+        *generalization.METHODS["pre-hist4-g999-lane2-ends50-500k"]["overrides"], budget])
+    assert v5.env.state_history == chosen.env.state_history == 4 and v5.env.reward == chosen.env.reward
+    meta_inner = {k: getattr(v5.inner, k) for k in ("alpha", "omega", "segment_steps")}  # Meta-RL's inner step
+    assert v5.inner == dataclasses.replace(chosen.inner, **meta_inner)
+    assert v5.pretrain == dataclasses.replace(chosen.pretrain, env_step_budget=0) and v5.inner.gamma == 0.999
+    # Meta-RL: the parity regime, as in v4, with the same inner step
+    parity = load_config(ROOT / "configs" / "learning.yaml", [*learning.OVERRIDES["meta-parity-a001"],
+                                                               f"meta.env_step_budget={v5.meta.env_step_budget}"])
+    assert v5.meta == parity.meta == v4.meta
+    assert meta_inner == {k: getattr(parity.inner, k) for k in meta_inner}
+    # v4's protocol unchanged: seeds, groups, methods, evaluation points, the selection's tasks and budget
+    assert (v5.seeds, v5.tasks, v5.sampler, v5.model, v5.run) == (v4.seeds, v4.tasks, v4.sampler, v4.model, v4.run)
+    assert dataclasses.replace(v5.adapt, select=None) == dataclasses.replace(v4.adapt, select=None)
+    assert dataclasses.replace(v5.adapt.select, grid={}) == dataclasses.replace(v4.adapt.select, grid={})
+    grid = v5.adapt.select.grid
+    assert grid["none"]["rule"] == "none" and grid["nn-sgd250-a001"]["lr"] == v5.inner.alpha and len(grid) == 7
+    paper = _benchmark("paper")
+    quick = load_config(V5, paper.QUICK_V5)
+    assert set(quick.adapt.select.grid) == {"none", *paper.QUICK_GRID} and quick.env.state_history == 4
+    assert paper.VERSIONS["v5"][0] == V5.name and paper.VERSIONS["v4"][0] == V4.name
+    # a resumed run is told apart by its saved config
+    for name, text in (("a", "tasks: urban\n"), ("b", "tasks: drawn\nenv: {state_history: 0}\n"),
+                       ("c", "tasks: drawn\nenv: {state_history: 4}\n")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.yaml").write_text(text)
+    assert [paper._version_of(tmp_path / n) for n in "abc"] == ["v3", "v4", "v5"]
 
 
 def test_the_drawn_suite_has_a_sampled_unseen_family_outside_the_seen_ranges() -> None:
