@@ -184,6 +184,10 @@ METHODS: dict[str, dict[str, Any]] = {
                             "kwargs": {"gamma": 0.999}, "budget": 500_000, "groups": ["validation"]},
     "sb3-sac-regime-500k": {"algorithm": "sac", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
                             "kwargs": {"gamma": 0.999}, "budget": 500_000, "groups": ["validation"]},
+    # at gamma 0.999 SAC had learned nothing by 250k (route 0.02, half its episodes off the road at 0.5 km/h):
+    # the discount is the peer's to tune as it was Pre-RL's (two values), so SAC at its default 0.99 as well
+    "sb3-sac-regime-g99-500k": {"algorithm": "sac", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
+                                "kwargs": {"gamma": 0.99}, "budget": 500_000, "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
