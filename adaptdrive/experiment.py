@@ -702,12 +702,13 @@ def open_experiment(cfg: ExperimentConfig, command: str, *, resume: str | None =
 
 def checkpoint_config(checkpoint: str, cfg: ExperimentConfig,
                       explicit: tuple[str, ...] | list[str] = ()) -> tuple[ExperimentConfig, dict[str, Any]]:
-    """``cfg`` with the network and observation settings and the discount of ``checkpoint``.
+    """``cfg`` with the network and observation settings, the discount and the time limit of ``checkpoint``.
 
-    The networks and the observation must match the checkpoint's, so they are always taken from it.
-    The discount ``inner.gamma`` is what the checkpoint's critic estimates (V at that gamma), so a
-    test-time rule that bootstraps from that critic uses it too, unless ``inner.gamma`` is among the
-    ``explicit`` keys (the ``--set`` overrides of the command line), which win.
+    The networks and the observation (its history and time feature included) must match the
+    checkpoint's, so they are always taken from it. The discount ``inner.gamma`` and the step limit's
+    meaning ``env.time_limit`` are what the checkpoint's critic estimates (V at that gamma, zero or not
+    after the limit), so a test-time rule that bootstraps from that critic uses them too, unless they
+    are among the ``explicit`` keys (the ``--set`` overrides of the command line), which win.
     """
     import dataclasses
 
@@ -718,7 +719,10 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig,
         raise UserError(f"checkpoint {checkpoint} has unknown phase {state.get('phase')!r}")
     saved = from_dict(ExperimentConfig, state["config"])
     env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack,
-                              observation=saved.env.observation, state_history=saved.env.state_history)
+                              observation=saved.env.observation, state_history=saved.env.state_history,
+                              time_feature=saved.env.time_feature)
+    if "env.time_limit" not in explicit:  # what the critic's values mean at the limit, as the discount
+        env = dataclasses.replace(env, time_limit=saved.env.time_limit)
     inner = cfg.inner
     if "inner.gamma" not in explicit:
         inner = dataclasses.replace(inner, gamma=saved.inner.gamma)

@@ -101,6 +101,8 @@ LANE2 = [*OVERRIDES["pre"], *LANE_STEP2]
 HIST4_G999 = ["env.state_history=4", "inner.gamma=0.999"]
 #: the ends priced at 50: success bonus, collision and off-road penalties (MetaDrive's 10 / 5 / 5)
 ENDS50 = ["env.reward.success=50.0", "env.reward.collision=50.0", "env.reward.off_road=50.0"]
+#: the step limit as part of the task: its fraction left in the state, and a terminal (not a truncation) at it
+TIME_LIMIT = ["env.time_feature=true", "env.time_limit=terminal"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
 METHODS: dict[str, dict[str, Any]] = {
     "pre": {"overrides": OVERRIDES["pre"], "budget": 3_000_000},
@@ -163,6 +165,12 @@ METHODS: dict[str, dict[str, Any]] = {
                                             "groups": ["validation"]},
     "pre-hist4-g999-lane2-ends50": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "budget": 3_000_000,
                                     "groups": ["validation"]},
+    # the step limit in the task (env.time_feature + env.time_limit terminal, docs/architecture.md): the chosen
+    # regime's 3M run slowed below the limit's 18 km/h after 2M (held-out 0.79 at 2M, 0.35 at 3M, half of the
+    # episodes out of time) because a truncated episode costs nothing; does a limit the driver sees and pays for
+    # keep it at the target's pace to 3M?
+    "pre-hist4-g999-lane2-ends50-time": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT],
+                                         "budget": 3_000_000, "groups": ["validation"]},
     # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
     # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
     "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], *HIST4_G999], "budget": 500_000,

@@ -122,6 +122,14 @@ class EnvConfig:
                                       "position; envs/base.py STATE_EGO) of the K previous steps, so the policy "
                                       "can tell the car's response to its actions (grip, mass, steering) while it "
                                       "drives (0: none; docs/architecture.md 'Observations')", ge=0, le=16)
+    time_feature: bool = field(False, doc="state: append the fraction of the episode's step limit still left (1 at "
+                                          "reset, 0 at the limit), so the policy and the critic know how much time "
+                                          "the route has left (Pardo et al. 2018; docs/architecture.md 'Observations')")
+    time_limit: Literal["bootstrap", "terminal"] = field(
+        "bootstrap", doc="what the step limit is to the learner: bootstrap (the episode is truncated, the critic's "
+                         "value continues past it: the limit is not part of the task) or terminal (the episode "
+                         "terminates there with no value after it: the limit is part of the task, so a driver too "
+                         "slow for it loses the progress and the success it did not reach; needs time_feature)")
 
     def validate(self, path: str = "env") -> None:
         """Cross-field checks: ``state_history`` needs the ``state`` observation.
@@ -133,6 +141,14 @@ class EnvConfig:
             raise ConfigError(f"{path}.state_history", self.state_history,
                               "needs env.observation: state (the history is of the state vector's ego entries); "
                               "use 0 with env.observation: topdown")
+        if self.time_feature and self.observation != "state":
+            raise ConfigError(f"{path}.time_feature", self.time_feature,
+                              "needs env.observation: state (the feature is appended to the state vector); "
+                              "use false with env.observation: topdown")
+        if self.time_limit == "terminal" and not self.time_feature:
+            raise ConfigError(f"{path}.time_limit", self.time_limit,
+                              "needs env.time_feature: true (a limit the observation does not show cannot be "
+                              "a terminal the critic predicts); use bootstrap, or set env.time_feature: true")
 
     @property
     def state_dim(self) -> int:
@@ -155,7 +171,7 @@ class EnvConfig:
             ConfigError: the ``state`` observation on a backend that has none (CARLA).
         """
         if self.observation == "state":
-            return (self.state_dim + self.state_history * STATE_EGO[self.backend],)
+            return (self.state_dim + self.state_history * STATE_EGO[self.backend] + int(self.time_feature),)
         return (2 + self.frame_stack, self.obs_size, self.obs_size)
 
     @property
@@ -208,29 +224,55 @@ class StateHistory:
     learns an estimator from 50 such steps; here the raw K steps go to the policy). Before the first
     step the episode's first entries stand in for the missing ones (as a frame stack starts). K = 0
     (and the top-down observation) returns the observation unchanged.
+
+    With ``EnvConfig.time_feature`` the last entry is the fraction of the episode's step limit left,
+    ``1 - t / horizon`` after t steps (the horizon given at :meth:`reset`; Pardo et al. 2018, "Time
+    limits in reinforcement learning": a limit that is part of the task belongs in the state).
     """
 
     def __init__(self, cfg: EnvConfig) -> None:
         self.k = int(cfg.state_history) if cfg.observation == "state" else 0
         self.ego = STATE_EGO.get(cfg.backend, 0)
+        self.timed = bool(cfg.time_feature) and cfg.observation == "state"
         self._past = np.zeros((self.k, self.ego), np.float32)
         self._last = np.zeros(self.ego, np.float32)
+        self._t, self._horizon = 0, 1
 
-    def reset(self, obs: np.ndarray) -> np.ndarray:
-        """The first observation of an episode: its own ego entries fill the history."""
+    def reset(self, obs: np.ndarray, horizon: int = 1) -> np.ndarray:
+        """The first observation of an episode (``horizon``: its step limit): its own ego entries fill the history."""
+        self._t, self._horizon = 0, max(1, int(horizon))
         if not self.k:
-            return obs
+            return self._timed(obs)
         self._last = np.array(obs[: self.ego], np.float32)
         self._past = np.tile(self._last, (self.k, 1))
-        return np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32)
+        return self._timed(np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32))
 
     def step(self, obs: np.ndarray) -> np.ndarray:
         """The observation after a step: the previous observation's ego entries join the history."""
+        self._t += 1
         if not self.k:
-            return obs
+            return self._timed(obs)
         self._past = np.concatenate([self._last[None], self._past[:-1]])
         self._last = np.array(obs[: self.ego], np.float32)
-        return np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32)
+        return self._timed(np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32))
+
+    def _timed(self, obs: np.ndarray) -> np.ndarray:
+        if not self.timed:
+            return obs
+        left = min(1.0, max(0.0, 1.0 - self._t / self._horizon))
+        return np.concatenate([obs, np.array([left], np.float32)]).astype(np.float32)
+
+
+def time_limit_ends(cfg: EnvConfig, terminated: bool, t: int, horizon: int) -> tuple[bool, bool]:
+    """``(terminated, truncated)`` after step ``t`` of ``horizon`` (``EnvConfig.time_limit``).
+
+    At the limit an episode that did not end otherwise is truncated (``bootstrap``, the default)
+    or terminated (``terminal``: the limit is part of the task and the critic sees no value after it).
+    """
+    at_limit = not terminated and t >= horizon
+    if cfg.time_limit == "terminal":
+        return terminated or at_limit, False
+    return terminated, at_limit
 
 
 class EpisodeTracker:

@@ -88,6 +88,7 @@ from adaptdrive.envs.base import (
     action_space,
     draw_speed_bar,
     observation_space,
+    time_limit_ends,
 )
 from adaptdrive.errors import ConfigError
 from adaptdrive.tasks import DrivingTask, MapSpec, draw_scenario, episode_horizon
@@ -632,7 +633,7 @@ class MetaDriveEnv(gym.Env):
         info.update(task=self.task.name, task_fields=dict(self._fields), metadrive_seed=scenario,
                     map_seed=int(self.episode_task.map.seed), route_length_m=self._target_length,
                     horizon=self._horizon, map_stored=stored)
-        return self._history.reset(self._obs(md_obs)), info
+        return self._history.reset(self._obs(md_obs), self._horizon), info
 
     def _set_spawn_lane(self, lane: int | None) -> None:
         """Spawn on ``lane`` of the first block, or (None) let MetaDrive draw the lane from the scenario seed."""
@@ -696,8 +697,8 @@ class MetaDriveEnv(gym.Env):
         self._t += 1
         events = self._events(md_info)
         reward, info = self.tracker.step(events)
-        terminated = events.ends_episode(self.cfg.terminate_off_road)
-        truncated = bool(not terminated and self._t >= self._horizon)
+        terminated, truncated = time_limit_ends(self.cfg, bool(events.ends_episode(self.cfg.terminate_off_road)),
+                                                self._t, self._horizon)
         info["task"], info["map_seed"] = self.task.name, int(self.episode_task.map.seed)
         return self._history.step(self._obs(md_obs)), reward, terminated, truncated, info
 

@@ -30,6 +30,7 @@ from adaptdrive.envs.base import (
     action_space,
     draw_speed_bar,
     observation_space,
+    time_limit_ends,
 )
 from adaptdrive.tasks import DrivingTask, draw_scenario, episode_horizon
 
@@ -152,7 +153,7 @@ class PointDriveEnv(gym.Env):
         info["task"] = self.task.name
         info["task_fields"] = self.task_fields()
         info["map_seed"], info["horizon"] = int(self.episode_task.map.seed), self.horizon
-        return self._history.reset(self._obs()), info
+        return self._history.reset(self._obs(), self.horizon), info
 
     def step(self, action):
         a = np.clip(np.asarray(action, np.float64).reshape(2), -1, 1)
@@ -167,8 +168,7 @@ class PointDriveEnv(gym.Env):
         self._frames = self._frames[-self.cfg.frame_stack:]
         ev = self._events()
         r, info = self.tracker.step(ev)
-        terminated = bool(ev.arrived or ev.collided)
-        truncated = bool(not terminated and self.t >= self.horizon)
+        terminated, truncated = time_limit_ends(self.cfg, bool(ev.arrived or ev.collided), self.t, self.horizon)
         info["task"], info["map_seed"] = self.task.name, int(self.episode_task.map.seed)
         return self._history.step(self._obs()), r, terminated, truncated, info
 
