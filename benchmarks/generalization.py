@@ -101,6 +101,8 @@ LANE2 = [*OVERRIDES["pre"], *LANE_STEP2]
 HIST4_G999 = ["env.state_history=4", "inner.gamma=0.999"]
 #: the ends priced at 50: success bonus, collision and off-road penalties (MetaDrive's 10 / 5 / 5)
 ENDS50 = ["env.reward.success=50.0", "env.reward.collision=50.0", "env.reward.off_road=50.0"]
+#: the chosen regime's env settings alone (the history, the lane charge, the ends at 50): what an SB3 peer's env takes
+REGIME_ENV = ["env.state_history=4", *LANE_STEP2, *ENDS50]
 #: the step limit as part of the task: its fraction left in the state, and a terminal (not a truncation) at it
 TIME_LIMIT = ["env.time_feature=true", "env.time_limit=terminal"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
@@ -188,13 +190,13 @@ METHODS: dict[str, dict[str, Any]] = {
                                 "budget": 500_000, "groups": ["validation"]},
     # the peers on the chosen regime's whole env (the history, the lane charge, the ends at 50) and its discount,
     # against pre-hist4-g999-lane2-ends50-500k at equal env steps: SB3 PPO again, and SAC (PGDrive's strongest)
-    "sb3-ppo-regime-500k": {"algorithm": "ppo", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
+    "sb3-ppo-regime-500k": {"algorithm": "ppo", "sets": REGIME_ENV,
                             "kwargs": {"gamma": 0.999}, "budget": 500_000, "groups": ["validation"]},
-    "sb3-sac-regime-500k": {"algorithm": "sac", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
+    "sb3-sac-regime-500k": {"algorithm": "sac", "sets": REGIME_ENV,
                             "kwargs": {"gamma": 0.999}, "budget": 500_000, "groups": ["validation"]},
     # at gamma 0.999 SAC had learned nothing by 250k (route 0.02, half its episodes off the road at 0.5 km/h):
     # the discount is the peer's to tune as it was Pre-RL's (two values), so SAC at its default 0.99 as well
-    "sb3-sac-regime-g99-500k": {"algorithm": "sac", "sets": ["env.state_history=4", *LANE_STEP2, *ENDS50],
+    "sb3-sac-regime-g99-500k": {"algorithm": "sac", "sets": REGIME_ENV,
                                 "kwargs": {"gamma": 0.99}, "budget": 500_000, "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }

@@ -58,8 +58,8 @@ QUICK_V4 = ["seeds=[0,1]", "meta.env_step_budget=1024", "meta.meta_batch=2", "in
             "adapt.select.tasks=1", "adapt.select.steps=1000", "adapt.select.eval_steps=[500,1000]",
             "adapt.select.eval_episodes=1", "adapt.select.grid=" + json.dumps(QUICK_GRID)]
 #: v5's toy scale: v4's, with the selection grid's ``none`` entry beside its 2 rules.
-QUICK_V5 = [*QUICK_V4[:-1], "adapt.select.grid=" + json.dumps({"none": {"rule": "none", "steps_per_update": 500},
-                                                                **QUICK_GRID})]
+QUICK_V5 = [*(s for s in QUICK_V4 if not s.startswith("adapt.select.grid=")),
+            "adapt.select.grid=" + json.dumps({"none": {"rule": "none", "steps_per_update": 500}, **QUICK_GRID})]
 #: (config, results name, quick overrides) per version.
 VERSIONS = {"v5": ("paper-embedded.yaml", "paper-embedded-v5", QUICK_V5),
             "v4": ("paper-embedded-v4.yaml", "paper-embedded-v4", QUICK_V4),
