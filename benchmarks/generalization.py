@@ -173,6 +173,12 @@ METHODS: dict[str, dict[str, Any]] = {
     # keep it at the target's pace to 3M?
     "pre-hist4-g999-lane2-ends50-time": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT],
                                          "budget": 3_000_000, "groups": ["validation"]},
+    # its second seed (the target asks for two), and its 500k screen against pre-hist4-g999-lane2-ends50-500k (the
+    # same schedule, decayed to 0 at 500k): does the limit cost anything early, where the drift had not begun?
+    "pre-hist4-g999-lane2-ends50-time-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT, "seed=1"],
+                                            "budget": 3_000_000, "groups": ["validation"]},
+    "pre-hist4-g999-lane2-ends50-time-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT],
+                                              "budget": 500_000, "groups": ["validation"]},
     # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
     # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
     "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], *HIST4_G999], "budget": 500_000,
