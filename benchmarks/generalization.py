@@ -367,8 +367,35 @@ def group_curves(root: Path, method: str) -> dict[str, Any]:
     wall = _sb3_wall(root, method) if sb3 else _wall(root, method)
     if wall is not None:
         out["train_wall_s"] = wall
+    sel = selected_point(out["curves"])
+    if sel is not None:
+        out["selected"] = sel
     if (root / method / MEASURED_BY).exists():
         out["measured_by"] = json.loads((root / method / MEASURED_BY).read_text())
+    return out
+
+
+#: The group a run's evaluation point is chosen on (:func:`selected_point`): never one that is reported as held out.
+SELECT_ON = "validation"
+
+
+def selected_point(curves: dict[str, Any], on: str = SELECT_ON) -> dict[str, Any] | None:
+    """The evaluation point a run would ship if its checkpoint were chosen on ``on`` (early stopping on validation).
+
+    The point with the highest ``on`` success (the earliest of a tie: the fewest env steps), and every
+    group's success, interval and clean success there. The held-out groups are read at that point, never
+    used to choose it; None where the run has no ``on`` curve or its points differ from the others'.
+    """
+    cur = curves.get(on)
+    if not cur or not cur["env_steps"]:
+        return None
+    best = max(range(len(cur["env_steps"])), key=lambda i: (cur["success_rate"][i], -i))
+    steps = cur["env_steps"][best]
+    out: dict[str, Any] = {"on": on, "env_steps": steps, "points": len(cur["env_steps"])}
+    for g, c in curves.items():
+        if steps in c["env_steps"]:
+            i = c["env_steps"].index(steps)
+            out[g] = {k: c[k][i] for k in ("success_rate", "success_interval", "clean_success_rate")}
     return out
 
 
@@ -389,6 +416,25 @@ def table(data: dict[str, Any]) -> str:
                          f"{_num(f['collision_rate'])} | {_num(f['off_road_rate'])} | "
                          f"{_num(f.get('opposite_lane_fraction'), 3)} | {_num(f.get('centre_line_fraction'), 3)} | "
                          f"{_num(f.get('sidewalk_fraction'), 3)} | {f['maps']} |")
+    return "\n".join(lines)
+
+
+def selected_table(data: dict[str, Any]) -> str:
+    """Markdown table of each run's point chosen on validation (:func:`selected_point`), beside its last point."""
+    lines = [f"| method | chosen on {SELECT_ON} at | of points | " + " | ".join(f"{g} there [95%]" for g in GROUPS)
+             + " | heldout at the end |", "|---|---|---|" + "---|" * len(GROUPS) + "---|"]
+    for m, c in data["methods"].items():
+        sel = c.get("selected")
+        if not sel:
+            continue
+        cells = []
+        for g in GROUPS:
+            f = sel.get(g)
+            cells.append("-" if not f else f"{f['success_rate']:.2f} [{f['success_interval'][0]:.2f}, "
+                                           f"{f['success_interval'][1]:.2f}]")
+        end = (c.get("final") or {}).get("heldout")
+        lines.append(f"| {m} | {sel['env_steps']} | {sel['points']} | " + " | ".join(cells)
+                     + f" | {_num(end and end['success_rate'])} |")
     return "\n".join(lines)
 
 
@@ -433,11 +479,16 @@ def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> in
                                             **group_curves(root, m)} for m in METHODS}}
     name = "generalization_quick" if args.quick else "generalization"
     carry_previous(data, RESULTS / f"{name}.json")
+    for c in data["methods"].values():  # a carried result from before the selected point was recorded gets it too
+        if c.get("curves") and "selected" not in c and (sel := selected_point(c["curves"])) is not None:
+            c["selected"] = sel
     data["sweep"] = sweep(data)
     data["table"] = table(data)
+    data["selected_table"] = selected_table(data)
     path = write_result(name, data)
     plot(data, RESULTS / f"{name}.png")
     print(data["table"])
+    print(data["selected_table"])
     print(f"wrote {path}")
     return 0
 
