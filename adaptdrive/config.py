@@ -417,6 +417,10 @@ class RunConfig:
             "per group, each on its own map where the pools allow (tasks.distinct_draws; Meta-RL after its inner "
             "step); empty: none", factory=list)
     eval_group_episodes: int = field(100, doc="episodes per group of run.eval_groups", ge=1, le=10000)
+    select_on: Literal["none", "validation", "seen"] = field(
+        "none", doc="keep the checkpoint of the run.eval_groups point with the highest mean-action success on this "
+                    "group as checkpoints/{phase}-seed{seed}-selected.pt (early stopping; the earliest of a tie); "
+                    "the group must be in run.eval_groups; the held-out groups cannot choose")
     tensorboard: bool = field(True, doc="write TensorBoard event files")
     collapse_window: int = field(5, doc="collapse check of meta-train/pretrain per seed (adaptdrive/health.py): a "
                                         "run is collapsed when in each of its last N iterations at most "
@@ -426,6 +430,12 @@ class RunConfig:
                                    ge=0, le=100000)
     collapse_reward_range: float = field(0.02, doc="collapse check: largest max - min of the reward per env step "
                                                    "over the window that counts as flat", ge=0)
+
+    def validate(self, path: str = "run") -> None:
+        if self.select_on != "none" and self.select_on not in self.eval_groups:
+            raise ConfigError(f"{path}.select_on", self.select_on,
+                              f"needs {self.select_on!r} in {path}.eval_groups (the checkpoint is chosen at its "
+                              "evaluation points); add it there or use none")
 
 
 @dataclass

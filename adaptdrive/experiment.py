@@ -183,6 +183,7 @@ class Experiment:
                 self.run.add_compute(phase, dt, stats.env_steps)
                 if self.cfg.run.eval_every and it % self.cfg.run.eval_every == 0:
                     self.evaluate_training(phase, seed, learner, it, env_steps)
+                    self._keep_selected(phase, seed, learner, it, env_steps, wall)
         except WorkerError as err:
             raise UserError(f"{phase} stopped at iteration {it}: {err}. The last checkpoint is "
                             f"{self.run.checkpoint_path(phase, seed)}; continue with --resume") from None
@@ -190,6 +191,7 @@ class Experiment:
             bar.close()
         if self.cfg.run.eval_every and it % self.cfg.run.eval_every != 0:
             self.evaluate_training(phase, seed, learner, it, env_steps)
+            self._keep_selected(phase, seed, learner, it, env_steps, wall)
         self._checkpoint(phase, seed, learner, it, env_steps, wall)
         final = collapse_check(history, rule)
         self.run.update_info(collapsed={**self.run.info().get("collapsed", {}), f"{phase}/seed{seed}": final})
@@ -316,6 +318,35 @@ class Experiment:
         for ep in stats.episodes:
             self.run.log({"kind": "episode", "phase": phase, "seed": seed, "iteration": it, "group": "seen",
                           **_episode_fields(ep)})
+
+    def _keep_selected(self, phase: str, seed: int, learner: Any, it: int, env_steps: int, wall: float) -> None:
+        """Early stopping on ``run.select_on``: the checkpoint of the best evaluation point so far, kept beside the last.
+
+        The point at ``it`` is kept (``checkpoints/{phase}-seed{seed}-selected.pt``) when its success on the
+        group beats every earlier point of this phase and seed (a tie keeps the earlier one). The earlier
+        points are read from the metrics, which a resume truncates at its checkpoint, so a resumed run
+        chooses among the points it still has, as an unbroken one would.
+        """
+        group = self.cfg.run.select_on
+        if group == "none":
+            return
+        points = [r for r in self.run.rows() if r.get("kind") == "eval-group-summary" and r.get("phase") == phase
+                  and r.get("seed") == seed and r.get("group") == group]
+        now = [r for r in points if r.get("iteration") == it]
+        if not now:
+            return
+        score = now[-1]["success_rate"]
+        if any(r["success_rate"] >= score for r in points if r.get("iteration", -1) < it):
+            return
+        state = {"phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps, "wall_s": wall,
+                 "learner": learner.state_dict(), "obs_shape": list(self.cfg.env.obs_shape),
+                 "config": self.cfg.to_dict(), "selected": {"on": group, "success_rate": score}}
+        self.run.save_checkpoint(phase, seed, state, tag="selected")
+        self.run.update_info(selected={**self.run.info().get("selected", {}),
+                                       f"{phase}/seed{seed}": {"on": group, "iteration": it, "env_steps": env_steps,
+                                                               "success_rate": score}})
+        self.say(f"{phase} seed {seed} @ {env_steps} steps: kept as the checkpoint chosen on {group} "
+                 f"(success {score:.2f})")
 
     def _checkpoint(self, phase: str, seed: int, learner: Any, it: int, env_steps: int, wall: float) -> None:
         self.run.save_checkpoint(phase, seed, {"phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,

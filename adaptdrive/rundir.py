@@ -213,18 +213,22 @@ class RunDir:
             self._tb = None
 
     # ------------------------------------------------------------------ checkpoints
-    def checkpoint_path(self, phase: str, seed: int) -> Path:
-        return self.ckpt_dir / f"{phase}-seed{seed}.pt"
+    def checkpoint_path(self, phase: str, seed: int, tag: str = "") -> Path:
+        """``checkpoints/{phase}-seed{seed}.pt``, the last one; with ``tag``, ``...-{tag}.pt`` (e.g. ``selected``)."""
+        return self.ckpt_dir / f"{phase}-seed{seed}{'-' + tag if tag else ''}.pt"
 
-    def save_checkpoint(self, phase: str, seed: int, state: dict[str, Any]) -> Path:
-        """Atomically replace the checkpoint of ``phase``/``seed``; the previous one survives any failure."""
+    def save_checkpoint(self, phase: str, seed: int, state: dict[str, Any], tag: str = "") -> Path:
+        """Atomically replace the checkpoint of ``phase``/``seed`` (``tag``: a kept one beside it, e.g. ``selected``).
+
+        The previous one survives any failure.
+        """
         import io
 
         import torch
 
         buf = io.BytesIO()
         torch.save({"format_version": FORMAT_VERSION, "adaptdrive": __version__, **state}, buf)
-        path = self.checkpoint_path(phase, seed)
+        path = self.checkpoint_path(phase, seed, tag)
         try:
             atomic_write_bytes(path, buf.getvalue())
         except OSError as err:

@@ -314,3 +314,61 @@ def test_training_evaluates_held_out_groups_on_distinct_maps(tmp_path):
         assert len(points) >= 1
         first = [r["map_seed"] for r in episodes if r["iteration"] == points[0]]
         assert all([r["map_seed"] for r in episodes if r["iteration"] == p] == first for p in points)
+
+
+def test_select_on_keeps_the_best_evaluation_point_beside_the_last(tmp_path, capsys):
+    tasks = tmp_path / "point-drawn.yaml"
+    tasks.write_text(POINT_FAMILY)
+    root = tmp_path / "runs"
+    assert main(["pretrain", *tiny(root, f"tasks={tasks}", "run.name=sel", "pretrain.env_step_budget=300",
+                                   "run.eval_every=1", "run.eval_tasks=1", "run.eval_groups=[seen]",
+                                   "run.eval_group_episodes=4", "run.select_on=seen")]) == 0
+    run = RunDir(root / "sel")
+    points = sorted((r["iteration"], r["success_rate"]) for r in run.rows()
+                    if r["kind"] == "eval-group-summary" and r["group"] == "seen")
+    assert len(points) >= 4
+    best = max(points, key=lambda p: (p[1], -p[0]))  # the highest success, the earliest of a tie
+    kept = load_checkpoint_file(run.checkpoint_path("pretrain", 0, "selected"))
+    last = load_checkpoint_file(run.checkpoint_path("pretrain", 0))
+    assert kept["iteration"] == best[0] and kept["selected"] == {"on": "seen", "success_rate": best[1]}
+    assert last["iteration"] == points[-1][0]
+    assert run.info()["selected"]["pretrain/seed0"]["iteration"] == best[0]
+    # a group the run does not evaluate cannot choose: one line naming the field, exit 2
+    capsys.readouterr()
+    assert main(["pretrain", *tiny(root, f"tasks={tasks}", "run.name=bad", "run.eval_groups=[heldout]",
+                                   "run.select_on=validation")]) == 2
+    err = capsys.readouterr().err
+    assert "run.select_on" in err and "run.eval_groups" in err
+
+
+def test_select_on_keeps_a_later_point_only_when_it_beats_every_earlier_one(tmp_path):
+    from adaptdrive.config import load_config
+    from adaptdrive.experiment import Experiment
+
+    exp = Experiment.__new__(Experiment)  # the choice needs only the config, the run directory and a learner
+    exp.cfg = load_config(None, ["tasks=point", "env.backend=point", "run.eval_groups=[validation, heldout]",
+                                 "run.select_on=validation"])
+    exp.run = RunDir.create(tmp_path / "r", config_yaml="", command="test", seeds=[0], tensorboard=False)
+    exp.say = lambda text: None
+
+    class Learner:
+        def __init__(self) -> None:
+            self.version = 0
+
+        def state_dict(self) -> dict[str, int]:
+            return {"version": self.version}
+
+    learner = Learner()
+    kept = []
+    # validation 0.5, 0.7, 0.7 (a tie), 0.6, 0.9; held-out's own best (1.0 at 3) must play no part
+    for it, (val, held) in enumerate([(0.5, 0.1), (0.7, 0.2), (0.7, 0.9), (0.6, 1.0), (0.9, 0.3)], start=1):
+        learner.version = it
+        for group, score in (("validation", val), ("heldout", held)):
+            exp.run.log({"kind": "eval-group-summary", "phase": "pretrain", "seed": 0, "iteration": it,
+                         "group": group, "success_rate": score})
+        exp._keep_selected("pretrain", 0, learner, it, it * 100, float(it))
+        kept.append(load_checkpoint_file(exp.run.checkpoint_path("pretrain", 0, "selected"))["learner"]["version"])
+    assert kept == [1, 2, 2, 2, 5]
+    assert exp.run.info()["selected"]["pretrain/seed0"] == {"on": "validation", "iteration": 5, "env_steps": 500,
+                                                           "success_rate": 0.9}
+    assert not exp.run.checkpoint_path("pretrain", 0).exists()  # the last checkpoint is the loop's, untouched
