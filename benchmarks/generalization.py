@@ -204,6 +204,11 @@ METHODS: dict[str, dict[str, Any]] = {
     # the discount is the peer's to tune as it was Pre-RL's (two values), so SAC at its default 0.99 as well
     "sb3-sac-regime-g99-500k": {"algorithm": "sac", "sets": REGIME_ENV,
                                 "kwargs": {"gamma": 0.99}, "budget": 500_000, "groups": ["validation"]},
+    # SAC's third setting: MetaDrive's own terminal terms (success +10, collision and off road -5) and no lane charge,
+    # the env of pre-hist4-500k, at SB3's gamma 0.99: is it the regime's reward (a car that stands still pays nothing,
+    # one that moves risks the 50-point ends and the lane charge) that kept SAC at a standstill?
+    "sb3-sac-hist4-500k": {"algorithm": "sac", "sets": ["env.state_history=4"], "budget": 500_000,
+                           "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
