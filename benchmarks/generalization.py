@@ -54,9 +54,12 @@ mean-action driving, never more than 3 x 100 x the 1,600-step horizon cap; the p
     python benchmarks/generalization.py --methods pre               # one method (its default budget)
     python benchmarks/generalization.py --methods pre-pool8 pre-pool100 pre-pool1000   # the sweep
     python benchmarks/generalization.py --report-only               # JSON + figure from the runs so far
+    python benchmarks/generalization.py --report-only --root benchmarks/runs/generalization  # the committed runs
     python benchmarks/generalization.py --quick                     # every part at toy scale
 
 Writes ``benchmarks/results/generalization.json`` and ``generalization.png`` (``_quick`` for --quick).
+Each run's point chosen on validation (``selected``: :func:`selected_point`) is listed beside its last.
+A method whose run is not under ``--root`` keeps its curves from the JSON (``from_previous``).
 """
 
 from __future__ import annotations
