@@ -185,7 +185,7 @@ METHODS: dict[str, dict[str, Any]] = {
     # the regime without the limit at 1M, its step sizes decayed to 0 there: the 500k screens (decayed at 500k) ended
     # at 0.86 / 0.83 held-out while the 3M run's points at 500k-2M (mid-schedule) stayed at 0.58-0.79; is it the
     # annealed end of a schedule that drives best, and does a schedule twice as long end better (before the drift
-    # the 3M run showed after 2M)? Two seeds, evaluated every 250k (the point chosen on validation beside the end)
+    # the 3M run showed after 2M)? Two seeds, evaluated at 500k (mid-schedule) and 1M
     "pre-hist4-g999-lane2-ends50-1m": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "budget": 1_000_000,
                                        "groups": ["validation"]},
     "pre-hist4-g999-lane2-ends50-1m-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "seed=1"], "budget": 1_000_000,
