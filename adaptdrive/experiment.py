@@ -338,21 +338,21 @@ class Experiment:
         score = now[-1]["success_rate"]
         if any(r["success_rate"] >= score for r in points if r.get("iteration", -1) < it):
             return
-        state = {"phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps, "wall_s": wall,
-                 "learner": learner.state_dict(), "obs_shape": list(self.cfg.env.obs_shape),
-                 "config": self.cfg.to_dict(), "selected": {"on": group, "success_rate": score}}
-        self.run.save_checkpoint(phase, seed, state, tag="selected")
+        self._checkpoint(phase, seed, learner, it, env_steps, wall, tag="selected",
+                         selected={"on": group, "success_rate": score})
         self.run.update_info(selected={**self.run.info().get("selected", {}),
                                        f"{phase}/seed{seed}": {"on": group, "iteration": it, "env_steps": env_steps,
                                                                "success_rate": score}})
         self.say(f"{phase} seed {seed} @ {env_steps} steps: kept as the checkpoint chosen on {group} "
                  f"(success {score:.2f})")
 
-    def _checkpoint(self, phase: str, seed: int, learner: Any, it: int, env_steps: int, wall: float) -> None:
+    def _checkpoint(self, phase: str, seed: int, learner: Any, it: int, env_steps: int, wall: float, tag: str = "",
+                    **extra: Any) -> None:
+        """The learner's checkpoint (``tag``: one kept beside the last, e.g. ``selected``; ``extra``: more entries)."""
         self.run.save_checkpoint(phase, seed, {"phase": phase, "seed": seed, "iteration": it, "env_steps": env_steps,
                                                "wall_s": wall, "learner": learner.state_dict(),
                                                "obs_shape": list(self.cfg.env.obs_shape),
-                                               "config": self.cfg.to_dict()})
+                                               "config": self.cfg.to_dict(), **extra}, tag=tag)
 
     # ------------------------------------------------------------------ adaptation
     def adapt_tasks(self) -> Iterator[tuple[str, DrivingTask]]:
