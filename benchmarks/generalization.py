@@ -182,6 +182,11 @@ METHODS: dict[str, dict[str, Any]] = {
                                             "budget": 3_000_000, "groups": ["validation"]},
     "pre-hist4-g999-lane2-ends50-time-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT],
                                               "budget": 500_000, "groups": ["validation"]},
+    # the limit's schedule stretched to 5M (seed 0, the default seed): both 3M runs were still rising at their ends
+    # (held-out 0.86 / 0.87, validation 0.84 / 0.90), so is the held-out target a matter of budget? Its step sizes
+    # decay to 0 at 5M, so its 3M point is at 2/5 of the peak, not the 3M runs' annealed end
+    "pre-hist4-g999-lane2-ends50-time-5m": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT],
+                                            "budget": 5_000_000, "groups": ["validation"]},
     # the regime without the limit at 1M, its step sizes decayed to 0 there: the 500k screens (decayed at 500k) ended
     # at 0.86 / 0.83 held-out while the 3M run's points at 500k-2M (mid-schedule) stayed at 0.58-0.79; is it the
     # annealed end of a schedule that drives best, and does a schedule twice as long end better (before the drift
