@@ -137,6 +137,11 @@ def _add_check_parser(tsub: Any) -> None:
                         "is 30 km/h); a retried success counts as feasible (default: no retry)")
     s.add_argument("--draws", type=int, default=100,
                    help="episodes per family group, each on its own drawn map (default: 100)")
+    s.add_argument("--eval-draws", type=int, default=None, metavar="N",
+                   help="instead of fresh draws, drive each selected group's N evaluation scenarios: the maps and "
+                        "conditions every learner is evaluated on (run.eval_group_episodes N; "
+                        "experiment.group_scenarios), once each, so a learner's failures can be set against the "
+                        "reference driver's on the same maps (default: off)")
     s.add_argument("--seed", type=int, default=0, help="reset seed of each task's first episode (default: 0)")
     s.add_argument("--json", default=None, metavar="PATH", help="also write the per-task table here (default: none)")
 
@@ -376,11 +381,16 @@ def _tasks_check(args: argparse.Namespace) -> int:
         raise ConfigError("suite", args.suite, err.allowed) from None
     if args.draws < 1:
         raise UserError(f"--draws = {args.draws}: must be >= 1")
+    if args.eval_draws is not None and args.eval_draws < 1:
+        raise UserError(f"--eval-draws = {args.eval_draws}: must be >= 1")
+    if args.eval_draws is not None and args.tasks:
+        raise UserError("--eval-draws checks whole groups (their evaluation scenarios); give --groups, not --tasks")
     if args.retry_speed is not None and not 0 < args.retry_speed <= 120:
         raise UserError(f"--retry-speed = {args.retry_speed}: must be a target speed in (0, 120] km/h")
     taskcheck.require_reference_driver(ts, args.suite)
     tasks, families = _check_selection(ts, args, taskcheck)
-    jobs = len(tasks) * args.episodes + len(families) * args.draws
+    draws = args.eval_draws or args.draws
+    jobs = len(tasks) * args.episodes + len(families) * draws
     workers = min(args.workers or available_cpus(), jobs)
 
     def progress(done: int, total: int, task: Any, ep: dict) -> None:
@@ -391,15 +401,18 @@ def _tasks_check(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     from adaptdrive.envs.base import EnvConfig
 
-    rows = taskcheck.check_suite(tasks, families, episodes=args.episodes, draws=args.draws, workers=workers,
+    rows = taskcheck.check_suite(tasks, families, episodes=args.episodes, draws=draws, workers=workers,
                                  env_cfg=EnvConfig(backend="metadrive", observation=args.observation),
                                  seed=args.seed, progress=progress,
                                  speeds=(None, args.retry_speed) if args.retry_speed else (None,))
     wall = time.perf_counter() - t0
     print(taskcheck.format_table(rows))
-    print(f"{args.episodes} episode(s) per task, {args.draws} draw(s) per family, {workers} worker(s), {wall:.0f} s")
+    what = (f"{draws} evaluation scenario(s) per group" if args.eval_draws
+            else f"{args.episodes} episode(s) per task, {draws} draw(s) per family")
+    print(f"{what}, {workers} worker(s), {wall:.0f} s")
     if args.json:
-        meta = {"episodes": args.episodes, "draws": args.draws, "seed": args.seed, "workers": workers,
+        meta = {"episodes": args.episodes, "draws": draws, "eval_draws": args.eval_draws, "seed": args.seed,
+                "workers": workers,
                 "observation": args.observation, "retry_speed_kmh": args.retry_speed, "wall_s": round(wall, 1)}
         taskcheck.write_json(args.json, ts.name, rows, meta)
         print(f"wrote {args.json}")
@@ -410,11 +423,18 @@ def _check_selection(ts: Any, args: argparse.Namespace, taskcheck: Any) -> tuple
     """What ``tasks check`` drives: ``(group, task)`` pairs checked one by one, and the family groups.
 
     Named tasks (``--tasks``) are checked one by one, even those of a family; otherwise a family
-    group is checked as one population of ``--draws`` episodes.
+    group is checked as one population of ``--draws`` episodes. With ``--eval-draws N`` every
+    selected group is checked as the population of its N evaluation scenarios
+    (:func:`adaptdrive.experiment.group_scenarios`: distinct maps, the same for every learner),
+    one episode each.
     """
     from adaptdrive.tasks import GROUPS
 
     groups = args.groups or GROUPS
+    if args.eval_draws:
+        from adaptdrive.experiment import group_scenarios
+
+        return [], {g: group_scenarios(ts, g, args.eval_draws)[0] for g in GROUPS if g in groups and ts.group(g)}
     if args.tasks:
         return [(g, t) for g, t in taskcheck.select_tasks(ts, args.tasks) if g in groups], {}
     tasks = [(g, t) for g, t in ts.all_tasks() if g in groups and g not in ts.families]

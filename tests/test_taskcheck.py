@@ -141,3 +141,28 @@ def test_tasks_check_on_a_family(tmp_path: Path, capsys: pytest.CaptureFixture) 
     assert [e["task"] for e in row["per_episode"]] == ["seen-000", "seen-001", "seen-000"]
     assert len({e["map_seed"] for e in row["per_episode"]}) == 3 and all(100 <= e["map_seed"] <= 199
                                                                          for e in row["per_episode"])
+
+
+def test_tasks_check_eval_draws_bad_input_exits_2(capsys: pytest.CaptureFixture) -> None:
+    assert main(["tasks", "check", "drawn", "--eval-draws", "0"]) == 2
+    assert "--eval-draws = 0" in capsys.readouterr().err
+    assert main(["tasks", "check", "drawn", "--eval-draws", "3", "--tasks", "seen-000"]) == 2
+    assert "--eval-draws" in capsys.readouterr().err
+
+
+@pytest.mark.metadrive
+def test_tasks_check_on_the_evaluation_scenarios(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from adaptdrive.experiment import group_scenarios
+    from adaptdrive.tasks import load_taskset
+
+    tasks = tmp_path / "fam.yaml"
+    tasks.write_text(TINY.replace("seen:\n  - {name: plain-straight, map: {seed: 0}}",
+                                  "seen:\n  family: {count: 2, base: {route: {kind: any}}, "
+                                  "pool: {seeds: [100, 199]}}"))
+    out_json = tmp_path / "check.json"
+    assert main(["tasks", "check", str(tasks), "--groups", "seen", "--eval-draws", "3", "--workers", "2",
+                 "--observation", "state", "--json", str(out_json)]) == 0
+    assert "3 evaluation scenario(s) per group" in capsys.readouterr().out
+    (row,) = json.loads(out_json.read_text())["tasks"]
+    scenarios, _ = group_scenarios(load_taskset(str(tasks)), "seen", 3)
+    assert row["draws"] == 3 and [e["map_seed"] for e in row["per_episode"]] == [t.map.seed for t in scenarios]
