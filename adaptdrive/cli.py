@@ -411,7 +411,11 @@ def _tasks_check(args: argparse.Namespace) -> int:
             else f"{args.episodes} episode(s) per task, {draws} draw(s) per family")
     print(f"{what}, {workers} worker(s), {wall:.0f} s")
     if args.json:
-        meta = {"episodes": args.episodes, "draws": draws, "eval_draws": args.eval_draws, "seed": args.seed,
+        import datetime
+
+        meta = {"command": " ".join(["adaptdrive", *sys.argv[1:]]),
+                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                "episodes": args.episodes, "draws": draws, "eval_draws": args.eval_draws, "seed": args.seed,
                 "workers": workers,
                 "observation": args.observation, "retry_speed_kmh": args.retry_speed, "wall_s": round(wall, 1)}
         taskcheck.write_json(args.json, ts.name, rows, meta)
