@@ -126,11 +126,17 @@ def test_a_family_row_counts_its_draws_and_maps() -> None:
 
 
 @pytest.mark.metadrive
-def test_tasks_check_on_a_family(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def _family_suite(tmp_path: Path) -> Path:
+    """TINY with its seen group a family of 2 conditions on map seeds 100-199."""
     tasks = tmp_path / "fam.yaml"
     tasks.write_text(TINY.replace("seen:\n  - {name: plain-straight, map: {seed: 0}}",
                                   "seen:\n  family: {count: 2, base: {route: {kind: any}}, "
                                   "pool: {seeds: [100, 199]}}"))
+    return tasks
+
+
+def test_tasks_check_on_a_family(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    tasks = _family_suite(tmp_path)
     out_json = tmp_path / "check.json"
     assert main(["tasks", "check", str(tasks), "--groups", "seen", "--draws", "3", "--workers", "2",
                  "--observation", "state", "--json", str(out_json)]) == 0
@@ -155,10 +161,7 @@ def test_tasks_check_on_the_evaluation_scenarios(tmp_path: Path, capsys: pytest.
     from adaptdrive.experiment import group_scenarios
     from adaptdrive.tasks import load_taskset
 
-    tasks = tmp_path / "fam.yaml"
-    tasks.write_text(TINY.replace("seen:\n  - {name: plain-straight, map: {seed: 0}}",
-                                  "seen:\n  family: {count: 2, base: {route: {kind: any}}, "
-                                  "pool: {seeds: [100, 199]}}"))
+    tasks = _family_suite(tmp_path)
     out_json = tmp_path / "check.json"
     assert main(["tasks", "check", str(tasks), "--groups", "seen", "--eval-draws", "3", "--workers", "2",
                  "--observation", "state", "--json", str(out_json)]) == 0
