@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="the evaluation point nearest this (default: the last)")
     ap.add_argument("--out", default=None, help="output JSON (default: benchmarks/results/eval_failures.json)")
     args = ap.parse_args(argv)
-    reference = reference_episodes(json.loads(Path(args.check).read_text()))  # refuses a check of fresh draws
+    check = json.loads(Path(args.check).read_text())
+    reference = reference_episodes(check)  # refuses a check of fresh draws
     points, per_run = [], []
     for run in args.runs:
         at, eps = run_episodes(Path(run) / "metrics.jsonl", args.steps)
@@ -120,7 +121,6 @@ def main(argv: list[str] | None = None) -> int:
               f"{s['failed_by_some_run_reference_arrived']}; reference failed: {s['reference_failed']}")
         print("  failure rate by block kind: " + ", ".join(f"{b} {v['failure_rate']:.2f} ({v['maps']} maps)"
                                                             for b, v in s["block_failure_rate"].items()))
-    check = json.loads(Path(args.check).read_text())
     data = {"benchmark": "eval_failures", "check": args.check,
             "reference": {k: check.get(k) for k in ("suite", "driver", "command", "eval_draws", "retry_speed_kmh")},
             "runs": [{"run": r, "env_steps": p} for r, p in zip(args.runs, points, strict=True)], "groups": groups}
