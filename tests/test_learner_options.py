@@ -239,3 +239,22 @@ def test_trust_region_steps_shrunk_to_nothing_count_as_rejected(monkeypatch) -> 
     assert res.updates == 0 and res.rejected == 3 and res.no_step == 3
     assert all(torch.equal(res.theta[k], theta[k].detach()) for k in theta)  # the policy never moved
     sampler.close()
+
+
+def test_open_fraction_counts_the_steps_after_each_envs_last_episode_end() -> None:
+    from adaptdrive.learn.common import IterationStats
+    from adaptdrive.sampling.base import Segment
+
+    t, e = 6, 3
+    term = np.zeros((t, e), bool)
+    trunc = np.zeros((t, e), bool)
+    term[1, 0] = True  # env 0 ends at step 1: 4 open steps after it
+    trunc[5, 1] = True  # env 1 ends on the last step: none open
+    # env 2 never ends: all 6 steps open
+    seg = Segment(task=None, obs=np.zeros((t, e, 1)), actions=np.zeros((t, e, 2)), rewards=np.ones((t, e)),
+                  terminated=term, truncated=trunc, last_obs=np.zeros((e, 1)))
+    stats = IterationStats()
+    stats.add_segment(seg)
+    stats.add_segment(seg)
+    out = stats.as_dict()
+    assert out["rollout/open_fraction"] == pytest.approx(2 * (4 + 0 + 6) / (2 * t * e))

@@ -195,11 +195,22 @@ class IterationStats:
     time_outer: float = 0.0
     values: dict[str, float] = field(default_factory=dict)
     reward_sum: float = 0.0  # sum of every reward collected (all envs, all segments)
+    open_steps: int = 0  # steps after each env's last episode end in its segment (see add_segment)
 
     def add_segment(self, seg: Segment) -> None:
-        """Count a collected segment's env steps and rewards (``rollout/reward_per_step``)."""
+        """Count a collected segment's env steps, rewards and open steps.
+
+        Open steps (``rollout/open_fraction``): per env, the steps after its last episode end in
+        the segment, i.e. of an episode still running when the segment stopped. Where the next
+        collection switches that env to another task the episode is cut there, never finished.
+        """
         self.env_steps += seg.steps
         self.reward_sum += float(seg.rewards.sum())
+        dones = seg.dones
+        if dones.size:
+            ended = dones.any(axis=0)
+            last = dones.shape[0] - 1 - np.argmax(dones[::-1], axis=0)  # index of each env's last end
+            self.open_steps += int(np.where(ended, dones.shape[0] - 1 - last, dones.shape[0]).sum())
 
     def as_dict(self) -> dict[str, float]:
         """Namespaced scalars: ``meta/...``, ``critic/...``, ``rollout/...``, ``time/...``."""
@@ -208,6 +219,7 @@ class IterationStats:
         out["rollout/episodes"] = float(len(self.episodes))
         if self.env_steps:
             out["rollout/reward_per_step"] = self.reward_sum / self.env_steps
+            out["rollout/open_fraction"] = self.open_steps / self.env_steps
         if self.episodes:
             out["rollout/episode_reward"] = float(np.mean([float(e.get("episode_reward") or 0.0)
                                                            for e in self.episodes]))
