@@ -169,6 +169,15 @@ class PretrainConfig:
     clip_ratio: float = field(0.2, doc="PPO ratio clip when epochs or minibatches > 1 (0: unclipped)", ge=0, le=10)
     lr_schedule: Literal["constant", "linear"] = field(
         "constant", doc="step sizes over the env-step budget: constant, or linear (decayed to 0 at the budget)")
+    replay_fraction: float = field(0.0, doc="share of each iteration's segments that replay a seen scenario (a condition "
+                                            "on one map) it failed, prioritized level replay (adaptdrive.learn.replay; "
+                                            "0: off, every segment a fresh draw)", ge=0, le=1)
+    replay_temperature: float = field(0.3, doc="replay: beta of the rank prioritisation (smaller: the worst failures "
+                                               "more often)", gt=0, le=10)
+    replay_staleness: float = field(0.3, doc="replay: weight of the staleness term (scenarios not scored for long)",
+                                    ge=0, le=1)
+    replay_capacity: int = field(2000, doc="replay: scored scenarios kept (the stalest dropped first)", ge=1,
+                                 le=10_000_000)
 
 
 def _default_grid() -> dict[str, dict[str, Any]]:

@@ -287,7 +287,7 @@ class Experiment:
         from adaptdrive.learn.baselines import PretrainLearner
 
         return PretrainLearner(nets, self.cfg.inner, self.cfg.pretrain, device=self.device, seed=seed,
-                               envs_per_task=self.cfg.sampler.envs_per_task)
+                               envs_per_task=self.cfg.sampler.envs_per_task, seen=self.taskset.seen)
 
     def _phase_limits(self, phase: str, budget_steps: int) -> tuple[int, int]:
         if phase == "meta-train":

@@ -22,7 +22,9 @@ Adam at ``PretrainConfig.lr`` / ``PretrainConfig.critic_lr`` instead of the inne
 keeps the parameters it learns: conventional training across the seen tasks. Each iteration draws
 ``PretrainConfig.tasks_per_iteration`` seen tasks and collects one segment on each with
 ``reset=False`` (an env whose task did not change keeps its episode going; tasks change between
-segments, hence between episodes), then does one update on all of them.
+segments, hence between episodes), then does one update on all of them. With
+``PretrainConfig.replay_fraction`` > 0 a share of those segments replays seen scenarios it failed
+(prioritized level replay, :mod:`adaptdrive.learn.replay`).
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from adaptdrive.learn.common import (
 )
 from adaptdrive.learn.inner import SegmentTensors, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
+from adaptdrive.learn.replay import ScenarioReplay, on_map
 from adaptdrive.learn.rules import FlatBatch, actor_critic_backward, flatten_for_epochs, ppo_epochs
 from adaptdrive.sampling.base import Sampler
 from adaptdrive.tasks import DrivingTask
@@ -70,11 +73,12 @@ class PretrainLearner(LearnerState):
         seed: initialisation seed.
         envs_per_task: parallel envs per task in each collection.
         max_rejections: consecutive non-finite updates tolerated before ``NonFiniteError``.
+        seen: every seen task, which a scenario replay may draw (None: each iteration's own tasks).
     """
 
     def __init__(self, nets: Networks, inner: InnerConfig, pretrain: PretrainConfig, *,
                  device: str | torch.device = "cpu", seed: int = 0, envs_per_task: int = 1,
-                 max_rejections: int = 5) -> None:
+                 max_rejections: int = 5, seen: Sequence[DrivingTask] | None = None) -> None:
         if torch.device(device) != nets.device:
             raise ConfigError("device", str(device), f"must be the networks' device {nets.device}")
         self.nets, self.inner, self.pretrain = nets, inner, pretrain
@@ -86,18 +90,26 @@ class PretrainLearner(LearnerState):
         self.generator.manual_seed(seed)
         self.outer = UpdateGuard(max_rejections)
         self.iterations = 0
+        self.seen = list(seen) if seen is not None else None
+        self.replay = (ScenarioReplay(pretrain.replay_temperature, pretrain.replay_staleness, pretrain.replay_capacity)
+                       if pretrain.replay_fraction > 0 else None)
 
     def lr_scale(self) -> float:
         """The step-size multiplier of the schedule now: 1 (constant) or 1 - progress (linear)."""
         return lr_scale(self.pretrain.lr_schedule, self.progress)
 
     def state_dict(self) -> dict[str, Any]:
-        """theta, phi, both Adam states, the generator, backoff and the iteration count."""
-        return self._base_state()
+        """theta, phi, both Adam states, the generator, backoff, the iteration count (and the replay scores)."""
+        state = self._base_state()
+        if self.replay is not None:
+            state["replay"] = self.replay.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`."""
         self._load_base(state)
+        if self.replay is not None and "replay" in state:
+            self.replay.load_state_dict(state["replay"])
 
     def iteration(self, sampler: Sampler, tasks: Sequence[DrivingTask], seed: int) -> PretrainStats:
         """Draw tasks (from ``seed``), collect one segment per task with pi_theta, one actor-critic update.
@@ -112,7 +124,8 @@ class PretrainLearner(LearnerState):
         self.generator.manual_seed(seed_gen)
         rng = np.random.default_rng(seed_draw)
         n = min(self.pretrain.tasks_per_iteration, len(tasks))
-        chosen = [tasks[int(i)] for i in rng.choice(len(tasks), size=n, replace=False)]
+        replayed = self._replayed(rng, n, tasks)
+        chosen = [tasks[int(i)] for i in rng.choice(len(tasks), size=n - len(replayed), replace=False)] + replayed
         stats = PretrainStats()
         t0 = time.perf_counter()
         act = make_act_fn(self.nets, [self.theta] * n, generator=self.generator)
@@ -136,9 +149,25 @@ class PretrainLearner(LearnerState):
         v["train/segment_return"] = ret
         if succ is not None:
             v["train/success_rate"] = succ
+        if self.replay is not None:
+            self.replay.update(stats.episodes, self.iterations)
+            v["replay/segments"] = float(len(replayed))
+            v["replay/scenarios"] = float(len(self.replay.scores))
         stats.values = v
         self.iterations += 1
         return stats
+
+    def _replayed(self, rng: np.random.Generator, n: int, tasks: Sequence[DrivingTask]) -> list[DrivingTask]:
+        """The iteration's replayed scenarios (none without replay, or before enough are scored)."""
+        if self.replay is None:
+            return []
+        pool = self.seen if self.seen is not None else tasks
+        if any(t.map.pool is None for t in pool):
+            raise ConfigError("pretrain.replay_fraction", self.pretrain.replay_fraction,
+                              "replays seen scenarios of map pools: every seen task needs map.pool (0: off)")
+        by_name = {t.name: t for t in pool}
+        keys = self.replay.draw(rng, int(round(self.pretrain.replay_fraction * n)), self.iterations)
+        return [on_map(by_name[name], seed) for name, seed in keys if name in by_name]
 
     def _one_step(self, batches: Sequence[SegmentTensors]) -> dict[str, float]:
         """The n-step TD actor-critic step (eq. 5-8) on all segments, averaged over tasks, with Adam.
