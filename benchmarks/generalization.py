@@ -108,6 +108,8 @@ ENDS50 = ["env.reward.success=50.0", "env.reward.collision=50.0", "env.reward.of
 REGIME_ENV = ["env.state_history=4", *LANE_STEP2, *ENDS50]
 #: the step limit as part of the task: its fraction left in the state, and a terminal (not a truncation) at it
 TIME_LIMIT = ["env.time_feature=true", "env.time_limit=terminal"]
+#: two seen conditions per iteration on 2,048-step segments (in place of 8 on 512): fewer episodes cut by a condition switch
+SEG2K = ["pretrain.tasks_per_iteration=2", "pretrain.segment_steps=2048"]
 #: Per method: how it trains, its overrides (adaptdrive) or model (SB3), and its default budget.
 METHODS: dict[str, dict[str, Any]] = {
     "pre": {"overrides": OVERRIDES["pre"], "budget": 3_000_000},
@@ -195,6 +197,18 @@ METHODS: dict[str, dict[str, Any]] = {
                                        "groups": ["validation"]},
     "pre-hist4-g999-lane2-ends50-1m-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "seed=1"], "budget": 1_000_000,
                                           "groups": ["validation"]},
+    # the segment: with 200 seen conditions and 8 drawn per iteration a worker's env changes condition at every
+    # 512-step segment, and a changed condition resets the env, so every episode longer than what is left of its
+    # segment is cut unfinished: in the last 200k steps of pre-hist4-g999-lane2-ends50-1m only 42 % of the training
+    # steps lay in episodes that ended (26 of them arrived). Two conditions per iteration on 2,048-step segments
+    # (the same 4,096 steps and minibatches per update) cut one episode per segment, not each
+    "pre-hist4-g999-lane2-ends50-seg2k-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *SEG2K], "budget": 500_000,
+                                               "groups": ["validation"]},
+    # prioritized level replay (adaptdrive/learn/replay.py): both seeds of the 3M runs failed the same held-out maps
+    # at the same points, so half of each iteration's segments replay a seen (condition, map) it failed, by PLR's
+    # rank and staleness probabilities (beta 0.3, rho 0.3); against pre-hist4-g999-lane2-ends50-500k (the same seed)
+    "pre-hist4-g999-lane2-ends50-plr-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "pretrain.replay_fraction=0.5"],
+                                             "budget": 500_000, "groups": ["validation"]},
     # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
     # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
     "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], *HIST4_G999], "budget": 500_000,
