@@ -34,6 +34,9 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   validation family; ``pre-hist4-g999-500k``, ``-s1``: both changes; ``pre-hist4-g999``: both at 3M;
   ``pre-hist4-g999-lane2-500k``: both with the lane charge at 2.0 (``pre-hist4-g999-lane2``: at 3M); ``pre-hist4-g999-ends50-500k``: both with
   the terminal terms at 50 instead of 10 / 5 / 5; ``pre-hist4-g999-lane2-ends50-500k``, ``-s1``: with both; ``pre-hist4-g999-lane2-ends50``: at 3M);
+* the training draw of that regime at 500k: ``-seg2k-500k`` (2 conditions x 2,048 steps per iteration instead of
+  8 x 512: fewer episodes cut by a condition switch) and ``-plr-500k`` (half the segments replay failed seen
+  scenarios: ``pretrain.replay_fraction``, prioritized level replay);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
