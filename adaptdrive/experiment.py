@@ -751,7 +751,7 @@ def checkpoint_config(checkpoint: str, cfg: ExperimentConfig,
     saved = from_dict(ExperimentConfig, state["config"])
     env = dataclasses.replace(cfg.env, obs_size=saved.env.obs_size, frame_stack=saved.env.frame_stack,
                               observation=saved.env.observation, state_history=saved.env.state_history,
-                              time_feature=saved.env.time_feature)
+                              state_stack=saved.env.state_stack, time_feature=saved.env.time_feature)
     if "env.time_limit" not in explicit:  # what the critic's values mean at the limit, as the discount
         env = dataclasses.replace(env, time_limit=saved.env.time_limit)
     inner = cfg.inner

@@ -66,3 +66,28 @@ def test_history_needs_the_state_observation() -> None:
     with pytest.raises(ConfigError, match=r"env\.state_history"):
         load_config(overrides=["env.observation=state", "env.state_history=17"])
     assert load_config(overrides=["env.observation=state", "env.state_history=4"]).env.obs_shape == (259 + 36,)
+
+
+def test_state_stack_appends_whole_previous_states_after_the_ego_history() -> None:
+    cfg = EnvConfig(backend="metadrive", observation="state", state_history=1, state_stack=2, time_feature=True)
+    d, e = 259, STATE_EGO["metadrive"]
+    assert cfg.obs_shape == (d * 3 + e + 1,)
+    h = StateHistory(cfg)
+    s0, s1, s2 = (np.arange(d, dtype=np.float32) + v for v in (0.0, 1000.0, 2000.0))
+    o0 = h.reset(s0, horizon=4)
+    assert o0.shape == cfg.obs_shape
+    np.testing.assert_array_equal(o0[d + e: -1], np.concatenate([s0, s0]))  # the first state fills the stack
+    h.step(s1)
+    o2 = h.step(s2)
+    np.testing.assert_array_equal(o2[:d], s2)
+    np.testing.assert_array_equal(o2[d: d + e], s1[:e])  # the ego history as before
+    np.testing.assert_array_equal(o2[d + e: -1], np.concatenate([s1, s0]))  # then s_{t-1}, s_{t-2}
+    assert o2[-1] == pytest.approx(0.5)  # the time left stays last
+
+
+def test_state_stack_needs_the_state_observation_and_is_bounded() -> None:
+    with pytest.raises(ConfigError, match=r"env\.state_stack.*needs env\.observation: state"):
+        load_config(overrides=["env.state_stack=1"])
+    with pytest.raises(ConfigError, match=r"env\.state_stack"):
+        load_config(overrides=["env.observation=state", "env.state_stack=5"])
+    assert load_config(overrides=["env.observation=state", "env.state_stack=1"]).env.obs_shape == (2 * 259,)

@@ -122,6 +122,10 @@ class EnvConfig:
                                       "position; envs/base.py STATE_EGO) of the K previous steps, so the policy "
                                       "can tell the car's response to its actions (grip, mass, steering) while it "
                                       "drives (0: none; docs/architecture.md 'Observations')", ge=0, le=16)
+    state_stack: int = field(0, doc="state: append the whole state vector (lidar and navigation included) of the K "
+                                    "previous steps, so the policy sees how the traffic around it moves (the lidar "
+                                    "of one step shows where other vehicles are, not where they go; 0: none)",
+                             ge=0, le=4)
     time_feature: bool = field(False, doc="state: append the fraction of the episode's step limit still left (1 at "
                                           "reset, 0 at the limit), so the policy and the critic know how much time "
                                           "the route has left (Pardo et al. 2018; docs/architecture.md 'Observations')")
@@ -141,6 +145,10 @@ class EnvConfig:
             raise ConfigError(f"{path}.state_history", self.state_history,
                               "needs env.observation: state (the history is of the state vector's ego entries); "
                               "use 0 with env.observation: topdown")
+        if self.state_stack and self.observation != "state":
+            raise ConfigError(f"{path}.state_stack", self.state_stack,
+                              "needs env.observation: state (the top-down view stacks its own traffic frames: "
+                              "env.frame_stack)")
         if self.time_feature and self.observation != "state":
             raise ConfigError(f"{path}.time_feature", self.time_feature,
                               "needs env.observation: state (the feature is appended to the state vector); "
@@ -171,7 +179,8 @@ class EnvConfig:
             ConfigError: the ``state`` observation on a backend that has none (CARLA).
         """
         if self.observation == "state":
-            return (self.state_dim + self.state_history * STATE_EGO[self.backend] + int(self.time_feature),)
+            return (self.state_dim * (1 + self.state_stack) + self.state_history * STATE_EGO[self.backend]
+                    + int(self.time_feature),)
         return (2 + self.frame_stack, self.obs_size, self.obs_size)
 
     @property
@@ -225,6 +234,10 @@ class StateHistory:
     step the episode's first entries stand in for the missing ones (as a frame stack starts). K = 0
     (and the top-down observation) returns the observation unchanged.
 
+    With ``EnvConfig.state_stack`` M > 0 the whole state vectors of the M previous steps follow,
+    ``[s_t, e_{t-1..t-K}, s_{t-1}, ..., s_{t-M}]``: a frame stack of the state (Mnih et al. 2015 stack
+    frames for motion), from which the policy can tell how the vehicles its lidar sees move.
+
     With ``EnvConfig.time_feature`` the last entry is the fraction of the episode's step limit left,
     ``1 - t / horizon`` after t steps (the horizon given at :meth:`reset`; Pardo et al. 2018, "Time
     limits in reinforcement learning": a limit that is part of the task belongs in the state).
@@ -234,27 +247,37 @@ class StateHistory:
         self.k = int(cfg.state_history) if cfg.observation == "state" else 0
         self.ego = STATE_EGO.get(cfg.backend, 0)
         self.timed = bool(cfg.time_feature) and cfg.observation == "state"
+        self.m = int(cfg.state_stack) if cfg.observation == "state" else 0
         self._past = np.zeros((self.k, self.ego), np.float32)
-        self._last = np.zeros(self.ego, np.float32)
+        self._frames = np.zeros((self.m, 0), np.float32)
+        self._raw = np.zeros(0, np.float32)
         self._t, self._horizon = 0, 1
 
     def reset(self, obs: np.ndarray, horizon: int = 1) -> np.ndarray:
-        """The first observation of an episode (``horizon``: its step limit): its own ego entries fill the history."""
+        """The first observation of an episode (``horizon``: its step limit): its own entries fill the history."""
         self._t, self._horizon = 0, max(1, int(horizon))
-        if not self.k:
+        if not (self.k or self.m):
             return self._timed(obs)
-        self._last = np.array(obs[: self.ego], np.float32)
-        self._past = np.tile(self._last, (self.k, 1))
-        return self._timed(np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32))
+        self._raw = np.array(obs, np.float32)
+        self._past = np.tile(self._raw[: self.ego], (self.k, 1))
+        self._frames = np.tile(self._raw, (self.m, 1))
+        return self._out()
 
     def step(self, obs: np.ndarray) -> np.ndarray:
-        """The observation after a step: the previous observation's ego entries join the history."""
+        """The observation after a step: the previous observation's entries join the history."""
         self._t += 1
-        if not self.k:
+        if not (self.k or self.m):
             return self._timed(obs)
-        self._past = np.concatenate([self._last[None], self._past[:-1]])
-        self._last = np.array(obs[: self.ego], np.float32)
-        return self._timed(np.concatenate([obs, self._past.reshape(-1)]).astype(np.float32))
+        if self.k:
+            self._past = np.concatenate([self._raw[None, : self.ego], self._past[:-1]])
+        if self.m:
+            self._frames = np.concatenate([self._raw[None], self._frames[:-1]])
+        self._raw = np.array(obs, np.float32)
+        return self._out()
+
+    def _out(self) -> np.ndarray:
+        return self._timed(np.concatenate([self._raw, self._past.reshape(-1), self._frames.reshape(-1)])
+                           .astype(np.float32))
 
     def _timed(self, obs: np.ndarray) -> np.ndarray:
         if not self.timed:
