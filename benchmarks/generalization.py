@@ -36,7 +36,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   the terminal terms at 50 instead of 10 / 5 / 5; ``pre-hist4-g999-lane2-ends50-500k``, ``-s1``: with both; ``pre-hist4-g999-lane2-ends50``: at 3M);
 * the training draw of that regime at 500k: ``-seg2k-500k`` (2 conditions x 2,048 steps per iteration instead of
   8 x 512: fewer episodes cut by a condition switch) and ``-plr-500k`` (half the segments replay failed seen
-  scenarios: ``pretrain.replay_fraction``, prioritized level replay);
+  scenarios: ``pretrain.replay_fraction``, prioritized level replay); ``-stack1-500k``: the whole previous state
+  beside the current one (``env.state_stack=1``: how the traffic in the lidar moves);
 * ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
   pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
 
@@ -212,6 +213,11 @@ METHODS: dict[str, dict[str, Any]] = {
     # rank and staleness probabilities (beta 0.3, rho 0.3); against pre-hist4-g999-lane2-ends50-500k (the same seed)
     "pre-hist4-g999-lane2-ends50-plr-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "pretrain.replay_fraction=0.5"],
                                              "budget": 500_000, "groups": ["validation"]},
+    # the state's previous step whole (env.state_stack=1: lidar and navigation of t-1 beside t): collisions are most of
+    # the regime's held-out failures (0.11 of 0.14 at 500k), and one lidar scan shows where the other vehicles are,
+    # not where they are going; against pre-hist4-g999-lane2-ends50-500k (the same seed)
+    "pre-hist4-g999-lane2-ends50-stack1-500k": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "env.state_stack=1"],
+                                                "budget": 500_000, "groups": ["validation"]},
     # Meta-RL at parity (zoo:meta-urban's regime, learning.py's meta-parity-a001) on the chosen regime's
     # observation and discount, against pre-hist4-g999-500k at equal env steps (issue 23's base-skill parity)
     "meta-hist4-g999-500k": {"overrides": [*OVERRIDES["meta-parity-a001"], *HIST4_G999], "budget": 500_000,
