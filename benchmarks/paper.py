@@ -17,7 +17,7 @@ history, gamma 0.995) writes ``benchmarks/results/paper-embedded-v4/``; its run 
 v3 (``--v3``: ``configs/paper-embedded-v3.yaml``, the urban suite, the paper's 20-step rule, Pre-RL
 fine-tuned with Adam) writes ``benchmarks/results/paper-embedded/`` (``paper-embedded-quick/``).
 
-    python benchmarks/paper.py            # v5, the full run (~6.5 h on 2 cores; resumable)
+    python benchmarks/paper.py            # v5, the full run (~3.2 h measured on 2 cores; resumable)
     python benchmarks/paper.py --quick    # v5, every part of the pipeline at toy scale (minutes)
     python benchmarks/paper.py --resume runs/paper-embedded-v5   # continue an interrupted run (any version)
     python benchmarks/paper.py --v4       # v4 (drawn, the regime of 2026-12-23)

@@ -49,19 +49,15 @@
 # adapt.eval_stop: episode -- an evaluation round stops when its episodes end instead of running the drawn
 # suite's 1,600-step horizon cap.
 #
-# Budget: the issue's bound is <= 8 h wall on the 2-core machine. Rates measured on drawn in the chosen regime on
-# 2026-12-24 (benchmarks/runs/generalization/: meta-hist4-g999-500k 287 env steps/s, pre-hist4-g999-lane2-ends50-500k
-# 878/s, each with another run beside it); an adaptation stream ~400/s and the evaluation ~450/s as in v4:
-#   training   3 seeds x 614,400 x (Meta-RL at 287/s + Pre-RL at 878/s)                2.4 h
-#   training evaluations (run.eval_every 50: 3 per run, 4 seen tasks, 1 episode)       0.1 h
-#   selection  3 methods x 7 entries x 4 conditions x 1 seed x 10k = 0.84M at 400/s    0.6 h
-#              + 84 streams x 4 points x 2 episodes x ~530 = 0.36M at 450/s           0.2 h
-#   adaptation 3 methods x 4 groups x 8 conditions x 3 seeds = 288 streams x 10k
-#              = 2.88M at 400/s                                                        2.0 h
-#   evaluation 288 streams x 5 points x 1 episode x ~530 = 0.76M at 450/s              0.5 h
-#   total ~5.8 h plus worker start-up and map generation: ~6.5 h, resumable across sessions.
+# Budget: the issue's bound is <= 8 h wall on the 2-core machine. The first estimate (6.5 h) used rates measured with
+# another run beside it (Meta-RL 287 env steps/s, Pre-RL 878/s). Measured by the full run alone (2026-12-24, report's
+# Compute table, benchmarks/results/paper-embedded-v5/report.md):
+#   training   3 seeds x 614,400: Meta-RL 36 min (848 env steps/s), Pre-RL 26 min (1,184/s)          1.0 h
+#   selection  3 methods x 7 entries x 4 conditions x 10k = 0.84M, with its evaluations             0.4 h
+#   adaptation 288 streams x 10k = 2.88M (689/s), with the evaluations at 0, 1k, 2k, 5k, 10k       1.2 h
+#   total 2.6 h of compute phases, ~3.2 h wall with worker start-up, map generation and the report; resumable.
 # Cut to fit, and why (as v4):
-#   - the 20k and 50k evaluation points: each 10k more adaptation per stream is 2.88M env steps (+2 h);
+#   - the 20k and 50k evaluation points: each 10k more adaptation per stream is 2.88M env steps (+1.2 h at 689/s);
 #   - unseen-twitchy, unseen-light-fast and unseen-night-rain-slippery (the last 3 of the 11): 8 per group;
 #   - one selection (seed 0's checkpoints, 1 selection seed, 4 validation conditions), not one per seed;
 #   - a second evaluation episode per stream and point (+0.5 h).
