@@ -431,6 +431,11 @@ class RunConfig:
                     "group as checkpoints/{phase}-seed{seed}-selected.pt (early stopping; the earliest of a tie); "
                     "the group must be in run.eval_groups; the held-out groups cannot choose")
     tensorboard: bool = field(True, doc="write TensorBoard event files")
+    train_from: str = field("", doc="compare: a run directory (finished or not) whose finished training stages "
+                                    "(meta-train/pretrain per seed: checkpoints, metrics rows, compute) and "
+                                    "finished selection this run takes over instead of recomputing them, when "
+                                    "its config trained them exactly as this one would (checked per key; "
+                                    "adaptdrive.experiment.import_training); empty: train here")
     collapse_window: int = field(5, doc="collapse check of meta-train/pretrain per seed (adaptdrive/health.py): a "
                                         "run is collapsed when in each of its last N iterations at most "
                                         "run.collapse_episodes episodes ended and its reward per env step spanned "

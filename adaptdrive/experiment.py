@@ -616,6 +616,10 @@ class Experiment:
         methods = self.cfg.adapt.methods
         pre_methods = ("pre", "pre-adam", "pre-ft")
         self.check_select()
+        if self.cfg.run.train_from:
+            from adaptdrive.train_from import import_training
+
+            import_training(self, self.cfg.run.train_from)
         for i, seed in enumerate(self.cfg.seeds):
             inits: dict[str, tuple[dict, dict]] = {}
             if "meta" in methods:
@@ -712,6 +716,9 @@ def run_name(cfg: ExperimentConfig, command: str) -> str:
 def open_experiment(cfg: ExperimentConfig, command: str, *, resume: str | None = None,
                     quiet: bool = False) -> Experiment:
     """A new run directory for ``command``, or the one given to ``--resume``."""
+    if cfg.run.train_from and command != "compare":
+        raise ConfigError("run.train_from", cfg.run.train_from, f"only compare takes over another run's training and "
+                          f"selection; {command} trains or adapts on its own (unset run.train_from)")
     if resume:
         run = RunDir.open(resume, tensorboard=cfg.run.tensorboard)
         info = run.info()
