@@ -1,15 +1,21 @@
-"""Evidence for the paper's two claims: v5 on drawn scenarios (default), v4 (``--v4``), v3 on urban (``--v3``).
+"""Evidence for the paper's two claims: v6 (default) and v5 on drawn scenarios, v4 (``--v4``), v3 on urban (``--v3``).
 
-v5 runs ``adaptdrive compare --config configs/paper-embedded.yaml`` on the ``drawn`` suite in the regime the
-generalization benchmark chose (the ego history, gamma 0.999, the lane charge, the ends at 50): per seed
-Meta-RL (the parity regime), Pre-RL on the same env-step budget and Rand-RL; after the first seed's
+v5 (``--v5``) runs ``adaptdrive compare --config configs/paper-embedded-v5.yaml`` on the ``drawn`` suite in the
+regime the generalization benchmark chose (the ego history, gamma 0.999, the lane charge, the ends at 50): per
+seed Meta-RL (the parity regime), Pre-RL on the same env-step budget and Rand-RL; after the first seed's
 training the validation selection chooses each method's test-time rule (``adapt.select``, in
 ``<run>/select/``); every seed then adapts each method with its rule, frozen, on unseen, sampled,
-heldout and seen conditions, with mean-action evaluations in env steps. It copies the report,
-figures, results.json and the selection to ``benchmarks/results/paper-embedded-v5/``
-(``paper-embedded-v5-quick/`` with ``--quick``), stamped with the command, machine and date. The
-config's header has the budget arithmetic (<= 8 h on the 2-core machine). The selection grid holds
-``none`` (no update), so choosing not to adapt is an outcome the validation can reach.
+heldout and seen conditions, with mean-action evaluations in env steps, up to 10,000. The selection grid
+holds ``none`` (no update), so choosing not to adapt is an outcome the validation can reach.
+
+v6 (the default, ``configs/paper-embedded.yaml``) is v5 carried on to 20,000 adaptation env steps: it takes
+over v5's finished training and selection (``run.train_from`` = benchmarks/runs/paper-embedded-v5, checked to be
+configured identically; adaptdrive/train_from.py) and runs only the adaptation. Its ``--quick`` trains its own
+toy agents (there is no quick v5 to take over from).
+
+Each copies the report, figures, results.json and the selection to ``benchmarks/results/paper-embedded-vN/``
+(``-vN-quick/`` with ``--quick``), stamped with the command, machine and date. The configs' headers hold the
+budget arithmetic (<= 8 h on the 2-core machine).
 
 v4 (``--v4``: ``configs/paper-embedded-v4.yaml``, the same protocol in the regime of 2026-12-23, no
 history, gamma 0.995) writes ``benchmarks/results/paper-embedded-v4/``; its run stays resumable.
@@ -17,9 +23,10 @@ history, gamma 0.995) writes ``benchmarks/results/paper-embedded-v4/``; its run 
 v3 (``--v3``: ``configs/paper-embedded-v3.yaml``, the urban suite, the paper's 20-step rule, Pre-RL
 fine-tuned with Adam) writes ``benchmarks/results/paper-embedded/`` (``paper-embedded-quick/``).
 
-    python benchmarks/paper.py            # v5, the full run (~3.2 h measured on 2 cores; resumable)
-    python benchmarks/paper.py --quick    # v5, every part of the pipeline at toy scale (minutes)
-    python benchmarks/paper.py --resume runs/paper-embedded-v5   # continue an interrupted run (any version)
+    python benchmarks/paper.py            # v6: v5's agents adapted to 20k (~2.7 h estimated on 2 cores; resumable)
+    python benchmarks/paper.py --quick    # v6, every part of the pipeline at toy scale (minutes)
+    python benchmarks/paper.py --resume runs/paper-embedded-v6   # continue an interrupted run (any version)
+    python benchmarks/paper.py --v5       # v5 (the full run, ~3.2 h measured)
     python benchmarks/paper.py --v4       # v4 (drawn, the regime of 2026-12-23)
     python benchmarks/paper.py --v3       # v3 (urban)
 """
@@ -60,8 +67,15 @@ QUICK_V4 = ["seeds=[0,1]", "meta.env_step_budget=1024", "meta.meta_batch=2", "in
 #: v5's toy scale: v4's, with the selection grid's ``none`` entry beside its 2 rules.
 QUICK_V5 = [*(s for s in QUICK_V4 if not s.startswith("adapt.select.grid=")),
             "adapt.select.grid=" + json.dumps({"none": {"rule": "none", "steps_per_update": 500}, **QUICK_GRID})]
+#: v6's toy scale: v5's, trained there (no run.train_from: the quick run has no quick v5 to take over from), with
+#: a point past v5's last, as v6's 20k is past v5's 10k.
+QUICK_V6 = [*(s for s in QUICK_V5 if not s.startswith(("adapt.steps=", "adapt.eval_steps="))), "run.train_from=",
+            "adapt.steps=1500", "adapt.eval_steps=[0,500,1000,1500]"]
+#: v5's run, whose training and selection v6 takes over (configs/paper-embedded.yaml: run.train_from).
+V5_RUN = ROOT / "benchmarks" / "runs" / "paper-embedded-v5"
 #: (config, results name, quick overrides) per version.
-VERSIONS = {"v5": ("paper-embedded.yaml", "paper-embedded-v5", QUICK_V5),
+VERSIONS = {"v6": ("paper-embedded.yaml", "paper-embedded-v6", QUICK_V6),
+            "v5": ("paper-embedded-v5.yaml", "paper-embedded-v5", QUICK_V5),
             "v4": ("paper-embedded-v4.yaml", "paper-embedded-v4", QUICK_V4),
             "v3": ("paper-embedded-v3.yaml", "paper-embedded", QUICK)}
 
@@ -103,16 +117,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="toy scale: every part of the pipeline in minutes")
     which = ap.add_mutually_exclusive_group()
+    which.add_argument("--v5", action="store_true", help="run v5 (configs/paper-embedded-v5.yaml: 10k adaptation "
+                                                         "steps, its own training and selection) instead of v6")
     which.add_argument("--v4", action="store_true", help="run v4 (configs/paper-embedded-v4.yaml, drawn suite, the "
-                                                         "regime of 2026-12-23) instead of v5")
+                                                         "regime of 2026-12-23) instead of v6")
     which.add_argument("--v3", action="store_true", help="run v3 (configs/paper-embedded-v3.yaml, urban suite) "
-                                                         "instead of v5")
+                                                         "instead of v6")
     ap.add_argument("--resume", default=None, help="continue this run directory")
     ap.add_argument("--root", default=str(ROOT / "runs"), help="where the run directory goes (default: runs/)")
     ap.add_argument("--report-only", default=None, metavar="RUN_DIR",
                     help="no running: rebuild the report of RUN_DIR (e.g. an interrupted run) and copy it")
     args = ap.parse_args()
-    version = "v3" if args.v3 else "v4" if args.v4 else "v5"
+    version = "v3" if args.v3 else "v4" if args.v4 else "v5" if args.v5 else "v6"
     config, name, quick = VERSIONS[version]
     if args.quick:
         name += "-quick"
@@ -135,6 +151,8 @@ def main() -> int:
     else:
         argv += ["--config", str(ROOT / "configs" / config), "--set", f"run.root={args.root}",
                  "--set", f"run.name={name}"]
+        if version == "v6" and not args.quick:  # the config's relative path, made independent of the working directory
+            argv += ["--set", f"run.train_from={V5_RUN}"]
         for s in quick if args.quick else []:
             argv += ["--set", s]
         run_dir = Path(args.root) / name
@@ -144,12 +162,13 @@ def main() -> int:
         return rc
     wall = time.time() - t0
     command = ("python benchmarks/paper.py" + (" --v3" if args.v3 else "") + (" --v4" if args.v4 else "")
+               + (" --v5" if args.v5 else "")
                + (" --quick" if args.quick else ""))
     return publish(run_dir, name, command, ["adaptdrive", *argv], wall, version)
 
 
 def _version_of(run_dir: Path) -> str:
-    """What the run's saved config says: v3 on the urban suite, v5 with the ego history, else v4."""
+    """What the run's saved config says: v3 on the urban suite, v6 taking over a run's training, v5 with the ego history, else v4."""
     import yaml
 
     try:
@@ -158,6 +177,8 @@ def _version_of(run_dir: Path) -> str:
         saved = {}
     if saved.get("tasks") == "urban":
         return "v3"
+    if (saved.get("run") or {}).get("train_from"):
+        return "v6"
     return "v5" if (saved.get("env") or {}).get("state_history") else "v4"
 
 

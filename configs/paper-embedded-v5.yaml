@@ -1,8 +1,9 @@
 # v5 of the paper's protocol: the two claims on drawn scenarios (issue 24), in the regime the generalization
 # benchmark chose on validation (benchmarks/generalization.py `pre-hist4-g999-lane2-ends50-500k`, docs/results.md):
 # the state with the ego entries of the 4 previous steps, gamma 0.999, a per-step lane charge of 2.0 and the ends
-# (success, collision, off road) priced at 50. `python benchmarks/paper.py` runs it (`adaptdrive compare`) and writes
-# benchmarks/results/paper-embedded-v5/ (`--quick`: every part at toy scale, -v5-quick/). Resumable:
+# (success, collision, off road) priced at 50. `python benchmarks/paper.py --v5` runs it (`adaptdrive compare`) and writes
+# benchmarks/results/paper-embedded-v5/ (`--v5 --quick`: every part at toy scale, -v5-quick/); v6
+# (configs/paper-embedded.yaml) carries this run on to 20k adaptation env steps from its training and selection. Resumable:
 # `python benchmarks/paper.py --resume runs/paper-embedded-v5`.
 # v4 (the same protocol in the regime of 2026-12-23) is configs/paper-embedded-v4.yaml (`--v4`); v3 (urban suite,
 # the paper's 20-step rule) is configs/paper-embedded-v3.yaml (`--v3`).

@@ -1,9 +1,11 @@
-"""The paper runs v4 and v5 (issue 24): their configs, the selection stage of ``compare``, the report's claims.
+"""The paper runs v4, v5 and v6 (issue 24): their configs, the selection stage of ``compare``, the report's claims.
 
 * the v4 config validates, holds the learning regime (Pre-RL) and the parity regime (Meta-RL), and
   its --quick overrides validate too; bad ``adapt.select`` values give one-line errors;
 * the v5 config is v4's protocol in the regime the generalization benchmark chose (the ego history,
   gamma 0.999, the lane charge, the ends at 50) with ``none`` in its selection grid;
+* v6 is v5 with 20k adaptation env steps, taking over the committed v5 run's training and selection,
+  whose saved config trains and selects exactly as v6's;
 * the selection stage touches validation tasks only, writes ``<run>/select/selection.json``, is not
   rerun when finished and resumes a killed one from its finished streams;
 * the claims' text is generated from the numbers: synthetic runs for each outcome (shown; not shown,
@@ -31,7 +33,8 @@ from adaptdrive.tasks import load_taskset
 
 ROOT = Path(__file__).resolve().parent.parent
 V4 = ROOT / "configs" / "paper-embedded-v4.yaml"
-V5 = ROOT / "configs" / "paper-embedded.yaml"
+V5 = ROOT / "configs" / "paper-embedded-v5.yaml"
+V6 = ROOT / "configs" / "paper-embedded.yaml"
 
 #: A point-backend suite with every group the v4 run uses, each drawing its map from a pool of its own.
 POINT_SUITE = """\
@@ -119,10 +122,29 @@ def test_the_v5_config_is_v4s_protocol_in_the_chosen_regime_with_none_in_the_gri
     assert paper.VERSIONS["v5"][0] == V5.name and paper.VERSIONS["v4"][0] == V4.name
     # a resumed run is told apart by its saved config
     for name, text in (("a", "tasks: urban\n"), ("b", "tasks: drawn\nenv: {state_history: 0}\n"),
-                       ("c", "tasks: drawn\nenv: {state_history: 4}\n")):
+                       ("c", "tasks: drawn\nenv: {state_history: 4}\n"),
+                       ("d", "tasks: drawn\nenv: {state_history: 4}\nrun: {train_from: runs/x}\n")):
         (tmp_path / name).mkdir()
         (tmp_path / name / "config.yaml").write_text(text)
-    assert [paper._version_of(tmp_path / n) for n in "abc"] == ["v3", "v4", "v5"]
+    assert [paper._version_of(tmp_path / n) for n in "abcd"] == ["v3", "v4", "v5", "v6"]
+
+
+def test_the_v6_config_is_v5_at_20k_taking_over_the_v5_runs_training_and_selection() -> None:
+    from adaptdrive.train_from import _selection_difference, first_difference, training_view
+
+    v5, v6 = load_config(V5), load_config(V6)
+    assert v6.adapt.steps == 20000 and v6.adapt.eval_steps == [*v5.adapt.eval_steps, 20000]
+    assert dataclasses.replace(v6.adapt, steps=v5.adapt.steps, eval_steps=v5.adapt.eval_steps) == v5.adapt
+    assert dataclasses.replace(v6, adapt=v5.adapt, run=v5.run) == v5
+    assert dataclasses.replace(v6.run, train_from="") == v5.run
+    paper = _benchmark("paper")
+    source = ROOT / v6.run.train_from
+    assert source == paper.V5_RUN and paper.VERSIONS["v6"][0] == V6.name
+    saved = load_config(source / "config.yaml")  # the committed run: trained and selected as v6 would
+    assert first_difference(training_view(saved), training_view(v6)) is None
+    assert _selection_difference(saved, v6) == ""
+    quick = load_config(V6, paper.QUICK_V6)
+    assert quick.run.train_from == "" and quick.adapt.eval_steps[-1] == quick.adapt.steps > 1000
 
 
 def test_the_drawn_suite_has_a_sampled_unseen_family_outside_the_seen_ranges() -> None:
