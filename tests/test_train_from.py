@@ -76,6 +76,8 @@ def test_a_longer_compare_takes_over_training_and_selection(source: tuple[Path, 
         assert info["compute"][phase]["env_steps"] == theirs["compute"][phase]["env_steps"]
         assert info["compute"][phase]["wall_s"] == pytest.approx(theirs["compute"][phase]["wall_s"], abs=0.01)
     assert info["collapsed"] == theirs["collapsed"] and info["finished"]
+    report = (run / "report" / "report.md").read_text()
+    assert "| pretrain |" in report and "taken over from src (run.train_from)" in report
     text = (run / "metrics.jsonl").read_text()
     evals = {r["at_steps"] for r in _rows(run) if r.get("kind") == "adapt-eval"}
     assert evals == {0, 40, 80, 120}

@@ -6,6 +6,7 @@ import json
 import math
 import re
 from collections import defaultdict
+from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -144,9 +145,13 @@ def _compute(run_info: Mapping[str, Any], training: Mapping[str, Any],
             key = (e["method"], e["group"], e["task"], e["seed"])
             last[key] = max(last.get(key, 0), float(e["env_steps"]))
         out["adapt"] = {"wall_s": None, "env_steps": sum(last.values()), "source": "metrics.jsonl (episode ends)"}
+    taken = {st.split("/")[0] for st in (run_info.get("train_from") or {}).get("stages", [])}
+    source = Path(str((run_info.get("train_from") or {}).get("source", ""))).name
     for phase, rec in recorded.items():
         if isinstance(rec, Mapping):
             out[phase] = {"wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps"), "source": "run.json"}
+            if phase in taken:  # spent by the run this one took the phase over from (run.train_from)
+                out[phase]["source"] = f"run.json: taken over from {source} (run.train_from)"
     for phase in out.values():
         phase["steps_per_s"] = _steps_per_s(phase)
     return out
