@@ -15,7 +15,8 @@ selection also needs equal ``adapt.select`` and equal adaptation settings that t
 inherits (:func:`selection_adapt`). What is compared is the config: a task suite named by the same
 name but edited between the two runs is not detected (its name is what both configs hold).
 Stages this run has already started or finished are never replaced; unfinished stages of the source
-are trained here. run.json records the source, its commit and the stages taken (``train_from``).
+are trained here. Once every stage is taken (or trained), a resumed run no longer reads the source,
+which may then have moved. run.json records the source, its commit and the stages taken (``train_from``).
 """
 
 from __future__ import annotations
@@ -84,6 +85,12 @@ def import_training(exp: Any, source: str | Path) -> list[str]:
         UserError: ``source`` is no run directory, is this run, or was configured to train (or
             select) otherwise than this run: the message names the first key that differs.
     """
+    mine = exp.run.done_stages()
+    wanted = {f"{p}/seed{s}" for s in exp.cfg.seeds for p in training_phases(exp.cfg)}
+    if exp.cfg.adapt.select is not None:
+        wanted.add("select")
+    if wanted <= mine:  # a resumed run that took (or trained) everything already: the source is not read again
+        return []
     src = RunDir(Path(source))
     if not (src.path / "run.json").is_file() or not (src.path / "config.yaml").is_file():
         raise UserError(f"run.train_from: {source} is not an adaptdrive run directory (no run.json / config.yaml)")
@@ -95,7 +102,7 @@ def import_training(exp: Any, source: str | Path) -> list[str]:
         key, was, now = diff
         raise UserError(f"run.train_from: {source} trained with {key} = {was!r}, this config has {now!r}; its "
                         f"training is not this run's to take over (make the two equal, or unset run.train_from)")
-    done, mine = src.done_stages(), exp.run.done_stages()
+    done = src.done_stages()
     info = src.info()
     taken: list[str] = []
     for seed in exp.cfg.seeds:

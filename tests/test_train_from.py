@@ -85,6 +85,7 @@ def test_a_longer_compare_takes_over_training_and_selection(source: tuple[Path, 
     exp = Experiment(load_config(run / "config.yaml"), RunDir.open(run, tensorboard=False), quiet=True)
     try:
         assert import_training(exp, src) == [] and (run / "metrics.jsonl").read_text() == text
+        assert import_training(exp, tmp_path / "moved") == []  # nothing left to take: the source is not read
     finally:
         exp.close()
 
