@@ -435,7 +435,7 @@ class RunConfig:
                                     "(meta-train/pretrain per seed: checkpoints, metrics rows, compute) and "
                                     "finished selection this run takes over instead of recomputing them, when "
                                     "its config trained them exactly as this one would (checked per key; "
-                                    "adaptdrive.experiment.import_training); empty: train here")
+                                    "adaptdrive.train_from); empty: train here")
     collapse_window: int = field(5, doc="collapse check of meta-train/pretrain per seed (adaptdrive/health.py): a "
                                         "run is collapsed when in each of its last N iterations at most "
                                         "run.collapse_episodes episodes ended and its reward per env step spanned "

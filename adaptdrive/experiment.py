@@ -34,6 +34,8 @@ from adaptdrive.rundir import RunDir, command_line, load_checkpoint_file
 from adaptdrive.tasks import GROUPS, DrivingTask, TaskSet, distinct_draws, load_taskset
 
 TRAIN_PHASES = ("meta-train", "pretrain")
+#: the adapted methods that start from the Pre-RL checkpoint (compare trains one pretrain stage for all of them).
+PRE_METHODS = ("pre", "pre-adam", "pre-ft")
 
 
 def derive_seed(*parts: int) -> int:
@@ -541,11 +543,8 @@ class Experiment:
         """The config of the selection stage: validation tasks only, the ``adapt.select`` budget, no rule fixed."""
         sel = self.cfg.adapt.select
         assert sel is not None
-        a = dataclasses.replace(self.cfg.adapt, groups=["validation"], tasks_per_group=sel.tasks, seen_tasks=0,
-                                steps=sel.steps, eval_steps=list(sel.eval_steps), eval_at=[],
-                                eval_episodes=sel.eval_episodes, selection=None, select=None, method_rules={})
         run = dataclasses.replace(self.cfg.run, root=str(self.run.path), name="select", tensorboard=False)
-        return dataclasses.replace(self.cfg, adapt=a, seeds=list(sel.seeds), run=run)
+        return dataclasses.replace(self.cfg, adapt=selection_adapt(self.cfg.adapt), seeds=list(sel.seeds), run=run)
 
     def run_selection(self, inits: dict[str, tuple[dict, dict]], seed: int) -> Path:
         """Choose each method's rule on the validation tasks (``adapt.select``), in the child run ``<run>/select/``.
@@ -614,7 +613,6 @@ class Experiment:
         from adaptdrive.learn.baselines import random_init
 
         methods = self.cfg.adapt.methods
-        pre_methods = ("pre", "pre-adam", "pre-ft")
         self.check_select()
         if self.cfg.run.train_from:
             from adaptdrive.train_from import import_training
@@ -627,12 +625,12 @@ class Experiment:
                 inits["meta"] = (theta_m, phi_m)
             else:
                 steps = 0
-            if set(pre_methods) & set(methods):
+            if set(PRE_METHODS) & set(methods):
                 budget = self.cfg.pretrain.env_step_budget or steps
                 if not budget:
                     raise UserError("adapt.methods has Pre-RL without Meta-RL: set pretrain.env_step_budget")
                 theta_p, phi_p, _ = self.train("pretrain", seed, budget_steps=budget)
-                inits.update({m: (theta_p, phi_p) for m in pre_methods if m in methods})
+                inits.update({m: (theta_p, phi_p) for m in PRE_METHODS if m in methods})
             if "rand" in methods:
                 inits["rand"] = random_init(self.networks(seed), seed)
             if self.cfg.adapt.select is not None and i == 0:
@@ -668,6 +666,15 @@ class Experiment:
         self.run.update_info(finished=True, adapt_steps=self.cfg.adapt.steps, steps_per_update=sps,
                              few_shot_updates=self.cfg.adapt.few_shot_updates, rules=described)
         return build_report(self.run.path)
+
+
+def selection_adapt(adapt: AdaptConfig) -> AdaptConfig:
+    """The adaptation settings of the selection stage of ``adapt.select``: validation tasks only, its budget, no rule fixed."""
+    sel = adapt.select
+    assert sel is not None
+    return dataclasses.replace(adapt, groups=["validation"], tasks_per_group=sel.tasks, seen_tasks=0, steps=sel.steps,
+                               eval_steps=list(sel.eval_steps), eval_at=[], eval_episodes=sel.eval_episodes,
+                               selection=None, select=None, method_rules={})
 
 
 def group_scenarios(taskset: TaskSet, group: str, episodes: int) -> tuple[list[DrivingTask], int]:

@@ -12,7 +12,7 @@ Taking over is refused, with the first key that differs, unless the source was c
 exactly as this run would: the config sections ``tasks``, ``env``, ``model``, ``inner``, ``meta``,
 ``pretrain`` and the training evaluations of ``run`` (:data:`TRAINING_RUN_KEYS`) must be equal; the
 selection also needs equal ``adapt.select`` and equal adaptation settings that the selection stage
-inherits (:func:`selection_adapt`). What is compared is the config: a task suite named by the same
+inherits (:func:`adaptdrive.experiment.selection_adapt`). What is compared is the config: a task suite named by the same
 name but edited between the two runs is not detected (its name is what both configs hold).
 Stages this run has already started or finished are never replaced; unfinished stages of the source
 are trained here. Once every stage is taken (or trained), a resumed run no longer reads the source,
@@ -27,21 +27,13 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from adaptdrive.config import AdaptConfig, ExperimentConfig, load_config
+from adaptdrive.config import ExperimentConfig, load_config
 from adaptdrive.errors import UserError
+from adaptdrive.experiment import PRE_METHODS, selection_adapt
 from adaptdrive.rundir import RunDir, _json_default
 
 #: the ``run`` keys that shape a training stage's outputs (its evaluation rows and kept checkpoints).
 TRAINING_RUN_KEYS = ("eval_every", "eval_episodes", "eval_tasks", "eval_groups", "eval_group_episodes", "select_on")
-#: the ``adapt`` keys the selection stage replaces with its own (``Experiment.selection_config``).
-SELECTION_REPLACED = {"groups": ["validation"], "tasks_per_group": 0, "seen_tasks": 0, "steps": 0, "eval_steps": [],
-                      "eval_at": [], "eval_episodes": 1, "selection": None, "select": None, "method_rules": {}}
-PRE_METHODS = ("pre", "pre-adam", "pre-ft")
-
-
-def selection_adapt(adapt: AdaptConfig) -> AdaptConfig:
-    """The adaptation settings a selection stage inherits from ``adapt`` (the keys it replaces blanked)."""
-    return dataclasses.replace(adapt, **SELECTION_REPLACED)
 
 
 def training_view(cfg: ExperimentConfig) -> dict[str, Any]:
@@ -141,11 +133,12 @@ def import_training(exp: Any, source: str | Path) -> list[str]:
 
 def _selection_difference(theirs: ExperimentConfig, mine: ExperimentConfig) -> str:
     """Why ``theirs``'s selection is not the one ``mine`` would run ('' when it is)."""
-    a = {"adapt.select": dataclasses.asdict(theirs.adapt.select) if theirs.adapt.select else None,
-         "adapt": dataclasses.asdict(selection_adapt(theirs.adapt))}
-    b = {"adapt.select": dataclasses.asdict(mine.adapt.select) if mine.adapt.select else None,
-         "adapt": dataclasses.asdict(selection_adapt(mine.adapt))}
-    diff = first_difference(a, b)
+    def view(cfg: ExperimentConfig) -> dict[str, Any]:
+        if cfg.adapt.select is None:
+            return {"adapt.select": None}
+        return {"adapt.select": dataclasses.asdict(cfg.adapt.select), "adapt": dataclasses.asdict(selection_adapt(cfg.adapt))}
+
+    diff = first_difference(view(theirs), view(mine))
     return "" if diff is None else f"{diff[0]} = {diff[1]!r} there, {diff[2]!r} here"
 
 

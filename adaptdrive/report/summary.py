@@ -145,8 +145,9 @@ def _compute(run_info: Mapping[str, Any], training: Mapping[str, Any],
             key = (e["method"], e["group"], e["task"], e["seed"])
             last[key] = max(last.get(key, 0), float(e["env_steps"]))
         out["adapt"] = {"wall_s": None, "env_steps": sum(last.values()), "source": "metrics.jsonl (episode ends)"}
-    taken = {st.split("/")[0] for st in (run_info.get("train_from") or {}).get("stages", [])}
-    source = Path(str((run_info.get("train_from") or {}).get("source", ""))).name
+    took = run_info.get("train_from") or {}
+    taken = {st.split("/")[0] for st in took.get("stages", [])}
+    source = Path(str(took.get("source", ""))).name
     for phase, rec in recorded.items():
         if isinstance(rec, Mapping):
             out[phase] = {"wall_s": rec.get("wall_s"), "env_steps": rec.get("env_steps"), "source": "run.json"}
