@@ -742,7 +742,10 @@ def open_experiment(cfg: ExperimentConfig, command: str, *, resume: str | None =
         path = Path(cfg.run.root) / run_name(cfg, command)
         run = RunDir.create(path, config_yaml=dump_config(cfg), command=f"{command} ({command_line()})",
                             seeds=list(cfg.seeds), tensorboard=cfg.run.tensorboard)
-    return Experiment(cfg, run, quiet=quiet)
+    exp = Experiment(cfg, run, quiet=quiet)
+    if not resume:  # what the suite was when this run began (run.train_from checks it)
+        run.update_info(suite_digest=exp.taskset.digest())
+    return exp
 
 
 def checkpoint_config(checkpoint: str, cfg: ExperimentConfig,

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
+import json
 import math
 import random
 from dataclasses import dataclass
@@ -513,6 +515,15 @@ class TaskSet:
             elif grp in _REQUIRED_GROUPS or self.group(grp):
                 out[grp] = [t.to_dict() for t in self.group(grp)]
         return out
+
+    def digest(self) -> str:
+        """SHA-256 of the set's definition (every group, task and family; not its description).
+
+        Recorded in a run's run.json at creation (``suite_digest``) so that ``run.train_from`` can tell a
+        suite edited under the same name from the one a source run trained on.
+        """
+        data = {k: v for k, v in self.to_dict().items() if k != "description"}
+        return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
     def to_yaml(self, path: str | Path | None = None) -> str:
         """YAML text of this task set; written to ``path`` when given."""

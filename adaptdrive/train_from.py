@@ -12,8 +12,10 @@ Taking over is refused, with the first key that differs, unless the source was c
 exactly as this run would: the config sections ``tasks``, ``env``, ``model``, ``inner``, ``meta``,
 ``pretrain`` and the training evaluations of ``run`` (:data:`TRAINING_RUN_KEYS`) must be equal; the
 selection also needs equal ``adapt.select`` and equal adaptation settings that the selection stage
-inherits (:func:`adaptdrive.experiment.selection_adapt`). What is compared is the config: a task suite named by the same
-name but edited between the two runs is not detected (its name is what both configs hold).
+inherits (:func:`adaptdrive.experiment.selection_adapt`). The task suite is compared by its definition as well as its
+name: a run records its suite's :meth:`~adaptdrive.tasks.TaskSet.digest` at creation (``suite_digest`` in run.json),
+and a source whose suite was edited since is refused; a source made before runs recorded it (paper-embedded v5) is
+checked by name only.
 Stages this run has already started or finished are never replaced; unfinished stages of the source
 are trained here. Once every stage is taken (or trained), a resumed run no longer reads the source,
 which may then have moved. run.json records the source, its commit and the stages taken (``train_from``).
@@ -96,6 +98,11 @@ def import_training(exp: Any, source: str | Path) -> list[str]:
                         f"training is not this run's to take over (make the two equal, or unset run.train_from)")
     done = src.done_stages()
     info = src.info()
+    digest = exp.taskset.digest()
+    if info.get("suite_digest") not in (None, digest):
+        raise UserError(f"run.train_from: {source} trained on task suite {exp.taskset.name!r} as it was defined "
+                        f"then; its definition has changed since (suite digest {info['suite_digest'][:12]} there, "
+                        f"{digest[:12]} now), so its training is not this run's to take over")
     taken: list[str] = []
     for seed in exp.cfg.seeds:
         for phase in training_phases(exp.cfg):

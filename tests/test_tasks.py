@@ -398,3 +398,14 @@ def test_the_drawn_validation_conditions_are_shifts_beyond_the_seen_ranges_and_n
         assert outside_seen, t.name
         assert any(f.get(k) is not None and not lo <= f[k] <= hi for k, (lo, hi) in sampled.items()), t.name
         assert f not in evaluated, t.name
+
+
+def test_the_digest_follows_the_definition_not_the_description(tmp_path):
+    ts = load_taskset("drawn")
+    assert ts.digest() == load_taskset("drawn").digest() and len(ts.digest()) == 64
+    data = ts.to_dict()
+    same = TaskSet.from_dict({**data, "description": "reworded"})
+    assert same.digest() == ts.digest()
+    data["unseen"][0]["vehicle"]["tyre_friction"] = 0.3
+    assert TaskSet.from_dict(data).digest() != ts.digest()
+    assert load_taskset("urban").digest() != ts.digest()

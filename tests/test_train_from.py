@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +110,23 @@ def test_a_source_trained_otherwise_is_refused_naming_the_key(source: tuple[Path
         taken = import_training(exp, src)
         assert "select" not in taken and "pretrain/seed0" in taken
         assert "select" not in exp.run.done_stages() and not (exp.run.path / "select").exists()
+    finally:
+        exp.close()
+
+
+def test_a_source_whose_suite_was_edited_since_is_refused(source: tuple[Path, list[str]], tmp_path: Path) -> None:
+    src, overrides = source
+    assert len(json.loads((src / "run.json").read_text())["suite_digest"]) == 64
+    edited = tmp_path / "edited"  # the source as it would stand had its suite file changed after it ran
+    shutil.copytree(src, edited)
+    info = json.loads((edited / "run.json").read_text())
+    (edited / "run.json").write_text(json.dumps({**info, "suite_digest": "0" * 64}))
+    base = [*(s for s in overrides if not s.startswith(("run.root=", "run.name="))), f"run.root={tmp_path}"]
+    exp = open_experiment(load_config(overrides=[*base, "run.name=again"]), "compare", quiet=True)
+    try:
+        with pytest.raises(UserError, match=r"its definition has changed since \(suite digest 000000000000 there"):
+            import_training(exp, edited)
+        assert "pretrain/seed0" in import_training(exp, src)  # the unedited source is taken
     finally:
         exp.close()
 
