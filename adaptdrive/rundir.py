@@ -167,9 +167,7 @@ class RunDir:
     # ------------------------------------------------------------------ metrics
     def log(self, row: dict[str, Any]) -> None:
         """Append one metrics row (flushed, so a kill keeps every row written before it)."""
-        with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(row, default=_json_default) + "\n")
-            f.flush()
+        self.append_rows([row])
         step = row.get("env_steps")
         if self._tb_enabled and row.get("kind") == "iteration" and step is not None:
             tb = self._writer()
@@ -178,6 +176,12 @@ class RunDir:
                 for k, v in row.items():
                     if isinstance(v, (int, float)) and not isinstance(v, bool) and k not in ("seed", "env_steps"):
                         tb.add_scalar(prefix + k, v, step)
+
+    def append_rows(self, rows: list[dict[str, Any]]) -> None:
+        """Append metrics rows as they are, without TensorBoard events (rows copied from another run)."""
+        with open(self.metrics_path, "a") as f:
+            f.writelines(json.dumps(r, default=_json_default) + "\n" for r in rows)
+            f.flush()
 
     def rows(self) -> list[dict[str, Any]]:
         """All complete rows (a half-written last line after a kill is skipped)."""

@@ -24,7 +24,6 @@ which may then have moved. run.json records the source, its commit and the stage
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -32,7 +31,7 @@ from typing import Any
 from adaptdrive.config import ExperimentConfig, load_config
 from adaptdrive.errors import UserError
 from adaptdrive.experiment import PRE_METHODS, selection_adapt
-from adaptdrive.rundir import RunDir, _json_default
+from adaptdrive.rundir import RunDir
 
 #: the ``run`` keys that shape a training stage's outputs (its evaluation rows and kept checkpoints).
 TRAINING_RUN_KEYS = ("eval_every", "eval_episodes", "eval_tasks", "eval_groups", "eval_group_episodes", "select_on")
@@ -159,8 +158,7 @@ def _copy_stage(src: RunDir, dst: RunDir, phase: str, seed: int, info: dict[str,
     mine = lambda r: r.get("phase") == phase and r.get("seed") == seed  # noqa: E731
     rows = [r for r in src.rows() if mine(r)]
     dst.truncate_metrics(lambda r: not mine(r))  # rows of a stage killed here before its first checkpoint
-    with open(dst.metrics_path, "a") as f:  # as written there (no TensorBoard events: the source has its own)
-        f.writelines(json.dumps(r, default=_json_default) + "\n" for r in rows)
+    dst.append_rows(rows)  # as written there (no TensorBoard events: the source has its own)
     stage = f"{phase}/seed{seed}"
     verdict = (info.get("collapsed") or {}).get(stage)
     if verdict is not None:
