@@ -341,6 +341,31 @@ def test_streams_update_per_batch_of_their_own_size_and_evaluate_in_env_steps() 
 
 
 @pytest.mark.parametrize("scenarios", ["fixed", "fresh"])
+def test_a_stream_run_longer_repeats_the_shorter_run_over_its_steps(scenarios: str) -> None:
+    """The budget decides where a stream stops, not what it does before: adapt.steps 120 repeats 60 over 0-60.
+
+    Before, the action sampling, the evaluation draws and the PPO rules' minibatch splits were seeded from
+    the last of the budget's collection seeds, so paper v6 (20k) did not repeat v5 (10k) after the first update.
+    """
+    cfg, nets, theta, phi, tasks = point_setup()
+    ppo = AdaptConfig(rule="ppo", steps_per_update=20, lr=1e-3, critic_lr=1e-3, epochs=2, minibatches=2,
+                      eval_episodes=2, eval_scenarios=scenarios)
+
+    def run(steps: int) -> list[Any]:
+        adapt = dataclasses.replace(ppo, steps=steps, eval_steps=[p for p in (0, 20, 60, 120) if p <= steps])
+        return adapt_streams(nets, [(theta, phi)] * 2, InlineSampler(cfg, num_envs=2, seed=0), tasks,
+                             InnerConfig(segment_steps=20, n_step=5), adapt, seed=1,
+                             rules=[ppo, dataclasses.replace(ppo, rule="nn-controller", optimizer="sgd", lr=1e-2)],
+                             eval_sampler=InlineSampler(cfg, num_envs=2, seed=9))
+
+    short, long = run(60), run(120)
+    for a, b in zip(short, long, strict=True):
+        assert [e["reward"] for e in a.evaluations] == [e["reward"] for e in b.evaluations if e["at_steps"] <= 60]
+        assert [u["env_steps"] for u in a.updates_log] == [u["env_steps"] for u in b.updates_log][:3]
+        assert len({round(e["reward"], 6) for e in b.evaluations}) > 1  # it moved: the check is not vacuous
+
+
+@pytest.mark.parametrize("scenarios", ["fixed", "fresh"])
 def test_fixed_evaluation_scenarios_measure_an_unchanged_policy_the_same_at_every_point(scenarios: str) -> None:
     """A rule that does not move (a 1e-12 step) scores the same at every point with fixed scenarios, not with fresh."""
     cfg, nets, theta, phi, tasks = point_setup()

@@ -46,7 +46,7 @@ import torch
 
 from adaptdrive.config import AdaptConfig, InnerConfig
 from adaptdrive.errors import ConfigError
-from adaptdrive.learn.common import UpdateGuard, derive_seeds, leaf_copies
+from adaptdrive.learn.common import UpdateGuard, derive_seeds, leaf_copies, side_seeds
 from adaptdrive.learn.inner import inner_step, segment_tensors
 from adaptdrive.learn.policy import Networks, Params, make_act_fn
 from adaptdrive.learn.rules import UpdateRule, make_rule
@@ -159,17 +159,20 @@ def adapt_streams(nets: Networks, inits: Sequence[tuple[Params, Params]], sample
     # a collection never jumps over an env-step evaluation point: each is evaluated where it is
     chunk = math.gcd(*[c.steps_per_update for c in cfgs], *[p for p in adapt.eval_steps if p > 0])
     n_seg = -(-adapt.steps // chunk)
-    seeds = derive_seeds(seed, n_seg + 1)
-    rule_seeds = derive_seeds(seeds[-1] + 1, len(tasks))  # the PPO rules' minibatch splits
+    seeds = derive_seeds(seed, n_seg)
+    # action sampling, evaluation draws, the PPO rules' minibatch splits: independent of the budget, so a
+    # stream run to 20k repeats its own run to 10k over the first 10k
+    side = side_seeds(seed, len(tasks) + 2)
+    rule_seeds = side[2:]
     upds = [make_rule(nets, th, ph, inner, cfg, seed=rs, opt_state=os)
             for (th, ph), cfg, rs, os in zip(inits, cfgs, rule_seeds, opt_states or [None] * len(inits), strict=True)]
     guards = [UpdateGuard(max_rejections) for _ in tasks]
     gen = torch.Generator(device=nets.device)
-    gen.manual_seed(seeds[-1])
+    gen.manual_seed(side[0])
     results = [AdaptResult(task=t.name) for t in tasks]
     pending: list[list[Segment]] = [[] for _ in tasks]
     ep_start = [0 for _ in tasks]
-    evaluator = _Evaluator(nets, eval_sampler, tasks, adapt, seeds[-1], on_eval,
+    evaluator = _Evaluator(nets, eval_sampler, tasks, adapt, side[1], on_eval,
                            scenario_seed=seed if eval_seed is None else eval_seed)
     evaluator.at(results, upds)
     for u in range(n_seg):
@@ -323,9 +326,9 @@ def few_shot_returns(nets: Networks, theta: Params, phi: Params, sampler: Sample
     Returns:
         ``steps + 1`` returns averaged over tasks.
     """
-    seeds = derive_seeds(seed, (steps + 1) * (eval_segments + 1) + 1)
+    seeds = derive_seeds(seed, (steps + 1) * (eval_segments + 1))
     gen = torch.Generator(device=nets.device)
-    gen.manual_seed(seeds[-1])
+    gen.manual_seed(side_seeds(seed, 1)[0])  # independent of ``steps``: a longer test repeats a shorter one's start
     cur = [(leaf_copies(theta), leaf_copies(phi)) for _ in tasks]
     out: list[float] = []
     c = 0

@@ -27,6 +27,16 @@ def derive_seeds(seed: int, count: int) -> list[int]:
     return [int(s) % (2**31 - 1) for s in np.random.SeedSequence(int(seed)).generate_state(count)]
 
 
+def side_seeds(seed: int, count: int) -> list[int]:
+    """``count`` seeds of a second stream keyed by ``seed``, apart from :func:`derive_seeds`'s.
+
+    For what a run draws beside its per-collection seeds (action sampling, minibatch splits): taken
+    from ``derive_seeds(seed, n)[-1]`` they would change with ``n``, the budget, so a stream run to 20k
+    would not repeat its own first 10k run to 10k.
+    """
+    return [int(s) % (2**31 - 1) for s in np.random.SeedSequence([int(seed), 1]).generate_state(count)]
+
+
 def segment_summary(segs: Sequence[Segment]) -> tuple[float, float | None]:
     """Mean segment return per env, and the success rate of the episodes that ended (None: none ended)."""
     ret = float(np.mean([s.rewards.sum() / s.rewards.shape[1] for s in segs]))
