@@ -193,6 +193,10 @@ METHODS: dict[str, dict[str, Any]] = {
     # decay to 0 at 5M, so its 3M point is at 2/5 of the peak, not the 3M runs' annealed end
     "pre-hist4-g999-lane2-ends50-time-5m": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT],
                                             "budget": 5_000_000, "groups": ["validation"]},
+    # its second seed: seed 0 ended at held-out 0.88 [0.80, 0.93], one seed short of the target's two; does a
+    # second seed's 5M end reach 0.9, or is 0.86-0.88 where this regime ends?
+    "pre-hist4-g999-lane2-ends50-time-5m-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *TIME_LIMIT, "seed=1"],
+                                               "budget": 5_000_000, "groups": ["validation"]},
     # the regime without the limit at 1M, its step sizes decayed to 0 there: the 500k screens (decayed at 500k) ended
     # at 0.86 / 0.83 held-out while the 3M run's points at 500k-2M (mid-schedule) stayed at 0.58-0.79; is it the
     # annealed end of a schedule that drives best, and does a schedule twice as long end better (before the drift
