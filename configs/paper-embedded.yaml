@@ -28,8 +28,8 @@
 #   training and selection   taken over from v5 (there 1.4 h: 1.0 h training, 0.4 h selection)      0 h here
 #   adaptation 288 streams x 20k = 5.76M env steps at 689/s, with the evaluations                      2.3 h
 #   with worker start-up, map generation and the report ~2.7 h wall here; v5 + v6 together ~4.3 h of compute.
-#   Measured in its first sitting (2026-12-24, 64 streams): 530-700 env steps/s alone with the six evaluation
-#   points, i.e. ~2.3-3 h for the adaptation; still inside the bound with v5's 1.4 h.
+#   Measured (2026-12-24, two sittings, 19:39-20:35 and 20:52-22:36 UTC): the adaptation 9,482 s (2.63 h) at
+#   607 env steps/s with the six evaluation points, 2.7 h of wall time; v5 + v6 together ~5.2 h of compute.
 # Still cut: the 50k point (288 x 30k more = 8.64M env steps, +3.5 h: over the bound with a second 20k pass, and
 # the curves' question is whether 20k moves any method); the last 3 unseen conditions; a second evaluation
 # episode per stream and point; seeds 3 and 4 (the goal of 5: +2 h of training and +1.5 h of adaptation).
