@@ -23,6 +23,8 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   ``sb3-sac-hist4``: the same on ``pre-hist4``'s observation (``env.state_history=4``);
   ``sb3-ppo-hist4-g999-500k``: SB3 PPO with the history at gamma 0.999, 500k env steps (the regime's settings);
 * ``pre-cnn``: Pre-RL with the CNN on the 64 px top-down view (the learning benchmark's ``pre-cnn``);
+  ``pre-cnn-regime-300k``: the same view on the chosen regime's reward and discount (lane charge 2.0, ends at 50,
+  gamma 0.999), 300k env steps;
 * ``pre-lane``, ``pre-lane2``: ``pre`` with the per-step lane charge (``env.reward.opposite_step`` and
   ``sidewalk_step`` 0.2 or 2.0, envs/reward.py), to see what it does to learning and to lane discipline
   (``pre-lane2-500k``: the same at 500k env steps, a screening run);
@@ -252,6 +254,12 @@ METHODS: dict[str, dict[str, Any]] = {
     # one that moves risks the 50-point ends and the lane charge) that kept SAC at a standstill?
     "sb3-sac-hist4-500k": {"algorithm": "sac", "sets": ["env.state_history=4"], "budget": 500_000,
                            "groups": ["validation"]},
+    # the CNN row on the chosen regime where it applies to an image: the top-down 64 px view (the paper's
+    # observation, adaptdrive's raster) with the lane charge 2.0, the ends at 50 and gamma 0.999, sigma0 0.22 and
+    # the linear step-size decay; the ego history and the step limit in the state are state-vector entries the
+    # view has no slot for (EnvConfig refuses them), so the horizon bootstraps as in the 500k screens
+    "pre-cnn-regime-300k": {"overrides": [*LANE2, "inner.gamma=0.999", *ENDS50, "env.observation=topdown",
+                                          "env.raster=adaptdrive"], "budget": 300_000, "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
