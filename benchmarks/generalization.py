@@ -257,9 +257,11 @@ METHODS: dict[str, dict[str, Any]] = {
     # the CNN row on the chosen regime where it applies to an image: the top-down 64 px view (the paper's
     # observation, adaptdrive's raster) with the lane charge 2.0, the ends at 50 and gamma 0.999, sigma0 0.22 and
     # the linear step-size decay; the ego history and the step limit in the state are state-vector entries the
-    # view has no slot for (EnvConfig refuses them), so the horizon bootstraps as in the 500k screens
+    # view has no slot for (EnvConfig refuses them), so the horizon bootstraps as in the 500k screens. Two learner
+    # threads: the CNN's update is 90 % of an iteration (59 s of 65 on one thread), while the workers wait
     "pre-cnn-regime-300k": {"overrides": [*LANE2, "inner.gamma=0.999", *ENDS50, "env.observation=topdown",
-                                          "env.raster=adaptdrive"], "budget": 300_000, "groups": ["validation"]},
+                                          "env.raster=adaptdrive", "sampler.learn_threads=2"],
+                            "budget": 300_000, "groups": ["validation"]},
     **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
