@@ -206,13 +206,14 @@ def test_update_counts_per_method_and_group(tmp_path: Path) -> None:
     assert pre["shrunk_fraction"] is None and pre["trust_region_streams"] == 0
 
     rows = unseen_rows({"meta": [1.0, 2.0], "pre": [1.0, 2.0]}) + streams
-    run = write_run(tmp_path / "streams", rows)
+    run = write_run(tmp_path / "streams", rows, {"rules": {"meta": {"rule": "none", "steps_per_update": 20}}})
     res = json.loads((build_report(run).parent / "results.json").read_text())
     assert res["updates"]["meta"]["unseen"] == pytest.approx(meta)  # the duplicate stream kept its last row
     text = (run / "report" / "report.md").read_text()
-    assert "| Method | Group | Streams | Updates | Rejected | No step | Shrunk |" in text
-    assert "| Meta-RL | unseen | 2 | 95.0 | 5.0% | 2.0% | 40.0% |" in text
-    assert "| Pre-RL | unseen | 1 | 50.0 | 50.0% | – | – |" in text
+    assert "| Method | Group | Rule | Streams | Updates | Rejected | No step | Shrunk |" in text
+    # the rule sits beside the counts (a `none` stream counts batches that moved nothing); – where not recorded
+    assert "| Meta-RL | unseen | `none` | 2 | 95.0 | 5.0% | 2.0% | 40.0% |" in text
+    assert "| Pre-RL | unseen | – | 1 | 50.0 | 50.0% | – | – |" in text
 
 
 def test_no_stream_rows_says_so() -> None:

@@ -509,20 +509,28 @@ def _pct(x: float | None) -> str:
     return "–" if x is None else f"{x * 100:,.1f}%"
 
 
+def _rule_cell(rule: Mapping[str, Any] | None) -> str:
+    """A method's test-time rule in a table cell (``–`` where the run did not record it)."""
+    return f"`{rule['rule']}`" if rule and rule.get("rule") else "–"
+
+
 def _updates_md(summary: Mapping[str, Any]) -> list[str]:
     counts = summary.get("updates") or {}
     lines = ["## Test-time updates", ""]
     if not counts:
         return lines + ["No `adapt-stream` rows in metrics.jsonl (the run ended no adaptation stream, or predates "
                         "them): no update counts.", ""]
+    rules = summary.get("rules") or {}
     lines += ["Mean over adaptation streams (one per task and seed): updates accepted; of all update attempts, the "
               "fraction rejected (non-finite, or shrunk to nothing by the trust region) and the fraction shrunk to "
               "nothing (no step); of the trust-region updates, the fraction whose step was shrunk at all (no-step "
-              "ones included; – without `adapt.max_kl`).", ""]
-    body = [[label(m), g, str(c["streams"]), _fmt(c["updates"], 1), _pct(c["rejected_fraction"]),
-             _pct(c["no_step_fraction"]), _pct(c["shrunk_fraction"])]
+              "ones included; – without `adapt.max_kl`). The rule `none` takes its batches as updates that move "
+              "nothing, so its streams count updates and never change a parameter.", ""]
+    body = [[label(m), g, _rule_cell(rules.get(m)), str(c["streams"]), _fmt(c["updates"], 1),
+             _pct(c["rejected_fraction"]), _pct(c["no_step_fraction"]), _pct(c["shrunk_fraction"])]
             for m, groups in counts.items() for g, c in groups.items()]
-    return lines + _table(["Method", "Group", "Streams", "Updates", "Rejected", "No step", "Shrunk"], body) + [""]
+    return lines + _table(["Method", "Group", "Rule", "Streams", "Updates", "Rejected", "No step", "Shrunk"],
+                          body) + [""]
 
 
 #: The figures the report leads with, one per claim.
