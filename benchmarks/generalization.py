@@ -40,8 +40,9 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   8 x 512: fewer episodes cut by a condition switch) and ``-plr-500k`` (half the segments replay failed seen
   scenarios: ``pretrain.replay_fraction``, prioritized level replay); ``-stack1-500k``: the whole previous state
   beside the current one (``env.state_stack=1``: how the traffic in the lidar moves);
-* ``pre-pool8``, ``pre-pool100``, ``pre-pool1000``: the map-pool size sweep, Pre-RL with the seen
-  pool cut to 8, 100 or 1,000 maps (same conditions, same held-out groups), at ``--sweep-budget``.
+* ``pre-pool8``, ``pre-pool100``: the map-pool size sweep, Pre-RL in the chosen regime with the seen pool cut to
+  8 or 100 maps (same conditions, same held-out groups), at ``--sweep-budget`` (500k); its 1,000-map point is
+  ``pre-hist4-g999-lane2-ends50-500k`` (the same regime and schedule on the whole pool, :data:`SWEEP_FULL`).
 
 **Map cache:** every run keeps up to 500 generated maps per worker (``env.map_cache``, about 3 MB each,
 1.5 GB per worker), half the seen pool, so the map-cache hit rate of training climbs towards one half
@@ -58,7 +59,7 @@ mean-action driving, never more than 3 x 100 x the 1,600-step horizon cap; the p
 3M-step run evaluates every 200k). Each point's ``eval_s`` is in the run's metrics.
 
     python benchmarks/generalization.py --methods pre               # one method (its default budget)
-    python benchmarks/generalization.py --methods pre-pool8 pre-pool100 pre-pool1000   # the sweep
+    python benchmarks/generalization.py --methods pre-pool8 pre-pool100 --eval-every 1000000   # the sweep
     python benchmarks/generalization.py --report-only               # JSON + figure from the runs so far
     python benchmarks/generalization.py --report-only --root benchmarks/runs/generalization  # the committed runs
     python benchmarks/generalization.py --quick                     # every part at toy scale
@@ -262,9 +263,15 @@ METHODS: dict[str, dict[str, Any]] = {
     "pre-cnn-regime-300k": {"overrides": [*LANE2, "inner.gamma=0.999", *ENDS50, "env.observation=topdown",
                                           "env.raster=adaptdrive", "sampler.learn_threads=2"],
                             "budget": 300_000, "groups": ["validation"]},
-    **{f"pre-pool{n}": {"overrides": OVERRIDES["pre"], "pool": n, "budget": None} for n in (8, 100, 1000)},
+    # the map-pool size sweep on the chosen regime at its 500k screen's schedule: the seen family with its pool cut
+    # to the first 8 or 100 of its 1,000 maps (the same 200 conditions, the same held-out groups); the whole pool
+    # is that screen's own run (SWEEP_FULL), so it is not run again
+    **{f"pre-pool{n}": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "pool": n, "budget": None,
+                        "groups": ["validation"]} for n in (8, 100)},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
+#: The pool sweep's whole-pool point (1,000 seen maps): the regime's 500k screen, the sweep's settings and budget.
+SWEEP_FULL = ("pre-hist4-g999-lane2-ends50-500k", 1000)
 #: Generated maps each worker keeps (env.map_cache): about 3 MB each (benchmarks/results/memory_metadrive_pool1000.json),
 #: so 1.5 GB per worker; half of the seen pool, so about half the training resets find their map stored
 #: (at a 0.41 hit rate Pre-RL ran at 0.85x the fixed-task loop, at the default 16 maps 0.79x: iteration_pool*.json).
@@ -279,7 +286,8 @@ def main() -> int:
     ap.add_argument("--methods", nargs="+", default=list(MAIN), choices=list(METHODS),
                     help="methods to train (default: the six compared; pre-lane and the pool sweep on request)")
     ap.add_argument("--budget", type=int, default=0, help="env steps per method (0: each method's default)")
-    ap.add_argument("--sweep-budget", type=int, default=1_000_000, help="env steps of each pool-sweep run")
+    ap.add_argument("--sweep-budget", type=int, default=500_000,
+                    help="env steps of each pool-sweep run (500k: the schedule of its whole-pool run, SWEEP_FULL)")
     ap.add_argument("--eval-every", type=int, default=100_000, help="env steps between evaluations (at least "
                                                                    f"budget / {MAX_POINTS})")
     ap.add_argument("--episodes", type=int, default=100, help="evaluation episodes per group (distinct maps)")
@@ -504,10 +512,11 @@ def sweep(data: dict[str, Any]) -> dict[str, Any]:
     """The pool-size sweep: per pool size, the held-out and seen success of its last evaluation."""
     out = {}
     for m, c in data["methods"].items():
-        pool = METHODS[m].get("pool")
+        pool = METHODS[m].get("pool") or (SWEEP_FULL[1] if m == SWEEP_FULL[0] else None)
         if pool and c.get("final"):
-            out[str(pool)] = {g: {k: c["final"][g][k] for k in ("env_steps", "success_rate", "success_interval")}
-                              for g in c["final"]}
+            out[str(pool)] = {"method": m, **{g: {k: c["final"][g][k] for k in ("env_steps", "success_rate",
+                                                                               "success_interval")}
+                                             for g in c["final"]}}
     return out
 
 
