@@ -40,7 +40,7 @@ Methods (each one run directory under ``--root``, resumed where it stopped):
   8 x 512: fewer episodes cut by a condition switch) and ``-plr-500k`` (half the segments replay failed seen
   scenarios: ``pretrain.replay_fraction``, prioritized level replay); ``-stack1-500k``: the whole previous state
   beside the current one (``env.state_stack=1``: how the traffic in the lidar moves);
-* ``pre-pool8``, ``pre-pool100``: the map-pool size sweep, Pre-RL in the chosen regime with the seen pool cut to
+* ``pre-pool8``, ``pre-pool100`` (``pre-pool8-s1``: seed 1): the map-pool size sweep, Pre-RL in the chosen regime with the seen pool cut to
   8 or 100 maps (same conditions, same held-out groups), at ``--sweep-budget`` (500k); its 1,000-map point is
   ``pre-hist4-g999-lane2-ends50-500k`` (the same regime and schedule on the whole pool, :data:`SWEEP_FULL`).
 
@@ -268,6 +268,9 @@ METHODS: dict[str, dict[str, Any]] = {
     # is that screen's own run (SWEEP_FULL), so it is not run again
     **{f"pre-pool{n}": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "pool": n, "budget": None,
                         "groups": ["validation"]} for n in (8, 100)},
+    # a second seed of the smallest pool: 8 maps drove the held-out maps as well as 1,000 (0.84 against 0.86, seed 0)
+    "pre-pool8-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "seed=1"], "pool": 8, "budget": None,
+                     "groups": ["validation"]},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
 #: The pool sweep's whole-pool point (1,000 seen maps): the regime's 500k screen, the sweep's settings and budget.
@@ -513,8 +516,9 @@ def sweep(data: dict[str, Any]) -> dict[str, Any]:
     out = {}
     for m, c in data["methods"].items():
         pool = METHODS[m].get("pool") or (SWEEP_FULL[1] if m == SWEEP_FULL[0] else None)
+        seed = next((o.split("=", 1)[1] for o in METHODS[m].get("overrides", ()) if o.startswith("seed=")), "0")
         if pool and c.get("final"):
-            out[str(pool)] = {"method": m, **{g: {k: c["final"][g][k] for k in ("env_steps", "success_rate",
+            out[str(pool) if seed == "0" else f"{pool}-s{seed}"] = {"method": m, **{g: {k: c["final"][g][k] for k in ("env_steps", "success_rate",
                                                                                "success_interval")}
                                              for g in c["final"]}}
     return out

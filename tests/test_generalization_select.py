@@ -66,9 +66,11 @@ def test_the_selected_table_lists_each_chosen_run() -> None:
 def test_the_pool_sweep_takes_its_whole_pool_point_from_the_regime_screen() -> None:
     final = {"heldout": {"env_steps": 500, "success_rate": 0.5, "success_interval": [0.4, 0.6], "route": 0.9}}
     data = {"methods": {"pre-pool8": {"final": final}, gen.SWEEP_FULL[0]: {"final": final},
-                        "pre-pool100": {"final": None}, "pre-hist4-500k": {"final": final}}}
+                        "pre-pool100": {"final": None}, "pre-hist4-500k": {"final": final},
+                        "pre-pool8-s1": {"final": final}}}
     out = gen.sweep(data)
-    assert set(out) == {"8", str(gen.SWEEP_FULL[1])}  # an unfinished size and a run outside the sweep are left out
+    # an unfinished size and a run outside the sweep are left out; another seed of a size keeps its own entry
+    assert set(out) == {"8", "8-s1", str(gen.SWEEP_FULL[1])}
     assert out["8"] == {"method": "pre-pool8", "heldout": {"env_steps": 500, "success_rate": 0.5,
                                                             "success_interval": [0.4, 0.6]}}
     assert out["1000"]["method"] == gen.SWEEP_FULL[0]
