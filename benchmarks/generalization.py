@@ -273,6 +273,12 @@ METHODS: dict[str, dict[str, Any]] = {
                      "groups": ["validation"]},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
+#: The runs the figure draws when there are more than these (every run stays in the JSON and the tables): the
+#: first regime, the chosen one at 500k / 3M / 5M (two seeds each), Meta-RL at parity, the peers' best, the CNN, the sweep.
+FIGURE = ("pre", "pre-s1", "pre-hist4-g999-lane2-ends50-500k", "pre-hist4-g999-lane2-ends50-500k-s1",
+          "pre-hist4-g999-lane2-ends50-time", "pre-hist4-g999-lane2-ends50-time-s1", "pre-hist4-g999-lane2-ends50-time-5m",
+          "pre-hist4-g999-lane2-ends50-time-5m-s1", "meta-hist4-g999-500k", "sb3-ppo-regime-500k", "sb3-sac-hist4-500k",
+          "pre-cnn-regime-300k", "pre-pool8", "pre-pool8-s1", "pre-pool100")
 #: The pool sweep's whole-pool point (1,000 seen maps): the regime's 500k screen, the sweep's settings and budget.
 SWEEP_FULL = ("pre-hist4-g999-lane2-ends50-500k", 1000)
 #: Generated maps each worker keeps (env.map_cache): about 3 MB each (benchmarks/results/memory_metadrive_pool1000.json),
@@ -565,24 +571,28 @@ def publish(root: Path, args: argparse.Namespace, walls: dict[str, float]) -> in
 
 
 def plot(data: dict[str, Any], out: Path) -> None:
-    """Mean-action success (95 % band) against env steps, one panel per group, every method."""
+    """Mean-action success (95 % band) against env steps, one panel per group: the :data:`FIGURE` runs (all if few)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(GROUPS), figsize=(5.2 * len(GROUPS), 4.0), sharey=True)
+    shown = [m for m in data["methods"] if len(data["methods"]) <= len(FIGURE) or m in FIGURE]
+    rows = (len(shown) + 2) // 3
+    fig, axes = plt.subplots(1, len(GROUPS), figsize=(5.2 * len(GROUPS), 4.0 + 0.3 * rows), sharey=True)
+    colours = plt.get_cmap("tab20").colors
     for ax, g in zip(axes, GROUPS, strict=True):
-        for m, c in data["methods"].items():
-            cur = c.get("curves", {}).get(g)
+        for k, m in enumerate(shown):
+            cur = data["methods"][m].get("curves", {}).get(g)
             if not cur:
                 continue
             x = cur["env_steps"]
-            (line,) = ax.plot(x, cur["success_rate"], "-", marker=".", label=m)
+            (line,) = ax.plot(x, cur["success_rate"], ("-", "--")[k // 20 % 2], marker=".", label=m,
+                              color=colours[k % 20])
             ax.fill_between(x, [i[0] for i in cur["success_interval"]], [i[1] for i in cur["success_interval"]],
                             color=line.get_color(), alpha=0.12)
         ax.set_title(f"{g} ({data['episodes_per_group']} episodes, distinct maps)", fontsize=10)
-    finish_success_figure(fig, axes, "success rate (mean action), 95% interval", out)
+    finish_success_figure(fig, axes, "success rate (mean action), 95% interval", out, shared_legend=True)
 
 
 if __name__ == "__main__":

@@ -411,17 +411,30 @@ def plot(data: dict[str, Any], out: Path) -> None:
     finish_success_figure(fig, axes, "success rate (mean action, 8 seen tasks)", out)
 
 
-def finish_success_figure(fig: Any, axes: Any, ylabel: str, out: Path) -> None:
-    """Success-rate panels against env steps: labels, a 0-1 axis, grid and legend on each; saved and closed."""
+def finish_success_figure(fig: Any, axes: Any, ylabel: str, out: Path, shared_legend: bool = False) -> None:
+    """Success-rate panels against env steps: labels, a 0-1 axis, grid; saved and closed.
+
+    A legend on each panel, or with ``shared_legend`` one legend below the panels for every curve they hold
+    (for many methods, where a legend per panel would cover the curves).
+    """
     import matplotlib.pyplot as plt
 
     for ax in axes:
         ax.set_xlabel("env steps")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if not shared_legend:
+            ax.legend(fontsize=7)
     axes[0].set_ylabel(ylabel)
-    fig.tight_layout()
+    if shared_legend:
+        handles = {}
+        for ax in axes:
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                handles.setdefault(lab, h)
+        fig.tight_layout(rect=(0, 0.06 + 0.035 * ((len(handles) + 2) // 3), 1, 1))
+        fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=3, fontsize=8, frameon=False)
+    else:
+        fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
 
