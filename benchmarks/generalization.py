@@ -266,11 +266,10 @@ METHODS: dict[str, dict[str, Any]] = {
     # the map-pool size sweep on the chosen regime at its 500k screen's schedule: the seen family with its pool cut
     # to the first 8 or 100 of its 1,000 maps (the same 200 conditions, the same held-out groups); the whole pool
     # is that screen's own run (SWEEP_FULL), so it is not run again
-    **{f"pre-pool{n}": {"overrides": [*LANE2, *HIST4_G999, *ENDS50], "pool": n, "budget": None,
-                        "groups": ["validation"]} for n in (8, 100)},
-    # a second seed of the smallest pool: 8 maps drove the held-out maps as well as 1,000 (0.84 against 0.86, seed 0)
-    "pre-pool8-s1": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, "seed=1"], "pool": 8, "budget": None,
-                     "groups": ["validation"]},
+    # (and a second seed of the smallest pool: 8 maps drove the held-out maps as well as 1,000, 0.84 against 0.86)
+    **{f"pre-pool{n}{suffix}": {"overrides": [*LANE2, *HIST4_G999, *ENDS50, *extra], "pool": n, "budget": None,
+                                "groups": ["validation"]}
+       for n, suffix, extra in ((8, "", []), (100, "", []), (8, "-s1", ["seed=1"]))},
 }
 MAIN = ("pre", "pre-s1", "meta", "sb3-ppo", "sb3-sac", "pre-cnn")
 #: The runs the figure draws when there are more than these (every run stays in the JSON and the tables): the
@@ -521,12 +520,11 @@ def sweep(data: dict[str, Any]) -> dict[str, Any]:
     """The pool-size sweep: per pool size, the held-out and seen success of its last evaluation."""
     out = {}
     for m, c in data["methods"].items():
-        pool = METHODS[m].get("pool") or (SWEEP_FULL[1] if m == SWEEP_FULL[0] else None)
-        seed = next((o.split("=", 1)[1] for o in METHODS[m].get("overrides", ()) if o.startswith("seed=")), "0")
-        if pool and c.get("final"):
-            out[str(pool) if seed == "0" else f"{pool}-s{seed}"] = {"method": m, **{g: {k: c["final"][g][k] for k in ("env_steps", "success_rate",
-                                                                               "success_interval")}
-                                             for g in c["final"]}}
+        # keyed by the pool size, and a second seed by its name's suffix ("8", "8-s1"; the whole pool "1000")
+        key = str(SWEEP_FULL[1]) if m == SWEEP_FULL[0] else m.removeprefix("pre-pool") if METHODS[m].get("pool") else None
+        if key and c.get("final"):
+            fields = ("env_steps", "success_rate", "success_interval")
+            out[key] = {"method": m, **{g: {k: c["final"][g][k] for k in fields} for g in c["final"]}}
     return out
 
 
@@ -587,8 +585,7 @@ def plot(data: dict[str, Any], out: Path) -> None:
             if not cur:
                 continue
             x = cur["env_steps"]
-            (line,) = ax.plot(x, cur["success_rate"], ("-", "--")[k // 20 % 2], marker=".", label=m,
-                              color=colours[k % 20])
+            (line,) = ax.plot(x, cur["success_rate"], "-", marker=".", label=m, color=colours[k % len(colours)])
             ax.fill_between(x, [i[0] for i in cur["success_interval"]], [i[1] for i in cur["success_interval"]],
                             color=line.get_color(), alpha=0.12)
         ax.set_title(f"{g} ({data['episodes_per_group']} episodes, distinct maps)", fontsize=10)
